@@ -1,0 +1,37 @@
+"""Shared command line for every ``python -m experiments.<name>`` module."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from dlom_jax import config as config_lib
+from dlom_jax.utils import atomic_write_text
+
+
+def parse(description: str, argv: list[str] | None = None, default_preset: str = "paper",
+          default_workdir: str | None = None) -> tuple[config_lib.Config, argparse.Namespace]:
+  """Parses ``--preset``, ``--workdir`` and ``--section.field=value`` overrides.
+
+  Returns the validated config and the remaining known arguments.
+  """
+  parser = argparse.ArgumentParser(
+      description=description,
+      epilog="Any config field can be overridden, e.g. --sim.n_capsules=10 --sim.timestep=0.001.")
+  parser.add_argument("--preset", default=default_preset, choices=sorted(config_lib.PRESETS))
+  parser.add_argument("--workdir", default=default_workdir,
+                      help="where outputs go (default depends on the experiment)")
+  args, rest = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+  try:
+    cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), rest).validate()
+  except config_lib.ConfigError as e:
+    parser.error(str(e))
+  return cfg, args
+
+
+def write_config(cfg: config_lib.Config, workdir: str | Path) -> Path:
+  """Writes the resolved config next to the results."""
+  path = Path(workdir) / "config.json"
+  atomic_write_text(path, config_lib.to_json(cfg) + "\n")
+  return path

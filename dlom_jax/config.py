@@ -1,0 +1,267 @@
+"""Typed, frozen configuration with named presets and command-line overrides.
+
+Every experiment takes ``--preset NAME`` and any number of ``--section.field=value``
+overrides, e.g. ``--sim.n_capsules=10 --sim.timestep=0.001``. The resolved config
+is written next to the results so that a run can be reproduced from its output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+  """Planar rod scene and control-step parameters (SI units)."""
+
+  n_capsules: int = 40
+  length: float = 1.0  # m
+  diameter: float = 0.005  # m
+  young_modulus: float = 1e7  # Pa; hinge stiffness k = E*I/l_seg, I = pi d^4 / 64
+  joint_damping: float = 0.05  # N m s / rad, per hinge
+  # Joint-space inertia added to every hinge (kg m^2). The capsules' own inertia
+  # (~1e-7) is so small against the damping that the weld to the end-effector would
+  # be far softer than the rod; armature makes the weld stiff while the inertial
+  # transient (armature / damping = 20 ms) stays well inside one control step.
+  armature: float = 1e-3
+  density: float = 1000.0  # kg / m^3
+  n_keypoints: int = 11
+  control_dt: float = 0.1  # s
+  # Physics step (s); control_dt must be a multiple. 10 ms keeps keypoints within
+  # 0.07 mm and the wrench within 0.3% of a 0.1 ms reference (results/sim_study.json).
+  timestep: float = 0.01
+  integrator: str = "euler"  # "euler" | "implicitfast" | "rk4"
+  implicit_damping: bool = True  # Euler's implicit joint damping (MuJoCo eulerdamp)
+  u_max: tuple[float, float, float] = (0.05, 0.05, 0.2)  # m/s, m/s, rad/s
+  # Weld to the end-effector: (timeconst, dampratio); timeconst >= 2 * timestep.
+  weld_solref: tuple[float, float] = (0.02, 1.0)
+  weld_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
+  solver: str = "newton"  # "newton" | "cg"
+  iterations: int = 4
+  ls_iterations: int = 8
+  # The end-effector may not come closer than this to full extension (fraction of
+  # length): a fully stretched rod is singular and the weld would have to tear it.
+  workspace_margin: float = 0.05
+  max_ee_angle: float = math.pi  # |theta| limit of the end-effector (rad)
+  # reset() starts from a settled circular arc that turns by this angle (rad): inside
+  # the workspace, unlike the singular, fully stretched straight rod.
+  reset_bend: float = math.pi / 2
+  # "Settled" means no keypoint moves faster than this (m/s) over one control step.
+  settle_tol: float = 1e-4
+  equilibrium_settle_steps: int = 100  # control steps the equilibrium helper settles for
+  # A keypoint farther than this from where it should be on the rod (m), or any
+  # non-finite value, marks the simulation as unstable.
+  max_weld_error: float = 0.02
+
+  @property
+  def segment_length(self) -> float:
+    return self.length / self.n_capsules
+
+  @property
+  def bending_stiffness(self) -> float:
+    """Per-hinge stiffness k = E I / l_seg (N m / rad)."""
+    inertia = math.pi * self.diameter**4 / 64.0
+    return self.young_modulus * inertia / self.segment_length
+
+  @property
+  def n_substeps(self) -> int:
+    return int(round(self.control_dt / self.timestep))
+
+  @property
+  def relaxation_time(self) -> float:
+    """Damping over stiffness: the creep time constant of every bending mode (s)."""
+    return self.joint_damping / self.bending_stiffness
+
+  def validate(self) -> None:
+    """Raises ConfigError naming the first impossible value."""
+    _check(self.n_capsules >= 2, "sim.n_capsules", self.n_capsules, "need at least 2 capsules")
+    _check(self.length > 0, "sim.length", self.length, "must be positive")
+    _check(self.diameter > 0, "sim.diameter", self.diameter, "must be positive")
+    _check(self.young_modulus > 0, "sim.young_modulus", self.young_modulus,
+           "non-positive stiffness")
+    _check(self.joint_damping >= 0, "sim.joint_damping", self.joint_damping,
+           "must be non-negative")
+    _check(self.armature >= 0, "sim.armature", self.armature, "must be non-negative")
+    _check(self.density > 0, "sim.density", self.density, "must be positive")
+    _check(2 <= self.n_keypoints <= self.n_capsules + 1, "sim.n_keypoints", self.n_keypoints,
+           f"need 2..{self.n_capsules + 1} (at most one per capsule end)")
+    _check(self.timestep > 0, "sim.timestep", self.timestep, "must be positive")
+    _check(self.control_dt > 0, "sim.control_dt", self.control_dt, "must be positive")
+    _check(abs(self.n_substeps * self.timestep - self.control_dt) < 1e-9 and self.n_substeps >= 1,
+           "sim.timestep", self.timestep,
+           f"control_dt={self.control_dt} must be a whole multiple of it")
+    _check(self.integrator in ("euler", "implicitfast", "rk4"), "sim.integrator",
+           self.integrator, "choose euler, implicitfast or rk4")
+    _check(self.solver in ("newton", "cg"), "sim.solver", self.solver, "choose newton or cg")
+    _check(len(self.u_max) == 3 and all(v > 0 for v in self.u_max), "sim.u_max", self.u_max,
+           "need three positive limits [dx, dy, dtheta]")
+    _check(0 <= self.workspace_margin < 1, "sim.workspace_margin", self.workspace_margin,
+           "must lie in [0, 1)")
+    _check(0 < self.max_ee_angle <= 2 * math.pi, "sim.max_ee_angle", self.max_ee_angle,
+           "must lie in (0, 2 pi]")
+    _check(self.settle_tol > 0, "sim.settle_tol", self.settle_tol, "must be positive")
+    _check(self.weld_solref[0] >= 2 * self.timestep, "sim.weld_solref", self.weld_solref,
+           f"timeconst must be >= 2 * timestep = {2 * self.timestep}")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+  """Simulator benchmark sizes."""
+
+  batch_sizes: tuple[int, ...] = (1, 16, 256, 1024, 4096)
+  n_control_steps: int = 20
+  repeats: int = 3
+  cpu_batch_sizes: tuple[int, ...] = (1, 16, 256)
+  paper_trajectories: int = 3000
+  paper_steps: int = 150
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """Top-level config: one section per stage of the pipeline."""
+
+  name: str = "paper"
+  seed: int = 0
+  sim: SimConfig = SimConfig()
+  bench: BenchConfig = BenchConfig()
+
+  def validate(self) -> "Config":
+    self.sim.validate()
+    return self
+
+
+class ConfigError(ValueError):
+  """An impossible or unknown configuration value."""
+
+
+def _check(ok: bool, field: str, value: Any, why: str) -> None:
+  if not ok:
+    raise ConfigError(f"{field}={value!r}: {why}")
+
+
+def _paper() -> Config:
+  return Config(name="paper")
+
+
+def _quick() -> Config:
+  # Ten capsules keep the CPU compile to a minute; 11 keypoints still fit (one per capsule end).
+  return Config(
+      name="quick",
+      sim=SimConfig(n_capsules=10),
+      bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
+                        paper_trajectories=64, paper_steps=20),
+  )
+
+
+def _test() -> Config:
+  # Four capsules and 5 keypoints: seconds to compile on a CPU.
+  return Config(
+      name="test",
+      sim=SimConfig(n_capsules=4, n_keypoints=5),
+      bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
+                        paper_trajectories=8, paper_steps=2),
+  )
+
+
+PRESETS = {"paper": _paper, "quick": _quick, "test": _test}
+
+
+def get_preset(name: str) -> Config:
+  """Returns the named preset: ``paper``, ``quick`` or ``test``."""
+  if name not in PRESETS:
+    raise ConfigError(f"preset={name!r}: unknown, choose one of {sorted(PRESETS)}")
+  return PRESETS[name]()
+
+
+def _coerce(text: str, annotation: Any, where: str) -> Any:
+  """Parses ``text`` into the type named by a dataclass field annotation."""
+  origin = typing.get_origin(annotation)
+  if origin is tuple:
+    args = typing.get_args(annotation)
+    items = [t for t in text.strip("()[] ").split(",") if t.strip()]
+    elem = args[0]
+    if len(args) != 2 or args[1] is not Ellipsis:
+      if len(items) != len(args):
+        raise ConfigError(f"{where}={text!r}: expected {len(args)} comma-separated values")
+      return tuple(_coerce(t, a, where) for t, a in zip(items, args))
+    return tuple(_coerce(t, elem, where) for t in items)
+  try:
+    if annotation is bool:
+      if text.lower() in ("1", "true", "yes", "on"):
+        return True
+      if text.lower() in ("0", "false", "no", "off"):
+        return False
+      raise ValueError(text)
+    if annotation is int:
+      return int(text)
+    if annotation is float:
+      return float(text)
+    if annotation is str:
+      return text
+  except ValueError:
+    raise ConfigError(f"{where}={text!r}: not a valid {annotation.__name__}") from None
+  raise ConfigError(f"{where}: cannot override a field of type {annotation}")
+
+
+def override(cfg: Any, dotted: str, text: str) -> Any:
+  """Returns a copy of ``cfg`` with the field at ``dotted`` (e.g. ``sim.n_capsules``) set."""
+  head, _, rest = dotted.partition(".")
+  hints = typing.get_type_hints(type(cfg))
+  names = {f.name for f in dataclasses.fields(cfg)}
+  if head not in names:
+    raise ConfigError(f"{dotted}: unknown field {head!r} of {type(cfg).__name__}; "
+                      f"known: {sorted(names)}")
+  current = getattr(cfg, head)
+  if rest:
+    if not dataclasses.is_dataclass(current):
+      raise ConfigError(f"{dotted}: {head!r} has no sub-fields")
+    return dataclasses.replace(cfg, **{head: override(current, rest, text)})
+  if dataclasses.is_dataclass(current):
+    raise ConfigError(f"{dotted}: is a section; set one of its fields")
+  return dataclasses.replace(cfg, **{head: _coerce(text, hints[head], dotted)})
+
+
+def apply_overrides(cfg: Config, args: list[str]) -> Config:
+  """Applies ``--a.b=value`` (or ``--a.b value``) arguments; raises on anything unknown."""
+  i = 0
+  while i < len(args):
+    arg = args[i]
+    if not arg.startswith("--"):
+      raise ConfigError(f"{arg!r}: overrides look like --section.field=value")
+    key, eq, value = arg[2:].partition("=")
+    if not eq:
+      if i + 1 >= len(args):
+        raise ConfigError(f"{arg}: missing a value")
+      i += 1
+      value = args[i]
+    cfg = override(cfg, key, value)
+    i += 1
+  return cfg
+
+
+def to_dict(cfg: Any) -> dict:
+  return dataclasses.asdict(cfg)
+
+
+def to_json(cfg: Any) -> str:
+  return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+  """Rebuilds a (nested) config dataclass from ``to_dict`` output."""
+  hints = typing.get_type_hints(cls)
+  kwargs = {}
+  for f in dataclasses.fields(cls):
+    if f.name not in data:
+      continue
+    value, hint = data[f.name], hints[f.name]
+    if dataclasses.is_dataclass(hint):
+      value = from_dict(hint, value)
+    elif typing.get_origin(hint) is tuple:
+      value = tuple(value)
+    kwargs[f.name] = value
+  return cls(**kwargs)

@@ -1,0 +1,377 @@
+"""Pure functional MJX environment of the planar rod.
+
+``env = DLOEnv(cfg)`` holds only static things: the config, the compiled C model and
+its MJX copy. ``reset`` and ``step`` are pure functions of (model, state, action), so
+they compose with ``jit``, ``vmap`` over environments, and ``vmap`` over physical
+parameters through ``in_axes`` on the model (see :func:`param_in_axes`).
+
+Conventions (world frame, SI units):
+  * keypoints (n_keypoints, 2): evenly spaced by arc length, from the clamped end
+    (keypoint 0, at the origin) to the grasped end (last keypoint).
+  * ee_pose (3,) = [x, y, theta]: the end-effector pose; theta is the angle of the
+    rod's tangent at the grasped end, 0 when the rod lies straight along +x.
+  * u (3,) = [dx, dy, dtheta]: end-effector velocity in the world frame, clipped to
+    +-u_max and held constant over the control step, so the end-effector moves
+    linearly over the physics substeps.
+  * wrench (3,) = [Fx, Fy, Mz]: the wrench that the clamp applies to the rod's fixed
+    end, moment about the origin. At static equilibrium it balances the gripper's
+    wrench, and the bending moment k q_i at every hinge i at x_i equals
+    -Mz + x_i Fy - y_i Fx (tested in tests/test_sim.py).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from dlom_jax.config import SimConfig
+from dlom_jax.sim import scene
+
+
+class SimulationError(RuntimeError):
+  """The simulation became unstable or produced non-finite values."""
+
+
+class WorkspaceError(ValueError):
+  """An end-effector pose the rod cannot reach."""
+
+
+@struct.dataclass
+class State:
+  """Environment state; every field has a leading batch axis when vmapped."""
+
+  data: mjx.Data
+  ee_pose: jax.Array  # (3,) commanded end-effector pose [x, y, theta]
+  keypoints: jax.Array  # (n_keypoints, 2)
+  wrench: jax.Array  # (3,) [Fx, Fy, Mz] applied by the clamp to the rod
+  time: jax.Array  # () seconds since reset
+  # () sticky: a non-finite value or a weld error above cfg.max_weld_error was seen.
+  unstable: jax.Array
+  # () the last command would have left the workspace and was projected back onto it.
+  ee_clipped: jax.Array
+  # (3,) the velocity actually applied in the last step (after clipping/projection).
+  applied_u: jax.Array
+
+
+def arc_qpos(cfg: SimConfig, bend: jax.Array) -> jax.Array:
+  """Hinge angles (n_capsules,) of a circular arc that turns by ``bend`` radians.
+
+  A constant-curvature arc is an exact equilibrium of the discrete rod under a pure
+  end moment, so it is a valid, already settled reset state.
+  """
+  return jnp.full((cfg.n_capsules,), 1.0, float) * (jnp.asarray(bend) / cfg.n_capsules)
+
+
+def arc_tip_pose(cfg: SimConfig, bend: float) -> np.ndarray:
+  """End-effector pose [x, y, theta] of :func:`arc_qpos` (exact for the discrete chain)."""
+  q = bend / cfg.n_capsules
+  angles = q * np.arange(1, cfg.n_capsules + 1)
+  x = cfg.segment_length * np.cos(angles).sum()
+  y = cfg.segment_length * np.sin(angles).sum()
+  return np.array([x, y, bend])
+
+
+def workspace_radius(cfg: SimConfig) -> float:
+  """Largest reachable distance of the end-effector from the clamp (m)."""
+  return (1.0 - cfg.workspace_margin) * cfg.length
+
+
+def check_pose(cfg: SimConfig, pose: Any) -> np.ndarray:
+  """Validates concrete end-effector pose(s) (..., 3); raises WorkspaceError naming the pose."""
+  pose = np.asarray(pose, dtype=np.float64)
+  if pose.ndim == 0 or pose.shape[-1] != 3:
+    raise WorkspaceError(f"ee_pose of shape {pose.shape}: expected (..., 3) = [x, y, theta]")
+  if not np.isfinite(pose).all():
+    raise WorkspaceError(f"ee_pose {pose.tolist()}: not finite")
+  flat = pose.reshape(-1, 3)
+  radius = np.hypot(flat[:, 0], flat[:, 1])
+  bad = np.nonzero(radius > workspace_radius(cfg) + 1e-9)[0]
+  if bad.size:
+    i = bad[0]
+    raise WorkspaceError(
+        f"ee_pose {flat[i].tolist()} is unreachable: its distance from the clamp "
+        f"{radius[i]:.4f} m exceeds the workspace radius {workspace_radius(cfg):.4f} m "
+        f"((1 - sim.workspace_margin) * sim.length)")
+  bad = np.nonzero(np.abs(flat[:, 2]) > cfg.max_ee_angle + 1e-9)[0]
+  if bad.size:
+    i = bad[0]
+    raise WorkspaceError(
+        f"ee_pose {flat[i].tolist()} is out of the workspace: |theta| = {abs(flat[i, 2]):.4f} "
+        f"rad exceeds sim.max_ee_angle = {cfg.max_ee_angle:.4f} rad")
+  return pose
+
+
+def _check_action(u: jax.Array, batch_shape: tuple[int, ...] = ()) -> None:
+  if u.shape != batch_shape + (3,):
+    raise ValueError(f"action u of shape {u.shape}: expected {batch_shape + (3,)} = [dx, dy, dtheta]")
+  if not jnp.issubdtype(u.dtype, jnp.floating):
+    raise ValueError(f"action u of dtype {u.dtype}: expected a floating-point array")
+
+
+def param_in_axes(model: mjx.Model, fields: tuple[str, ...] = ("jnt_stiffness", "dof_damping")):
+  """``in_axes`` for ``vmap`` over a batch of models made by :meth:`DLOEnv.with_params`."""
+  axes = jax.tree_util.tree_map(lambda _: None, model)
+  return axes.tree_replace({f: 0 for f in fields})
+
+
+class DLOEnv:
+  """The rod scene with pure ``reset`` and ``step``. Holds no mutable state."""
+
+  def __init__(self, cfg: SimConfig):
+    cfg.validate()
+    self.cfg = cfg
+    self.mj_model = scene.build_model(cfg)
+    self.model = mjx.put_model(self.mj_model)
+    lo, hi, frac = scene.keypoint_weights(cfg)
+    self._kp_lo, self._kp_hi, self._kp_frac = lo, hi, frac[:, None]
+    self._seg_body = np.array(
+        [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, f"seg{i}")
+         for i in range(cfg.n_capsules)])
+    self._tip_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")
+    self._ee_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "ee")
+    # The end-effector's slide joints count from its body position at the straight rod's tip.
+    self._ee_offset = np.array([cfg.length, 0.0, 0.0], np.float32)
+    self._u_max = np.asarray(cfg.u_max, np.float32)
+
+  # ----------------------------------------------------------------- parameters
+  def with_params(self, stiffness: Optional[jax.Array] = None,
+                  damping: Optional[jax.Array] = None,
+                  model: Optional[mjx.Model] = None) -> mjx.Model:
+    """Model with the per-hinge bending stiffness (N m/rad) and/or joint damping replaced.
+
+    A scalar applies to every hinge. A vector of B values gives a batch of B models,
+    batched only in those two fields: pass it to ``vmap`` with
+    ``in_axes=param_in_axes(env.model)``.
+    """
+    model = self.model if model is None else model
+    n = self.cfg.n_capsules
+    updates = {}
+    for field, value in (("jnt_stiffness", stiffness), ("dof_damping", damping)):
+      if value is None:
+        continue
+      value = jnp.asarray(value, float)
+      if value.ndim > 1:
+        raise ValueError(f"{field} of shape {value.shape}: expected a scalar or a (B,) batch")
+      # Only the rod's hinges change; the end-effector's joints stay free of both.
+      current = getattr(model, field)
+      if value.ndim == 0:
+        updates[field] = current.at[:n].set(value)
+      else:
+        batch = jnp.broadcast_to(current, (value.shape[0],) + current.shape)
+        updates[field] = batch.at[:, :n].set(value[:, None])
+    return model.replace(**updates)
+
+  # ------------------------------------------------------------------ observe
+  def capsule_ends(self, data: mjx.Data) -> jax.Array:
+    """(n_capsules + 1, 2) positions of the capsule end points, clamp first."""
+    return jnp.concatenate(
+        [data.xpos[self._seg_body, :2], data.site_xpos[self._tip_site][None, :2]], axis=0)
+
+  def keypoints_of(self, data: mjx.Data) -> jax.Array:
+    ends = self.capsule_ends(data)
+    return (1.0 - self._kp_frac) * ends[self._kp_lo] + self._kp_frac * ends[self._kp_hi]
+
+  def wrench_of(self, data: mjx.Data) -> jax.Array:
+    # The sensor site sits at the origin with the world's orientation, so force and
+    # torque are already world-frame, about the origin. MuJoCo's cfrc_int is the
+    # wrench the parent (world) applies to the clamp's subtree, i.e. the clamp's
+    # wrench on the rod.
+    force, torque = data.sensordata[0:3], data.sensordata[3:6]
+    return jnp.stack([force[0], force[1], torque[2]])
+
+  def _observe(self, data, ee_pose, time, unstable, clipped, applied_u) -> State:
+    keypoints = self.keypoints_of(data)
+    wrench = self.wrench_of(data)
+    weld_error = jnp.linalg.norm(data.site_xpos[self._tip_site, :2] - ee_pose[:2])
+    finite = (jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+              & jnp.isfinite(wrench).all())
+    unstable = unstable | ~finite | ~(weld_error <= self.cfg.max_weld_error)
+    return State(data=data, ee_pose=ee_pose, keypoints=keypoints, wrench=wrench, time=time,
+                 unstable=unstable, ee_clipped=clipped, applied_u=applied_u)
+
+  # ------------------------------------------------------------------ reset
+  def reset(self, model: Optional[mjx.Model] = None,
+            bend: Optional[jax.Array] = None) -> State:
+    """Settled circular-arc state that turns by ``bend`` rad (default ``cfg.reset_bend``).
+
+    A straight rod is not used: with the end-effector at full extension every
+    motion but a rotation-free pull inward is unreachable, and a straight rod under
+    compression cannot choose a buckling direction.
+    """
+    model = self.model if model is None else model
+    bend = jnp.asarray(self.cfg.reset_bend if bend is None else bend, float)
+    rod = arc_qpos(self.cfg, bend)
+    n = self.cfg.n_capsules
+    data = mjx.make_data(model)
+    data = mjx.kinematics(model, data.replace(qpos=data.qpos.at[:n].set(rod)))
+    tip = data.site_xpos[self._tip_site]
+    ee_pose = jnp.stack([tip[0], tip[1], bend])
+    ee_q = ee_pose - self._ee_offset
+    data = data.replace(qpos=data.qpos.at[n:].set(ee_q), ctrl=jnp.zeros_like(data.ctrl))
+    data = mjx.forward(model, data)
+    zero = jnp.zeros((), bool)
+    return self._observe(data, ee_pose, jnp.zeros((), float), zero, zero,
+                         jnp.zeros(3, float))
+
+  # ------------------------------------------------------------------ step
+  def project_pose(self, pose: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Projects a pose onto the workspace; returns (pose, whether it moved)."""
+    r_max = workspace_radius(self.cfg)
+    radius = jnp.linalg.norm(pose[:2])
+    scale = jnp.minimum(1.0, r_max / jnp.maximum(radius, 1e-12))
+    theta = jnp.clip(pose[2], -self.cfg.max_ee_angle, self.cfg.max_ee_angle)
+    projected = jnp.concatenate([pose[:2] * scale, theta[None]])
+    return projected, (scale < 1.0) | (theta != pose[2])
+
+  def step(self, state: State, u: jax.Array, model: Optional[mjx.Model] = None) -> State:
+    """Advances one control step (cfg.control_dt) under the end-effector velocity ``u`` (3,)."""
+    _check_action(u)
+    model = self.model if model is None else model
+    cfg = self.cfg
+    u = jnp.clip(u.astype(state.ee_pose.dtype), -self._u_max, self._u_max)
+    start = state.ee_pose
+    target, clipped = self.project_pose(start + u * cfg.control_dt)
+    applied_u = (target - start) / cfg.control_dt
+
+    def substep(data, _):
+      return mjx.step(model, data), None
+
+    # The deadbeat velocity servo moves the end-effector at applied_u from the first
+    # substep on, so it travels in a straight line from start to target.
+    data = state.data.replace(ctrl=applied_u)
+    data, _ = jax.lax.scan(substep, data, None, length=cfg.n_substeps)
+    # mjx.step leaves positions and sensors at the start of its last substep; one more
+    # forward pass puts keypoints and wrench at the same instant as qpos.
+    data = mjx.forward(model, data)
+    return self._observe(data, target, state.time + cfg.control_dt, state.unstable, clipped,
+                         applied_u)
+
+  def rollout(self, state: State, actions: jax.Array,
+              model: Optional[mjx.Model] = None) -> tuple[State, State]:
+    """Steps through ``actions`` (T, 3) in ``lax.scan``; returns (final state, per-step states).
+
+    The per-step states have their ``data`` field dropped (set to the final data's
+    shape would cost memory); use their keypoints, wrench and ee_pose.
+    """
+    def body(s, u):
+      s = self.step(s, u, model)
+      return s, s.replace(data=None)
+
+    return jax.lax.scan(body, state, actions)
+
+  # ------------------------------------------------------------------ settle
+  def settle(self, state: State, n_steps: int, model: Optional[mjx.Model] = None,
+             damping: Optional[float] = None, policy=None) -> tuple[State, jax.Array]:
+    """Holds the end-effector still (or follows ``policy(state) -> u``) for ``n_steps``.
+
+    Returns (state, settled) where ``settled`` means no keypoint moved more than
+    ``cfg.settle_tol * cfg.control_dt`` metres during the last control step, i.e. its
+    speed fell below ``cfg.settle_tol`` m/s. ``damping`` temporarily replaces the joint
+    damping: the static equilibrium does not depend on it, so a near-critical value
+    reaches it in a fraction of the time the paper's 4 s creep takes.
+    """
+    model = self.model if model is None else model
+    if damping is not None:
+      model = self.with_params(damping=damping, model=model)
+    if policy is None:
+      policy = lambda s: jnp.zeros(3, float)
+
+    def body(carry, _):
+      s, _ = carry
+      nxt = self.step(s, policy(s), model)
+      moved = jnp.max(jnp.linalg.norm(nxt.keypoints - s.keypoints, axis=-1))
+      return (nxt, moved), None
+
+    (state, moved), _ = jax.lax.scan(body, (state, jnp.asarray(jnp.inf, float)), None,
+                                     length=n_steps)
+    return state, moved <= self.cfg.settle_tol * self.cfg.control_dt
+
+  def critical_damping(self) -> float:
+    """Joint damping that critically damps a hinge's armature against its stiffness."""
+    return 2.0 * math.sqrt(self.cfg.bending_stiffness * max(self.cfg.armature, 1e-9))
+
+  def move_command(self, state: State, ee_pose: jax.Array) -> jax.Array:
+    """Velocity (3,) toward ``ee_pose`` along the straight line in pose space.
+
+    The fastest uniform scaling of the remaining displacement within u_max; zero
+    once the end-effector has arrived.
+    """
+    u_max = jnp.asarray(self._u_max)
+    dt = self.cfg.control_dt
+    delta = ee_pose - state.ee_pose
+    scale = jnp.minimum(1.0, jnp.min(u_max * dt / jnp.maximum(jnp.abs(delta), 1e-12)))
+    return delta * scale / dt
+
+  def path_steps(self, ee_pose: Any, start_pose: Any) -> int:
+    """Control steps :meth:`move_command` needs between two concrete poses."""
+    delta = np.abs(np.asarray(ee_pose, np.float64) - np.asarray(start_pose, np.float64))
+    steps = delta / (np.asarray(self.cfg.u_max) * self.cfg.control_dt)
+    return int(np.ceil(np.max(steps))) + 1
+
+  def equilibrium(self, ee_pose: Any, *, settle_steps: Optional[int] = None,
+                  model: Optional[mjx.Model] = None) -> State:
+    """Settled state with the end-effector at ``ee_pose`` (3,), or (B, 3) for a batch.
+
+    The rod starts from the reset arc and the end-effector moves there along a
+    straight line in pose space at u_max, then holds still. Both phases run with
+    near-critical joint damping: the static equilibrium does not depend on damping,
+    and the paper's value (a 4 s creep) would take ten times as long to settle. A
+    planar elastica can have several equilibria for one end pose; this returns the
+    one reached along that path. Raises WorkspaceError for an unreachable pose and
+    SimulationError if the rod blows up or does not settle (see :meth:`settle`).
+    """
+    ee_pose = check_pose(self.cfg, ee_pose)
+    start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
+    flat = ee_pose.reshape(-1, 3)
+    n_move = max(self.path_steps(p, start) for p in flat)
+    n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
+    fn = _equilibrium_fn(self, n_move + n_settle, model is not None)
+    args = (jnp.asarray(flat, float),) + ((model,) if model is not None else ())
+    state, settled = fn(*args)
+    raise_if_unstable(state, "equilibrium")
+    settled = np.asarray(settled)
+    if not settled.all():
+      bad = np.nonzero(~settled)[0][0]
+      raise SimulationError(
+          f"equilibrium for ee_pose {flat[bad].tolist()} did not settle within {n_settle} "
+          f"control steps (keypoint speed above sim.settle_tol={self.cfg.settle_tol} m/s)")
+    if ee_pose.ndim == 1:
+      state = jax.tree_util.tree_map(lambda x: x[0], state)
+    return state
+
+
+@functools.lru_cache(maxsize=32)
+def _equilibrium_fn(env: DLOEnv, n_steps: int, has_model: bool):
+  damping = env.critical_damping()
+
+  def one(pose, model=None):
+    state = env.reset(model)
+    return env.settle(state, n_steps, model, damping=damping,
+                      policy=lambda s: env.move_command(s, pose))
+
+  if has_model:
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+  return jax.jit(jax.vmap(one))
+
+
+def raise_if_unstable(state: State, where: str = "simulation") -> None:
+  """Host-side check: raises SimulationError naming the unstable environments."""
+  unstable = np.asarray(state.unstable)
+  if unstable.any():
+    idx = np.argwhere(unstable.reshape(-1)).reshape(-1)
+    keypoints = np.asarray(state.keypoints).reshape(-1, *state.keypoints.shape[-2:])
+    nonfinite = ~np.isfinite(keypoints[idx]).all(axis=(-1, -2))
+    what = "non-finite values" if nonfinite.any() else "the weld to the end-effector tore"
+    raise SimulationError(
+        f"{where}: {idx.size} of {unstable.size} environment(s) became unstable "
+        f"({what}); first at batch index {int(idx[0])}, "
+        f"t={float(np.asarray(state.time).reshape(-1)[idx[0]]):.2f} s. Lower sim.timestep or "
+        f"check that the commanded poses stay reachable.")

@@ -1,0 +1,100 @@
+"""Small shared helpers: compilation cache, provenance, atomic writes."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def enable_compilation_cache(path: str | None = None) -> None:
+  """Turns on XLA's persistent compilation cache (MJX compiles take minutes on a CPU)."""
+  import jax
+
+  path = path or os.environ.get("DLOM_JAX_CACHE", str(Path.home() / ".cache" / "dlom_jax" / "xla"))
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def git_commit() -> str:
+  """The checkout's commit, with ``-dirty`` when there are uncommitted changes.
+
+  ``DLOM_JAX_COMMIT`` overrides it, for copies of the tree without their git history.
+  """
+  if os.environ.get("DLOM_JAX_COMMIT"):
+    return os.environ["DLOM_JAX_COMMIT"]
+  root = Path(__file__).resolve().parent.parent
+  try:
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                            text=True, check=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                           capture_output=True, text=True, check=True).stdout.strip()
+    return commit + ("-dirty" if dirty else "")
+  except (OSError, subprocess.CalledProcessError):
+    return "unknown"
+
+
+def device_info() -> dict[str, Any]:
+  import jax
+
+  devices = jax.devices()
+  return {
+      "backend": jax.default_backend(),
+      "devices": [d.device_kind for d in devices],
+      "n_devices": len(devices),
+      "cpu_count": os.cpu_count(),
+      "platform": platform.platform(),
+      "python": sys.version.split()[0],
+      "jax": jax.__version__,
+  }
+
+
+def provenance(command: str | None = None) -> dict[str, Any]:
+  """Command, commit, device and date to store beside every result."""
+  import mujoco
+
+  return {
+      "command": command or " ".join(["python"] + sys.argv),
+      "commit": git_commit(),
+      "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+      "device": device_info(),
+      "mujoco": mujoco.__version__,
+  }
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+  """Writes via a temporary file and rename, so a crash never leaves half a file."""
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+  try:
+    with os.fdopen(fd, "w") as f:
+      f.write(text)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.unlink(tmp)
+    raise
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+  atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(x: Any) -> Any:
+  import numpy as np
+
+  if isinstance(x, np.generic):
+    return x.item()
+  if isinstance(x, np.ndarray):
+    return x.tolist()
+  raise TypeError(f"not JSON serialisable: {type(x)}")

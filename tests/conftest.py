@@ -1,0 +1,49 @@
+"""Shared fixtures: one environment of the test preset and its compiled functions.
+
+MJX compiles slowly on a CPU, so every test reuses the same jitted step/reset and
+XLA's persistent compilation cache keeps them across runs.
+"""
+
+import os
+
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from dlom_jax.utils import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
+
+
+@pytest.fixture(scope="session")
+def test_cfg():
+  from dlom_jax.config import get_preset
+  return get_preset("test")
+
+
+@pytest.fixture(scope="session")
+def env(test_cfg):
+  from dlom_jax.sim import DLOEnv
+  return DLOEnv(test_cfg.sim)
+
+
+@pytest.fixture(scope="session")
+def jit_reset(env):
+  return jax.jit(env.reset)
+
+
+@pytest.fixture(scope="session")
+def jit_step(env):
+  return jax.jit(env.step)
+
+
+@pytest.fixture(scope="session")
+def jit_rollout(env):
+  return jax.jit(env.rollout)
+
+
+@pytest.fixture(scope="session")
+def batched_rollout(env):
+  return jax.jit(jax.vmap(env.rollout))

@@ -1,0 +1,51 @@
+"""Presets, overrides and the config round trip."""
+
+import pytest
+
+from dlom_jax import config
+from dlom_jax.config import ConfigError
+
+
+@pytest.mark.parametrize("name", sorted(config.PRESETS))
+def test_presets_validate(name):
+  cfg = config.get_preset(name).validate()
+  assert cfg.name == name
+
+
+def test_overrides_are_typed():
+  cfg = config.apply_overrides(config.get_preset("paper"),
+                               ["--sim.n_capsules=20", "--sim.timestep", "0.005",
+                                "--sim.u_max=0.02,0.02,0.1", "--sim.implicit_damping=false",
+                                "--seed=3"])
+  assert cfg.sim.n_capsules == 20 and cfg.sim.timestep == 0.005 and cfg.seed == 3
+  assert cfg.sim.u_max == (0.02, 0.02, 0.1) and cfg.sim.implicit_damping is False
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--sim.n_capsule=3"], "unknown field 'n_capsule'"),
+    (["--sim.n_capsules=three"], "not a valid int"),
+    (["--sim.u_max=1,2"], "expected 3"),
+    (["--sim=3"], "is a section"),
+    (["sim.n_capsules=3"], "--section.field=value"),
+])
+def test_bad_overrides_name_the_value(args, needle):
+  with pytest.raises(ConfigError, match=needle):
+    config.apply_overrides(config.get_preset("test"), args)
+
+
+def test_unknown_preset():
+  with pytest.raises(ConfigError, match="preset='laptop'"):
+    config.get_preset("laptop")
+
+
+def test_round_trip():
+  cfg = config.get_preset("quick")
+  assert config.from_dict(config.Config, config.to_dict(cfg)) == cfg
+
+
+def test_derived_physics():
+  sim = config.get_preset("paper").sim
+  # k = E I / l_seg with I = pi d^4 / 64: 1e7 * 3.068e-11 / 0.025.
+  assert sim.bending_stiffness == pytest.approx(0.012272, rel=1e-4)
+  assert sim.relaxation_time == pytest.approx(4.074, rel=1e-3)
+  assert sim.n_substeps == 10

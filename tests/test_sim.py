@@ -1,0 +1,219 @@
+"""The MJX rod against C MuJoCo, physics invariants, batching and bad input."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dlom_jax.config import ConfigError, SimConfig
+from dlom_jax.sim import (DLOEnv, SimulationError, WorkspaceError, param_in_axes,
+                          raise_if_unstable, reference, workspace_radius)
+
+# MJX runs in float32, C MuJoCo in float64; over 10 control steps (100 physics steps)
+# the keypoints agree to ~1e-5 m and the wrench to ~1% of its largest force or moment.
+KEYPOINT_TOL_M = 5e-5
+WRENCH_RTOL = 2e-2
+# Capsule ends are rigid-body points on hinges, so lengths hold to float32 precision.
+SEGMENT_LENGTH_TOL_M = 1e-5
+
+
+def random_actions(cfg: SimConfig, key, shape):
+  """Velocities within 60% of u_max (the 4-capsule rod reaches less than a fine one)."""
+  return 0.6 * jax.random.uniform(key, shape + (3,), minval=-1, maxval=1) * jnp.asarray(cfg.u_max)
+
+
+def test_mjx_matches_c_mujoco(env, jit_reset, jit_rollout):
+  cfg = env.cfg
+  s0 = jit_reset()
+  drift = np.array([-0.6, 0.3, 0.6]) * np.asarray(cfg.u_max)  # inward, up, turning
+  actions = drift + 0.5 * np.asarray(random_actions(cfg, jax.random.PRNGKey(0), (10,)), np.float64)
+  _, traj = jit_rollout(s0, jnp.asarray(actions, jnp.float32))
+
+  pose0 = np.asarray(s0.ee_pose, np.float64)[None]
+  controls = reference.servo_controls(cfg, actions[None])
+  state0 = reference.initial_state(env.mj_model, np.asarray(s0.data.qpos)[None])
+  states, _ = reference.rollout(env.mj_model, state0, controls, nthread=1)
+  n = cfg.n_substeps
+  ends, wrench_c = reference.observe(env.mj_model, states[0, n - 1::n], controls[0, n - 1::n])
+  lo, hi, frac = (env._kp_lo, env._kp_hi, env._kp_frac)
+  keypoints_c = (1 - frac) * ends[:, lo] + frac * ends[:, hi]
+
+  np.testing.assert_allclose(np.asarray(traj.keypoints), keypoints_c, atol=KEYPOINT_TOL_M, rtol=0)
+  # Forces are compared on the scale of the largest force, the moment on its own.
+  force_scale = np.abs(wrench_c[:, :2]).max()
+  moment_scale = np.abs(wrench_c[:, 2]).max()
+  tol = WRENCH_RTOL * np.array([force_scale, force_scale, moment_scale])
+  error = np.abs(np.asarray(traj.wrench) - wrench_c).max(axis=0)
+  assert (error <= tol).all(), (error, tol)
+  # The motion was not trivial: the tip moved by centimetres and the wrench changed.
+  assert np.abs(keypoints_c[-1, -1] - np.asarray(s0.keypoints)[-1]).max() > 0.01
+  assert not bool(traj.unstable.any())
+
+
+def test_segment_lengths_preserved(env, jit_reset, jit_rollout):
+  s0 = jit_reset()
+  final, _ = jit_rollout(s0, random_actions(env.cfg, jax.random.PRNGKey(1), (10,)))
+  ends = np.asarray(env.capsule_ends(final.data))
+  lengths = np.linalg.norm(np.diff(ends, axis=0), axis=-1)
+  np.testing.assert_allclose(lengths, env.cfg.segment_length, atol=SEGMENT_LENGTH_TOL_M)
+  # Keypoints are both rod ends and evenly spaced in arc length.
+  np.testing.assert_allclose(np.asarray(final.keypoints[0]), 0.0, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(final.keypoints[-1]), ends[-1], atol=1e-6)
+
+
+def test_reset_arc_is_an_equilibrium(env, jit_reset):
+  s0 = jit_reset()
+  cfg = env.cfg
+  # A circular arc is held by a pure end moment: every hinge carries k * bend / N.
+  np.testing.assert_allclose(float(s0.wrench[2]), -cfg.bending_stiffness * cfg.reset_bend
+                             / cfg.n_capsules, rtol=2e-2)
+  assert np.abs(np.asarray(s0.wrench[:2])).max() < 0.5 * abs(float(s0.wrench[2]))
+
+
+@pytest.fixture(scope="module")
+def settled(env):
+  pose = np.array([0.45, 0.55, 2.2])
+  return pose, env.equilibrium(pose)
+
+
+def test_wrench_consistent_with_static_equilibrium(env, settled):
+  pose, state = settled
+  cfg = env.cfg
+  np.testing.assert_allclose(np.asarray(state.ee_pose), pose, atol=1e-5)
+  fx, fy, mz = np.asarray(state.wrench, np.float64)
+  ends = np.asarray(env.capsule_ends(state.data), np.float64)[:-1]  # hinge i sits at ends[i]
+  bending_moment = cfg.bending_stiffness * np.asarray(state.data.qpos[:cfg.n_capsules], np.float64)
+  # Cut the rod at hinge i: the clamp's wrench, carried to x_i, is the bending moment there.
+  predicted = -mz + ends[:, 0] * fy - ends[:, 1] * fx
+  scale = np.abs(bending_moment).max()
+  assert scale > 1e-4  # the rod really is bent
+  np.testing.assert_allclose(predicted, bending_moment, atol=0.02 * scale)
+  # And it is at rest.
+  assert np.abs(np.asarray(state.data.qvel)).max() < 1e-3
+
+
+def test_equilibrium_is_reproducible_and_batched(env, settled):
+  pose, state = settled
+  again = env.equilibrium(pose)
+  np.testing.assert_array_equal(np.asarray(again.keypoints), np.asarray(state.keypoints))
+  batch = env.equilibrium(np.stack([pose, pose]))
+  # Batched and single programs are compiled separately: equal up to float rounding.
+  for i in range(2):
+    np.testing.assert_allclose(np.asarray(batch.keypoints[i]), np.asarray(state.keypoints),
+                               atol=1e-6)
+
+
+def test_vmapped_batch_equals_loop(env, jit_reset, jit_rollout, batched_rollout):
+  b, t = 3, 4
+  actions = random_actions(env.cfg, jax.random.PRNGKey(2), (b, t))
+  s0 = jit_reset()
+  batch0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), s0)
+  final_b, traj_b = batched_rollout(batch0, actions)
+  for i in range(b):
+    final_i, traj_i = jit_rollout(s0, actions[i])
+    np.testing.assert_allclose(np.asarray(traj_b.keypoints[i]), np.asarray(traj_i.keypoints),
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(traj_b.wrench[i]), np.asarray(traj_i.wrench),
+                               atol=1e-6, rtol=1e-4)
+
+
+def test_same_seed_same_result(env, jit_reset, jit_rollout):
+  s0 = jit_reset()
+  runs = [jit_rollout(s0, random_actions(env.cfg, jax.random.PRNGKey(seed), (5,)))[1]
+          for seed in (7, 7, 8)]
+  np.testing.assert_array_equal(np.asarray(runs[0].keypoints), np.asarray(runs[1].keypoints))
+  np.testing.assert_array_equal(np.asarray(runs[0].wrench), np.asarray(runs[1].wrench))
+  assert not np.array_equal(np.asarray(runs[0].keypoints), np.asarray(runs[2].keypoints))
+
+
+def test_vmap_over_physical_parameters(env, jit_reset):
+  stiffness = jnp.array([0.5, 1.0, 2.0]) * env.cfg.bending_stiffness
+  damping = jnp.array([0.02, 0.05, 0.05])
+  models = env.with_params(stiffness=stiffness, damping=damping)
+  axes = param_in_axes(env.model)
+  s0 = jit_reset()
+  u = jnp.array([-0.03, 0.02, 0.1])
+  step_b = jax.jit(jax.vmap(env.step, in_axes=(None, None, axes)))
+  out = step_b(s0, u, models)
+  step_one = jax.jit(env.step)
+  for i in range(3):
+    one = step_one(s0, u, env.with_params(stiffness=stiffness[i], damping=damping[i]))
+    np.testing.assert_allclose(np.asarray(out.wrench[i]), np.asarray(one.wrench), rtol=1e-4,
+                               atol=1e-7)
+  # The parameters took effect: each rod answers the same motion differently.
+  wrench = np.asarray(out.wrench)
+  assert np.abs(wrench[1] - wrench[2]).max() > 1e-5 and np.abs(wrench[0] - wrench[1]).max() > 1e-5
+
+
+def test_actions_are_clipped(env, jit_reset, jit_step):
+  s0 = jit_reset()
+  s1 = jit_step(s0, jnp.array([1.0, -1.0, 5.0]))
+  np.testing.assert_allclose(np.asarray(s1.applied_u), [0.05, -0.05, 0.2], atol=1e-5)
+  np.testing.assert_allclose(np.asarray(s1.ee_pose - s0.ee_pose),
+                             np.array([0.05, -0.05, 0.2]) * env.cfg.control_dt, atol=1e-6)
+
+
+def test_step_projects_commands_onto_workspace(env, jit_reset, jit_step):
+  r = workspace_radius(env.cfg)
+  projected, moved = env.project_pose(jnp.array([0.0, 2.0, 5.0]))
+  np.testing.assert_allclose(np.asarray(projected), [0.0, r, env.cfg.max_ee_angle], atol=1e-6)
+  assert bool(moved)
+  inside, moved = env.project_pose(jnp.array([0.3, 0.4, 1.0]))
+  np.testing.assert_allclose(np.asarray(inside), [0.3, 0.4, 1.0], atol=1e-7)
+  assert not bool(moved)
+  # A command from the workspace boundary outward is projected back inside it.
+  s0 = jit_reset()
+  at_edge = s0.replace(ee_pose=jnp.array([0.0, r, np.pi / 2]))
+  s1 = jit_step(at_edge, jnp.array([0.0, 0.05, 0.0]))
+  assert bool(s1.ee_clipped)
+  assert float(jnp.linalg.norm(s1.ee_pose[:2])) <= r + 1e-5
+  assert abs(float(s1.applied_u[1])) < 1e-4
+  assert not bool(jit_step(s0, jnp.array([-0.05, 0.0, 0.0])).ee_clipped)
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("n_capsules", 1, "at least 2 capsules"),
+    ("n_keypoints", 6, "at most one per capsule end"),
+    ("young_modulus", 0.0, "non-positive stiffness"),
+    ("young_modulus", -1e7, "non-positive stiffness"),
+    ("timestep", 0.03, "whole multiple"),
+    ("integrator", "verlet", "choose euler"),
+])
+def test_impossible_configs_rejected(test_cfg, field, value, needle):
+  cfg = dataclasses.replace(test_cfg.sim, **{field: value})
+  with pytest.raises(ConfigError, match=needle) as info:
+    DLOEnv(cfg)
+  assert f"sim.{field}={value!r}" in str(info.value)
+
+
+@pytest.mark.parametrize("pose,needle", [
+    ([1.2, 0.0, 0.0], "unreachable"),
+    ([0.3, 0.2, 4.0], "max_ee_angle"),
+    ([0.3, 0.2], "expected"),
+    ([np.nan, 0.2, 0.0], "not finite"),
+])
+def test_bad_poses_rejected(env, pose, needle):
+  with pytest.raises(WorkspaceError, match=needle) as info:
+    env.equilibrium(pose)
+  if len(pose) == 3 and np.isfinite(pose).all():
+    assert str(pose[0]) in str(info.value)
+
+
+def test_bad_actions_rejected(env, jit_reset):
+  s0 = jit_reset()
+  with pytest.raises(ValueError, match=r"shape \(2,\)"):
+    env.step(s0, jnp.zeros(2))
+  with pytest.raises(ValueError, match="dtype int32"):
+    env.step(s0, jnp.zeros(3, jnp.int32))
+
+
+def test_nan_is_detected_not_passed_on(env, jit_reset, jit_step):
+  s0 = jit_reset()
+  broken = env.with_params(damping=jnp.nan)
+  s1 = jit_step(s0, jnp.array([0.01, 0.0, 0.0]), broken)
+  assert bool(s1.unstable)
+  with pytest.raises(SimulationError, match="became unstable"):
+    raise_if_unstable(s1)
+  raise_if_unstable(jit_step(s0, jnp.array([0.01, 0.0, 0.0])))  # a healthy step passes
