@@ -108,13 +108,14 @@ def run(cfg: Config, workdir: Path, command: str | None = None) -> dict:
             "c_mujoco": []}
   save = lambda: write_json(workdir / "bench_sim.json", result)
 
-  paper = paper_dataset(env, b.paper_trajectories, b.paper_steps)
-  result["paper_dataset"] = paper
-  result["paper_dataset_seconds"] = paper["seconds_excluding_compile"]
-  print(f"{paper['trajectories']} trajectories x {paper['control_steps']} steps: "
-        f"{paper['seconds_excluding_compile']:.2f} s (+ {paper['compile_s']:.1f} s compile)",
-        flush=True)
-  save()
+  if b.paper_trajectories > 0:  # 0 skips it (each batch shape costs a fresh compile)
+    paper = paper_dataset(env, b.paper_trajectories, b.paper_steps)
+    result["paper_dataset"] = paper
+    result["paper_dataset_seconds"] = paper["seconds_excluding_compile"]
+    print(f"{paper['trajectories']} trajectories x {paper['control_steps']} steps: "
+          f"{paper['seconds_excluding_compile']:.2f} s (+ {paper['compile_s']:.1f} s compile)",
+          flush=True)
+    save()
   for batch in b.cpu_batch_sizes:
     row = bench_c(env, batch, b.n_control_steps, b.repeats, nthread)
     result["c_mujoco"].append(row)
