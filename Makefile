@@ -5,7 +5,9 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-export XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true
+# Cheaper LLVM passes shorten CPU compiles; XLA's backend optimisation level 0 would
+# shorten them a little more but makes the 10-capsule step run ~50x slower.
+export XLA_FLAGS ?= --xla_llvm_disable_expensive_passes=true
 
 .PHONY: demo test bench clean
 

@@ -41,8 +41,11 @@ class SimConfig:
   weld_solref: tuple[float, float] = (0.02, 1.0)
   weld_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
   solver: str = "newton"  # "newton" | "cg"
-  iterations: int = 4
-  ls_iterations: int = 8
+  # The only constraint is the weld (an equality), so the solver's cost is quadratic
+  # and one Newton step is exact; C MuJoCo gives identical results for 1 and 4
+  # iterations. One iteration also spares MJX its while_loop.
+  iterations: int = 1
+  ls_iterations: int = 4
   # The end-effector may not come closer than this to full extension (fraction of
   # length): a fully stretched rod is singular and the weld would have to tear it.
   workspace_margin: float = 0.05
@@ -148,10 +151,11 @@ def _paper() -> Config:
 
 
 def _quick() -> Config:
-  # Ten capsules keep the CPU compile to a minute; 11 keypoints still fit (one per capsule end).
+  # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
+  # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch.
   return Config(
       name="quick",
-      sim=SimConfig(n_capsules=10),
+      sim=SimConfig(n_capsules=6, n_keypoints=7),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )

@@ -6,8 +6,9 @@ XLA's persistent compilation cache keeps them across runs.
 
 import os
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+# Cheaper LLVM passes shorten compiles; --xla_backend_optimization_level=0 would not
+# help much more and makes the compiled physics run far slower.
+os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

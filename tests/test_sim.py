@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dlom_jax.config import ConfigError, SimConfig
-from dlom_jax.sim import (DLOEnv, SimulationError, WorkspaceError, param_in_axes,
+from dlom_jax.sim import (DLOEnv, SimulationError, WorkspaceError,
                           raise_if_unstable, reference, workspace_radius)
 
 # MJX runs in float32, C MuJoCo in float64; over 10 control steps (100 physics steps)
@@ -131,12 +131,11 @@ def test_same_seed_same_result(env, jit_reset, jit_rollout):
 def test_vmap_over_physical_parameters(env, jit_reset):
   stiffness = jnp.array([0.5, 1.0, 2.0]) * env.cfg.bending_stiffness
   damping = jnp.array([0.02, 0.05, 0.05])
-  models = env.with_params(stiffness=stiffness, damping=damping)
-  axes = param_in_axes(env.model)
   s0 = jit_reset()
   u = jnp.array([-0.03, 0.02, 0.1])
-  step_b = jax.jit(jax.vmap(env.step, in_axes=(None, None, axes)))
-  out = step_b(s0, u, models)
+  step_b = jax.jit(jax.vmap(
+      lambda k, c: env.step(s0, u, env.with_params(stiffness=k, damping=c)), in_axes=(0, 0)))
+  out = step_b(stiffness, damping)
   step_one = jax.jit(env.step)
   for i in range(3):
     one = step_one(s0, u, env.with_params(stiffness=stiffness[i], damping=damping[i]))

@@ -1,9 +1,9 @@
 """Pure functional MJX environment of the planar rod.
 
 ``env = DLOEnv(cfg)`` holds only static things: the config, the compiled C model and
-its MJX copy. ``reset`` and ``step`` are pure functions of (model, state, action), so
+its MJX copy. ``reset`` and ``step`` are pure functions of (state, action, model), so
 they compose with ``jit``, ``vmap`` over environments, and ``vmap`` over physical
-parameters through ``in_axes`` on the model (see :func:`param_in_axes`).
+parameters (see :meth:`DLOEnv.with_params`).
 
 Conventions (world frame, SI units):
   * keypoints (n_keypoints, 2): evenly spaced by arc length, from the clamped end
@@ -116,12 +116,6 @@ def _check_action(u: jax.Array, batch_shape: tuple[int, ...] = ()) -> None:
     raise ValueError(f"action u of dtype {u.dtype}: expected a floating-point array")
 
 
-def param_in_axes(model: mjx.Model, fields: tuple[str, ...] = ("jnt_stiffness", "dof_damping")):
-  """``in_axes`` for ``vmap`` over a batch of models made by :meth:`DLOEnv.with_params`."""
-  axes = jax.tree_util.tree_map(lambda _: None, model)
-  return axes.tree_replace({f: 0 for f in fields})
-
-
 class DLOEnv:
   """The rod scene with pure ``reset`` and ``step``. Holds no mutable state."""
 
@@ -145,11 +139,14 @@ class DLOEnv:
   def with_params(self, stiffness: Optional[jax.Array] = None,
                   damping: Optional[jax.Array] = None,
                   model: Optional[mjx.Model] = None) -> mjx.Model:
-    """Model with the per-hinge bending stiffness (N m/rad) and/or joint damping replaced.
+    """Model with the rod's per-hinge bending stiffness (N m/rad) and/or damping replaced.
 
-    A scalar applies to every hinge. A vector of B values gives a batch of B models,
-    batched only in those two fields: pass it to ``vmap`` with
-    ``in_axes=param_in_axes(env.model)``.
+    Takes scalars. For a batch of rods, vmap over the parameters and build the model
+    inside the mapped function, e.g.
+    ``jax.vmap(lambda k: env.rollout(env.reset(m := env.with_params(k)), u, m))(ks)``:
+    the rest of the model then stays a compile-time constant. Passing a batch of
+    whole models through ``in_axes`` instead makes every model array a runtime input,
+    which XLA cannot fold, and runs orders of magnitude slower on the CPU.
     """
     model = self.model if model is None else model
     n = self.cfg.n_capsules
@@ -158,15 +155,11 @@ class DLOEnv:
       if value is None:
         continue
       value = jnp.asarray(value, float)
-      if value.ndim > 1:
-        raise ValueError(f"{field} of shape {value.shape}: expected a scalar or a (B,) batch")
+      if value.ndim != 0:
+        raise ValueError(f"{field} of shape {value.shape}: expected a scalar; vmap over a "
+                         "batch of them")
       # Only the rod's hinges change; the end-effector's joints stay free of both.
-      current = getattr(model, field)
-      if value.ndim == 0:
-        updates[field] = current.at[:n].set(value)
-      else:
-        batch = jnp.broadcast_to(current, (value.shape[0],) + current.shape)
-        updates[field] = batch.at[:, :n].set(value[:, None])
+      updates[field] = getattr(model, field).at[:n].set(value)
     return model.replace(**updates)
 
   # ------------------------------------------------------------------ observe
@@ -241,8 +234,13 @@ class DLOEnv:
     target, clipped = self.project_pose(start + u * cfg.control_dt)
     applied_u = (target - start) / cfg.control_dt
 
+    # Only the final forward pass needs the wrench: substeps skip the sensors, which
+    # would cost one more pass over the 40-deep kinematic tree each.
+    quiet = model.replace(opt=model.opt.replace(
+        disableflags=model.opt.disableflags | mjx.DisableBit.SENSOR))
+
     def substep(data, _):
-      return mjx.step(model, data), None
+      return mjx.step(quiet, data), None
 
     # The deadbeat velocity servo moves the end-effector at applied_u from the first
     # substep on, so it travels in a straight line from start to target.
