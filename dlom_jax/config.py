@@ -42,10 +42,11 @@ class SimConfig:
   weld_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
   solver: str = "newton"  # "newton" | "cg"
   # The only constraint is the weld (an equality), so the solver's cost is quadratic
-  # and one Newton step is exact; C MuJoCo gives identical results for 1 and 4
-  # iterations. One iteration also spares MJX its while_loop.
-  iterations: int = 1
-  ls_iterations: int = 4
+  # and Newton stops after its first step (C MuJoCo gives identical results for 1 and
+  # 4 iterations). iterations=1 with ls_iterations=4, which drops MJX's while_loop, and
+  # sensor-free substeps together ran 60% slower on an H100 (results/bench_sim_run3.json).
+  iterations: int = 4
+  ls_iterations: int = 8
   # The end-effector may not come closer than this to full extension (fraction of
   # length): a fully stretched rod is singular and the weld would have to tear it.
   workspace_margin: float = 0.05

@@ -234,13 +234,11 @@ class DLOEnv:
     target, clipped = self.project_pose(start + u * cfg.control_dt)
     applied_u = (target - start) / cfg.control_dt
 
-    # Only the final forward pass needs the wrench: substeps skip the sensors, which
-    # would cost one more pass over the 40-deep kinematic tree each.
-    quiet = model.replace(opt=model.opt.replace(
-        disableflags=model.opt.disableflags | mjx.DisableBit.SENSOR))
-
+    # Skipping the sensors in the substeps (a separate model with the SENSOR disable
+    # flag) measured 60% slower on an H100, with a longer compile: see
+    # results/bench_sim_run3.json against results/bench_sim_run1.json.
     def substep(data, _):
-      return mjx.step(quiet, data), None
+      return mjx.step(model, data), None
 
     # The deadbeat velocity servo moves the end-effector at applied_u from the first
     # substep on, so it travels in a straight line from start to target.
