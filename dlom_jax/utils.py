@@ -56,12 +56,18 @@ def device_info() -> dict[str, Any]:
   }
 
 
+def _command_line() -> str:
+  """The command as typed (``python -m experiments.x ...``), without the interpreter's path."""
+  argv = list(getattr(sys, "orig_argv", sys.argv))
+  return " ".join(["python"] + argv[1:])
+
+
 def provenance(command: str | None = None) -> dict[str, Any]:
   """Command, commit, device and date to store beside every result."""
   import mujoco
 
   return {
-      "command": command or " ".join(["python"] + sys.argv),
+      "command": command or _command_line(),
       "commit": git_commit(),
       "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
       "device": device_info(),

@@ -109,9 +109,10 @@ def check_pose(cfg: SimConfig, pose: Any) -> np.ndarray:
   return pose
 
 
-def _check_action(u: jax.Array, batch_shape: tuple[int, ...] = ()) -> None:
-  if u.shape != batch_shape + (3,):
-    raise ValueError(f"action u of shape {u.shape}: expected {batch_shape + (3,)} = [dx, dy, dtheta]")
+def _check_action(u: jax.Array) -> None:
+  if u.shape != (3,):
+    raise ValueError(f"action u of shape {u.shape}: expected (3,) = [dx, dy, dtheta]; "
+                     "vmap over batches")
   if not jnp.issubdtype(u.dtype, jnp.floating):
     raise ValueError(f"action u of dtype {u.dtype}: expected a floating-point array")
 
@@ -130,7 +131,6 @@ class DLOEnv:
         [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, f"seg{i}")
          for i in range(cfg.n_capsules)])
     self._tip_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")
-    self._ee_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "ee")
     # The end-effector's slide joints count from its body position at the straight rod's tip.
     self._ee_offset = np.array([cfg.length, 0.0, 0.0], np.float32)
     self._u_max = np.asarray(cfg.u_max, np.float32)
@@ -234,9 +234,9 @@ class DLOEnv:
     target, clipped = self.project_pose(start + u * cfg.control_dt)
     applied_u = (target - start) / cfg.control_dt
 
-    # Skipping the sensors in the substeps (a separate model with the SENSOR disable
-    # flag) measured 60% slower on an H100, with a longer compile: see
-    # results/bench_sim_run3.json against results/bench_sim_run1.json.
+    # Substeps keep their sensors: sensor-free substeps (a second model with the SENSOR
+    # flag disabled) together with one Newton iteration ran 60% slower on an H100 and
+    # compiled longer (results/bench_sim_run3.json against results/bench_sim_run1.json).
     def substep(data, _):
       return mjx.step(model, data), None
 
@@ -254,8 +254,8 @@ class DLOEnv:
               model: Optional[mjx.Model] = None) -> tuple[State, State]:
     """Steps through ``actions`` (T, 3) in ``lax.scan``; returns (final state, per-step states).
 
-    The per-step states have their ``data`` field dropped (set to the final data's
-    shape would cost memory); use their keypoints, wrench and ee_pose.
+    The per-step states carry no ``data`` (a full mjx.Data per step would cost memory);
+    use their keypoints, wrench, ee_pose and flags.
     """
     def body(s, u):
       s = self.step(s, u, model)
@@ -312,9 +312,8 @@ class DLOEnv:
     steps = delta / (np.asarray(self.cfg.u_max) * self.cfg.control_dt)
     return int(np.ceil(np.max(steps))) + 1
 
-  def equilibrium(self, ee_pose: Any, *, settle_steps: Optional[int] = None,
-                  model: Optional[mjx.Model] = None) -> State:
-    """Settled state with the end-effector at ``ee_pose`` (3,), or (B, 3) for a batch.
+  def equilibrium(self, ee_pose: Any, *, settle_steps: Optional[int] = None) -> State:
+    """Settled state of this env's rod with the end-effector at ``ee_pose`` (3,) or (B, 3).
 
     The rod starts from the reset arc and the end-effector moves there along a
     straight line in pose space at u_max, then holds still. Both phases run with
@@ -329,9 +328,7 @@ class DLOEnv:
     flat = ee_pose.reshape(-1, 3)
     n_move = max(self.path_steps(p, start) for p in flat)
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
-    fn = _equilibrium_fn(self, n_move + n_settle, model is not None)
-    args = (jnp.asarray(flat, float),) + ((model,) if model is not None else ())
-    state, settled = fn(*args)
+    state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
     raise_if_unstable(state, "equilibrium")
     settled = np.asarray(settled)
     if not settled.all():
@@ -345,16 +342,13 @@ class DLOEnv:
 
 
 @functools.lru_cache(maxsize=32)
-def _equilibrium_fn(env: DLOEnv, n_steps: int, has_model: bool):
+def _equilibrium_fn(env: DLOEnv, n_steps: int):
   damping = env.critical_damping()
 
-  def one(pose, model=None):
-    state = env.reset(model)
-    return env.settle(state, n_steps, model, damping=damping,
+  def one(pose):
+    return env.settle(env.reset(), n_steps, damping=damping,
                       policy=lambda s: env.move_command(s, pose))
 
-  if has_model:
-    return jax.jit(jax.vmap(one, in_axes=(0, None)))
   return jax.jit(jax.vmap(one))
 
 
