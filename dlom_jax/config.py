@@ -288,6 +288,81 @@ class DynamicsConfig:
     self.train.validate("dynamics.train")
 
 
+STRATEGIES = ("hybrid", "p_mpc")
+
+
+@dataclasses.dataclass(frozen=True)
+class TasksConfig:
+  """The shape-control task suite (dlom_jax.control.tasks), drawn from a seed."""
+
+  seed: int = 0
+  pool: int = 64  # equilibria drawn; tasks are ordered pairs of them
+  n_large: int = 8  # the paper's suite: 8 large and 2 small deformations
+  n_small: int = 2
+  n_extended: int = 100  # the extended suite, for statistics
+  extended_small_fraction: float = 0.2
+  large_min_rmse: float = 0.15  # m, keypoint RMSE between start and target
+  small_min_rmse: float = 0.015
+  small_max_rmse: float = 0.05
+  small_move: tuple[float, float, float] = (0.04, 0.04, 0.15)  # m, m, rad: neighbour poses
+
+  def validate(self) -> None:
+    _check(self.pool >= 2, "control.tasks.pool", self.pool, "need at least 2 equilibria")
+    _check(0 < self.small_min_rmse <= self.small_max_rmse < self.large_min_rmse,
+           "control.tasks.small_max_rmse", self.small_max_rmse,
+           "need 0 < small_min_rmse <= small_max_rmse < large_min_rmse")
+    _check(0.0 <= self.extended_small_fraction <= 1.0, "control.tasks.extended_small_fraction",
+           self.extended_small_fraction, "must lie in [0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig:
+  """Gradient MPC, the hybrid strategy and the shape-control benchmark (dlom_jax.control)."""
+
+  strategies: tuple[str, ...] = STRATEGIES
+  n_steps: int = 200  # control steps per episode (the paper's RL step limit)
+  success_tol: float = 0.01  # m, final keypoint RMSE of a success
+  # Hybrid: waypoints planned in force space, each with a time limit that is also the
+  # MPC's (shrinking) horizon; it moves on once within switch_tol of the waypoint.
+  n_waypoints: int = 4
+  steps_per_waypoint: int = 50
+  switch_tol: float = 0.03  # m
+  p_mpc_horizon: int = 200  # position-only MPC: the target alone, one long horizon
+  # Algorithm 1's solver. The paper gives neither N nor the learning rate.
+  learning_rate: float = 0.1
+  grad_steps: int = 5
+  optimizer: str = "sgd"
+  # A step changes the shape abruptly when a keypoint moves more than this many times
+  # the most a rigid motion of the end-effector's command could move it (see metrics).
+  abrupt_factor: float = 3.0
+  # The hyperparameter grid of experiments.sweep_mpc (every combination, one program).
+  sweep_learning_rates: tuple[float, ...] = (0.03, 0.1, 0.3)
+  sweep_grad_steps: tuple[int, ...] = (2, 5)
+  sweep_waypoints: tuple[int, ...] = (1, 2, 4)
+  sweep_switch_tols: tuple[float, ...] = (0.02, 0.03)
+  sweep_horizons: tuple[int, ...] = (50, 100)
+  sweep_suite: str = "paper"
+  bench_batch_sizes: tuple[int, ...] = (1, 1000)  # MPC control-step latency
+  bench_strategies: tuple[str, ...] = ("hybrid",)  # whose solve is timed
+  bench_calls: int = 20
+  tasks: TasksConfig = TasksConfig()
+
+  def validate(self) -> None:
+    for s in self.strategies:
+      _check(s in STRATEGIES, "control.strategies", self.strategies,
+             f"{s!r} is not one of {STRATEGIES}")
+    _check(self.n_steps >= 1, "control.n_steps", self.n_steps, "must be positive")
+    _check(self.n_waypoints >= 1, "control.n_waypoints", self.n_waypoints, "must be positive")
+    for name in ("steps_per_waypoint", "p_mpc_horizon", "grad_steps"):
+      _check(getattr(self, name) >= 1, f"control.{name}", getattr(self, name), "must be positive")
+    _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
+    _check(self.optimizer in ("sgd", "adam", "momentum"), "control.optimizer", self.optimizer,
+           "choose sgd, adam or momentum")
+    _check(self.sweep_suite in ("paper", "extended"), "control.sweep_suite", self.sweep_suite,
+           "choose paper or extended")
+    self.tasks.validate()
+
+
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
   """Simulator benchmark sizes."""
@@ -310,6 +385,7 @@ class Config:
   data: DataConfig = DataConfig()
   transformers: TransformersConfig = TransformersConfig()
   dynamics: DynamicsConfig = DynamicsConfig()
+  control: ControlConfig = ControlConfig()
   bench: BenchConfig = BenchConfig()
 
   def validate(self) -> "Config":
@@ -317,6 +393,7 @@ class Config:
     self.data.validate(self.sim)
     self.transformers.validate()
     self.dynamics.validate()
+    self.control.validate()
     return self
 
 
@@ -346,6 +423,11 @@ def _quick() -> Config:
       dynamics=DynamicsConfig(
           transformer_depth=2, eval_horizon=20, bench_calls=50,
           train=TrainConfig(steps=1_500, eval_every=500, val_samples=2_048)),
+      control=ControlConfig(
+          n_steps=60, steps_per_waypoint=15, p_mpc_horizon=60, grad_steps=3,
+          sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 3), sweep_waypoints=(1, 4),
+          sweep_switch_tols=(0.03,), sweep_horizons=(15, 30), bench_batch_sizes=(1, 64),
+          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=20)),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
@@ -366,6 +448,13 @@ def _test() -> Config:
           transformer_head_dim=8, transformer_mlp_dim=32, mlp_hidden=(16, 16), eval_horizon=2,
           bench_calls=3, train=TrainConfig(steps=100, batch_size=16, eval_every=50,
                                            val_samples=64)),
+      control=ControlConfig(
+          n_steps=6, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6, grad_steps=2,
+          sweep_learning_rates=(0.5,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 2),
+          sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),
+          bench_calls=2,
+          tasks=TasksConfig(pool=8, n_large=2, n_small=1, n_extended=4,
+                            small_max_rmse=0.08, large_min_rmse=0.1)),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )

@@ -106,7 +106,7 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
 
   def episode(way, lr):
     hyper = Hyper(learning_rate=lr, grad_steps=jnp.asarray(2), steps_per_waypoint=jnp.asarray(3),
-                  switch_tol=jnp.asarray(0.03))
+                  switch_tol=jnp.asarray(0.03), n_waypoints=jnp.asarray(2))
     return run_episode(env, model, params, start, way, hyper, n_steps=5, max_horizon=3,
                        max_grad_steps=2)
 

@@ -31,8 +31,11 @@ class Hyper:
 
   learning_rate: jax.Array  # ()
   grad_steps: jax.Array  # () int32, at most the episode's max_grad_steps
-  steps_per_waypoint: jax.Array  # () int32, also the horizon of each waypoint
+  # () int32: the time limit of each waypoint, which is also the MPC's shrinking
+  # horizon; on the last waypoint a new horizon of this length starts when one runs out.
+  steps_per_waypoint: jax.Array
   switch_tol: jax.Array  # () m, RMSE to the waypoint that moves on to the next
+  n_waypoints: jax.Array  # () int32, waypoints in use (the last is the target)
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
@@ -45,33 +48,36 @@ def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
                 max_grad_steps: int, optimizer: str = "sgd") -> dict:
   """Runs ``n_steps`` control steps from ``start`` through ``waypoints`` (W, K, 2).
 
-  The last waypoint is the target. Returns per-step arrays: ``rmse`` (T,) to the
-  target, ``keypoints`` (T, K, 2), ``actions`` (T, 3) as applied, ``waypoint`` (T,),
-  and ``unstable``, the simulator's flag at the end.
+  Waypoint ``hyper.n_waypoints - 1`` is the target (and so are any after it). Returns
+  per-step arrays: ``rmse`` (T,) to the target, ``keypoints`` (T, K, 2), ``actions``
+  (T, 3) as applied, ``waypoint`` (T,) in use during the step, ``predicted`` (T,) the
+  model's final shape error (m²) for the optimised sequence, and ``unstable``, the
+  simulator's flag at the end.
   """
   h = model.history
   u_max = jnp.asarray(env.cfg.u_max)
-  n_way = waypoints.shape[0]
-  target = waypoints[-1]
+  last = hyper.n_waypoints - 1
+  target = waypoints[last]
 
   def step(carry, _):
     sim, history, past, actions, way, on_way = carry
     goal = waypoints[way]
     horizon = jnp.clip(hyper.steps_per_waypoint - on_way, 1, max_horizon)
-    actions, _ = optimise_actions(model, params, history, past, sim.ee_pose, actions, goal,
-                                  horizon, hyper.learning_rate, hyper.grad_steps, u_max,
-                                  max_grad_steps, optimizer)
+    actions, predicted = optimise_actions(
+        model, params, history, past, sim.ee_pose, actions, goal, horizon, hyper.learning_rate,
+        hyper.grad_steps, u_max, max_grad_steps, optimizer)
     sim = env.step(sim, actions[0])
     history = jnp.concatenate([history[1:], sim.keypoints[None]])
     past = jnp.concatenate([past[1:], sim.applied_u[None]])
-    switch = ((shape_rmse(sim.keypoints, goal) < hyper.switch_tol)
-              | (on_way + 1 >= hyper.steps_per_waypoint)) & (way < n_way - 1)
+    timed_out = on_way + 1 >= hyper.steps_per_waypoint
+    switch = ((shape_rmse(sim.keypoints, goal) < hyper.switch_tol) | timed_out) & (way < last)
+    renew = timed_out & (way >= last)  # the target's horizon ran out: start another
     way_next = jnp.where(switch, way + 1, way)
-    on_next = jnp.where(switch, 0, on_way + 1)
+    on_next = jnp.where(switch | renew, 0, on_way + 1)
     # A new waypoint starts from a fresh sequence; otherwise warm-start the rest.
     actions = jnp.where(switch, jnp.zeros_like(actions), warm_start(actions))
     out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
-           "actions": sim.applied_u, "waypoint": way}
+           "actions": sim.applied_u, "waypoint": way, "predicted": predicted}
     return (sim, history, past, actions, way_next, on_next), out
 
   history = jnp.repeat(start.keypoints[None], h, axis=0)

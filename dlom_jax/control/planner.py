@@ -17,21 +17,31 @@ import jax.numpy as jnp
 from dlom_jax.models.representation import RepresentationModel
 
 
-def force_waypoints(wrench: jax.Array, target_wrench: jax.Array, n: int) -> jax.Array:
-  """(n, 3) wrenches evenly spaced from ``wrench`` (excluded) to ``target_wrench``."""
-  frac = jnp.arange(1, n + 1, dtype=wrench.dtype)[:, None] / n
+def force_waypoints(wrench: jax.Array, target_wrench: jax.Array, n: int | jax.Array,
+                    max_waypoints: int | None = None) -> jax.Array:
+  """Wrenches evenly spaced from ``wrench`` (excluded) to ``target_wrench`` (3,).
+
+  Returns (n, 3); with ``max_waypoints`` it returns (max_waypoints, 3) for a count ``n``
+  that may be traced (a sweep axis), the entries past the n-th repeating the target.
+  """
+  size = n if max_waypoints is None else max_waypoints
+  frac = jnp.minimum(jnp.arange(1, size + 1), n).astype(wrench.dtype)[:, None] / n
   return wrench + frac * (target_wrench - wrench)
 
 
 def plan_waypoints(p2ft: RepresentationModel, p2ft_params: Any, f2pt: RepresentationModel,
                    f2pt_params: Any, target: jax.Array, wrench: jax.Array,
-                   n_waypoints: int) -> jax.Array:
+                   n_waypoints: int | jax.Array, max_waypoints: int | None = None) -> jax.Array:
   """(n_waypoints, K, 2) shape waypoints from the current wrench (3,) to ``target`` (K, 2).
 
-  Pure, so it jits and vmaps over tasks.
+  With ``max_waypoints`` the result is (max_waypoints, K, 2) and the waypoints from the
+  n-th on are all the target (see :func:`force_waypoints`). Pure, so it jits and vmaps
+  over tasks and waypoint counts.
   """
   k = target.shape[-2]
   target_wrench = p2ft.predict(p2ft_params, target.reshape(-1))
-  forces = force_waypoints(wrench, target_wrench, n_waypoints)
-  shapes = f2pt.predict(f2pt_params, forces).reshape(n_waypoints, k, 2)
-  return shapes.at[-1].set(target)
+  forces = force_waypoints(wrench, target_wrench, n_waypoints, max_waypoints)
+  size = forces.shape[0]
+  shapes = f2pt.predict(f2pt_params, forces).reshape(size, k, 2)
+  last = jnp.arange(size)[:, None, None] >= n_waypoints - 1
+  return jnp.where(last, target, shapes)

@@ -93,14 +93,16 @@ def check_pose(cfg: SimConfig, pose: Any) -> np.ndarray:
     raise WorkspaceError(f"ee_pose {pose.tolist()}: not finite")
   flat = pose.reshape(-1, 3)
   radius = np.hypot(flat[:, 0], flat[:, 1])
-  bad = np.nonzero(radius > workspace_radius(cfg) + 1e-9)[0]
+  # Poses computed in float32 (a sampled destination) may round past a bound by 1e-7.
+  tol = 1e-6
+  bad = np.nonzero(radius > workspace_radius(cfg) + tol)[0]
   if bad.size:
     i = bad[0]
     raise WorkspaceError(
         f"ee_pose {flat[i].tolist()} is unreachable: its distance from the clamp "
         f"{radius[i]:.4f} m exceeds the workspace radius {workspace_radius(cfg):.4f} m "
         f"((1 - sim.workspace_margin) * sim.length)")
-  bad = np.nonzero(np.abs(flat[:, 2]) > cfg.max_ee_angle + 1e-9)[0]
+  bad = np.nonzero(np.abs(flat[:, 2]) > cfg.max_ee_angle + tol)[0]
   if bad.size:
     i = bad[0]
     raise WorkspaceError(
@@ -329,13 +331,10 @@ class DLOEnv:
     SimulationError if the rod blows up or does not settle (see :meth:`settle`).
     """
     ee_pose = check_pose(self.cfg, ee_pose)
-    start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
     flat = ee_pose.reshape(-1, 3)
-    n_move = max(self.path_steps(p, start) for p in flat)
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
-    state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
+    state, settled = self.equilibria(flat, settle_steps=n_settle)
     raise_if_unstable(state, "equilibrium")
-    settled = np.asarray(settled)
     if not settled.all():
       bad = np.nonzero(~settled)[0][0]
       raise SimulationError(
@@ -344,6 +343,38 @@ class DLOEnv:
     if ee_pose.ndim == 1:
       state = jax.tree_util.tree_map(lambda x: x[0], state)
     return state
+
+
+  def equilibria(self, ee_poses: Any, *, settle_steps: Optional[int] = None
+                 ) -> tuple[State, np.ndarray]:
+    """:meth:`equilibrium` for a batch (B, 3) of poses that reports instead of raising.
+
+    Returns (states, settled (B,) bool); an unstable one has ``state.unstable`` set.
+    For sampling many shapes, where a few that do not settle are simply dropped.
+    """
+    flat = check_pose(self.cfg, ee_poses).reshape(-1, 3)
+    start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
+    n_move = max(self.path_steps(p, start) for p in flat)
+    n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
+    state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
+    return state, np.asarray(settled) & ~np.asarray(state.unstable)
+
+  def state_from(self, qpos: jax.Array, qvel: jax.Array, ee_pose: jax.Array,
+                 keypoints: jax.Array, wrench: jax.Array) -> State:
+    """Rebuilds a State from stored arrays (one state; vmap for a batch).
+
+    Like ``reset(forward=False)``: ``data`` holds positions and velocities only and the
+    next ``step`` fills the rest, so no forward pass (and no second copy of the forward
+    dynamics) enters the program. Used to start episodes from saved equilibria.
+    """
+    data = mjx.make_data(self.model)
+    data = data.replace(qpos=jnp.asarray(qpos, float), qvel=jnp.asarray(qvel, float),
+                        ctrl=jnp.zeros_like(data.ctrl))
+    zero = jnp.zeros((), bool)
+    return State(data=data, ee_pose=jnp.asarray(ee_pose, float),
+                 keypoints=jnp.asarray(keypoints, float), wrench=jnp.asarray(wrench, float),
+                 time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
+                 applied_u=jnp.zeros(3, float))
 
 
 def _integrate(model: mjx.Model, data: mjx.Data) -> mjx.Data:

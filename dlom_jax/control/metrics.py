@@ -1,0 +1,90 @@
+"""Shape-control metrics and their statistics (host-side NumPy).
+
+* **success**: the final keypoint RMSE to the target is below ``control.success_tol``
+  (0.01 m, the paper's threshold).
+* **final RMSE** (mm) and **RMSE over time**.
+* **steps to success**: the first control step after which the RMSE is below the
+  threshold (NaN for an episode that never gets there).
+* **abrupt shape change** (the paper's Fig. 11): in one control step some keypoint
+  moves more than ``control.abrupt_factor`` times the most that a rigid motion of the
+  whole rod by the applied end-effector command could move it,
+  ``dt * (|u_xy| + |u_theta| * L)``, plus 1 mm. A rod that follows the gripper
+  quasi-statically stays within a small multiple of that; a snap-through between
+  equilibria exceeds it many times over.
+
+Success rates get Wilson 95% intervals, mean RMSEs percentile-bootstrap 95% intervals.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dlom_jax.config import ControlConfig, SimConfig
+
+
+def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray,
+                    start_keypoints: np.ndarray, sim: SimConfig, cc: ControlConfig) -> dict:
+  """Per-episode metrics for arrays with any leading axes (...).
+
+  rmse (..., T) m, keypoints (..., T, K, 2), actions (..., T, 3) as applied,
+  start_keypoints (..., K, 2) (broadcastable). Returns arrays of shape (...).
+  """
+  rmse = np.asarray(rmse, np.float64)
+  below = rmse < cc.success_tol
+  first = np.argmax(below, axis=-1).astype(np.float64) + 1
+  steps = np.where(below.any(axis=-1), first, np.nan)
+  start = np.broadcast_to(np.expand_dims(start_keypoints, -3), keypoints[..., :1, :, :].shape)
+  prev = np.concatenate([start, keypoints[..., :-1, :, :]], axis=-3)
+  moved = np.max(np.linalg.norm(keypoints - prev, axis=-1), axis=-1)  # (..., T)
+  u = np.asarray(actions, np.float64)
+  bound = sim.control_dt * (np.linalg.norm(u[..., :2], axis=-1) + np.abs(u[..., 2]) * sim.length)
+  ratio = moved / (bound + 1e-3)
+  return {"success": rmse[..., -1] < cc.success_tol, "final_rmse_mm": 1e3 * rmse[..., -1],
+          "steps_to_success": steps, "abrupt_steps": (ratio > cc.abrupt_factor).sum(axis=-1),
+          "max_move_ratio": ratio.max(axis=-1)}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+  """95% Wilson score interval of a binomial proportion."""
+  if n == 0:
+    return (math.nan, math.nan)
+  p = successes / n
+  denom = 1 + z * z / n
+  centre = (p + z * z / (2 * n)) / denom
+  half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+  return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def bootstrap_mean_ci(values: np.ndarray, n_boot: int = 2000, seed: int = 0
+                      ) -> tuple[float, float]:
+  """Percentile-bootstrap 95% interval of the mean (deterministic)."""
+  values = np.asarray(values, np.float64)
+  if values.size == 0:
+    return (math.nan, math.nan)
+  rng = np.random.default_rng(seed)
+  means = values[rng.integers(0, values.size, (n_boot, values.size))].mean(axis=1)
+  return (float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5)))
+
+
+def summarise(m: dict, large: np.ndarray) -> dict:
+  """Statistics of one strategy over a suite: per class (large, small) and overall."""
+  large = np.asarray(large, bool)
+  out = {}
+  for name, sel in (("large", large), ("small", ~large), ("all", np.ones_like(large))):
+    n = int(sel.sum())
+    if n == 0:
+      continue
+    k = int(m["success"][sel].sum())
+    rmse = m["final_rmse_mm"][sel]
+    steps = m["steps_to_success"][sel]
+    reached = steps[np.isfinite(steps)]
+    out[name] = {
+        "n": n, "success_rate": k / n, "success_ci95": wilson_interval(k, n),
+        "final_rmse_mm_mean": float(rmse.mean()), "final_rmse_mm_ci95": bootstrap_mean_ci(rmse),
+        "final_rmse_mm_median": float(np.median(rmse)),
+        "steps_to_success_median": float(np.median(reached)) if reached.size else None,
+        "abrupt_episodes": int((m["abrupt_steps"][sel] > 0).sum()),
+    }
+  return out

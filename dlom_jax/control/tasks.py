@@ -1,0 +1,208 @@
+"""The shape-control task suite: pairs of (initial shape, target shape), from a seed.
+
+Both shapes of a task are static equilibria of the simulated rod
+(:meth:`dlom_jax.sim.DLOEnv.equilibria`), with the end-effector at poses drawn from
+the data policy's workspace (:func:`dlom_jax.data.policy.sample_destination`), so
+every target is reachable and lies where the models were trained. A pool of such
+poses is drawn once, each with a neighbour a small random move (``tasks.small_move``)
+away. Tasks are ordered pairs of their equilibria, classed by how far apart the two
+shapes are (RMSE over the keypoints, the paper's metric):
+
+* **large** deformation: RMSE >= ``tasks.large_min_rmse`` (0.15 m by default, 15% of
+  the rod's length);
+* **small** deformation: ``tasks.small_min_rmse`` <= RMSE <= ``tasks.small_max_rmse``
+  (0.015 to 0.05 m): already near the goal, yet not within the 0.01 m success band.
+
+The ``paper`` suite has the paper's 8 large and 2 small tasks; the ``extended`` suite
+(100 by default, a fifth of them small) uses other pairs, for statistics. A suite is
+saved as one ``.npz`` holding the shapes, wrenches, poses and the simulator state at
+the start, with the config that made it, and reloads without the simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax.config import Config, SimConfig, TasksConfig, to_dict
+from dlom_jax.sim import DLOEnv, State, workspace_radius
+from dlom_jax.utils import atomic_file
+
+SCHEMA_VERSION = 1
+ARRAYS = ("start_qpos", "start_qvel", "start_ee_pose", "start_keypoints", "start_wrench",
+          "target_keypoints", "target_wrench", "target_ee_pose", "large", "initial_rmse")
+
+
+class TaskError(ValueError):
+  """A malformed or infeasible target, or a task file that does not fit the config."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSuite:
+  """B tasks; every array has a leading task axis."""
+
+  name: str
+  start_qpos: np.ndarray  # (B, nq)
+  start_qvel: np.ndarray  # (B, nv)
+  start_ee_pose: np.ndarray  # (B, 3)
+  start_keypoints: np.ndarray  # (B, K, 2)
+  start_wrench: np.ndarray  # (B, 3)
+  target_keypoints: np.ndarray  # (B, K, 2)
+  target_wrench: np.ndarray  # (B, 3)
+  target_ee_pose: np.ndarray  # (B, 3)
+  large: np.ndarray  # (B,) bool: large deformation (else small)
+  initial_rmse: np.ndarray  # (B,) m, start to target
+
+  def __len__(self) -> int:
+    return len(self.large)
+
+  def take(self, idx) -> "TaskSuite":
+    return dataclasses.replace(self, **{f: getattr(self, f)[idx] for f in ARRAYS})
+
+  def start_states(self, env: DLOEnv) -> State:
+    """The batch of start states (leading axis B), ready for ``env.step``."""
+    return jax.vmap(env.state_from)(self.start_qpos, self.start_qvel, self.start_ee_pose,
+                                    self.start_keypoints, self.start_wrench)
+
+
+def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
+                 min_extent: float = 0.8) -> np.ndarray:
+  """Validates a target shape for the rod of ``cfg``; returns it as (K, 2) float32.
+
+  Raises TaskError naming the problem: wrong shape, non-finite values, a first
+  keypoint away from the clamp, a keypoint spacing longer than the rod allows
+  (``stretch_tol`` relative), or a polyline shorter than ``min_extent`` of the rod
+  (keypoint chords shorten only a little when the rod bends smoothly).
+  """
+  k = cfg.n_keypoints
+  arr = np.asarray(target, dtype=np.float64)
+  if arr.shape != (k, 2):
+    raise TaskError(f"target of shape {arr.shape}: expected ({k}, 2), the rod's {k} keypoints "
+                    "(x, y) in metres")
+  if not np.isfinite(arr).all():
+    raise TaskError(f"target has non-finite values at keypoints "
+                    f"{np.nonzero(~np.isfinite(arr).all(-1))[0].tolist()}")
+  if np.linalg.norm(arr[0]) > 1e-3:
+    raise TaskError(f"target's first keypoint {arr[0].tolist()} is not at the clamp (0, 0)")
+  spacing = cfg.length / (k - 1)
+  chords = np.linalg.norm(np.diff(arr, axis=0), axis=-1)
+  if chords.max() > spacing * (1 + stretch_tol):
+    i = int(chords.argmax())
+    raise TaskError(f"target keypoints {i} and {i + 1} are {chords[i]:.4f} m apart; the rod "
+                    f"({cfg.length} m, {k} keypoints) allows at most {spacing:.4f} m")
+  if chords.sum() < min_extent * cfg.length:
+    raise TaskError(f"target polyline is {chords.sum():.3f} m long; the rod is {cfg.length} m, "
+                    "so this shape would need it to shrink")
+  return arr.astype(np.float32)
+
+
+def _rmse_matrix(shapes: np.ndarray) -> np.ndarray:
+  d = shapes[:, None] - shapes[None]
+  return np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=-1))
+
+
+def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
+  """Draws the ``paper`` and ``extended`` suites of ``cfg.control.tasks`` (deterministic)."""
+  from dlom_jax.data.policy import sample_destination
+
+  tc: TasksConfig = cfg.control.tasks
+  root = jax.random.PRNGKey(tc.seed)
+  keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(tc.pool))
+  base = np.asarray(jax.vmap(lambda k: sample_destination(k, cfg.data, env))(keys), np.float64)
+  # Each base pose has a neighbour a small random move away: random pairs of base
+  # poses are almost never close, so small-deformation tasks come from these.
+  rng = np.random.default_rng(tc.seed)
+  near = base + rng.uniform(-1, 1, base.shape) * np.asarray(tc.small_move)
+  near[:, 2] = np.clip(near[:, 2], -env.cfg.max_ee_angle, env.cfg.max_ee_angle)
+  radius = np.linalg.norm(near[:, :2], axis=-1, keepdims=True)
+  near[:, :2] *= np.minimum(1.0, workspace_radius(env.cfg) / radius)
+  states, ok = env.equilibria(np.concatenate([base, near]))
+  kp_all = np.asarray(states.keypoints)
+  rmse_all = _rmse_matrix(kp_all)
+  n = tc.pool
+  cand = [(a, b) for a in range(n) for b in range(n) if a != b]  # base to base
+  cand += [(a, a + n) for a in range(n)] + [(a + n, a) for a in range(n)]  # base and neighbour
+  cand = [(a, b) for a, b in cand if ok[a] and ok[b]]
+  i, j = (np.array([c[0] for c in cand], int), np.array([c[1] for c in cand], int))
+  r = rmse_all[i, j]
+  large = r >= tc.large_min_rmse
+  small = (r >= tc.small_min_rmse) & (r <= tc.small_max_rmse)
+  order = rng.permutation(len(i))
+  large_pairs = [p for p in order if large[p]]
+  small_pairs = [p for p in order if small[p]]
+  n_ext_small = int(round(tc.n_extended * tc.extended_small_fraction))
+  n_ext_large = tc.n_extended - n_ext_small
+  need_large, need_small = tc.n_large + n_ext_large, tc.n_small + n_ext_small
+  if len(large_pairs) < need_large or len(small_pairs) < need_small:
+    raise TaskError(
+        f"tasks.pool={tc.pool} gives {len(large_pairs)} large and {len(small_pairs)} small "
+        f"pairs; the suites need {need_large} and {need_small}: raise tasks.pool or relax "
+        "the RMSE bounds")
+  picks = {"paper": large_pairs[:tc.n_large] + small_pairs[:tc.n_small],
+           "extended": large_pairs[tc.n_large:need_large] + small_pairs[tc.n_small:need_small]}
+  kp = kp_all
+
+  qpos, qvel = np.asarray(states.data.qpos), np.asarray(states.data.qvel)
+  pose, wrench = np.asarray(states.ee_pose), np.asarray(states.wrench)
+  suites = {}
+  for name, pairs in picks.items():
+    a, b = i[pairs], j[pairs]
+    suites[name] = TaskSuite(
+        name=name, start_qpos=qpos[a], start_qvel=qvel[a], start_ee_pose=pose[a],
+        start_keypoints=kp[a], start_wrench=wrench[a], target_keypoints=kp[b],
+        target_wrench=wrench[b], target_ee_pose=pose[b], large=large[pairs],
+        initial_rmse=r[pairs].astype(np.float32))
+  return suites
+
+
+def _identity(cfg: Config) -> dict:
+  return {"sim": to_dict(cfg.sim), "data": to_dict(cfg.data), "tasks": to_dict(cfg.control.tasks)}
+
+
+def save_suites(path: str | Path, suites: dict[str, TaskSuite], cfg: Config) -> None:
+  """Writes the suites to one ``.npz`` (atomic), with the config that drew them."""
+  arrays = {f"{name}/{f}": getattr(s, f) for name, s in suites.items() for f in ARRAYS}
+  meta = {"schema_version": SCHEMA_VERSION, "suites": list(suites), **_identity(cfg)}
+  arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8)
+  with atomic_file(path, "wb") as f:
+    np.savez(f, **arrays)
+
+
+def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
+  """Reads suites written by :func:`save_suites`; refuses a file drawn for another config."""
+  path = Path(path)
+  try:
+    with np.load(path) as z:
+      meta = json.loads(bytes(z["meta"]).decode())
+      arrays = {k: z[k] for k in z.files if k != "meta"}
+  except Exception as e:  # a truncated or foreign file: name it
+    raise TaskError(f"{path}: not a readable task file ({type(e).__name__}: {e})") from None
+  if meta.get("schema_version") != SCHEMA_VERSION:
+    raise TaskError(f"{path}: schema version {meta.get('schema_version')!r}, expected "
+                    f"{SCHEMA_VERSION}")
+  want = _identity(cfg)
+  for section in want:
+    if meta.get(section) != json.loads(json.dumps(want[section])):
+      raise TaskError(f"{path}: drawn for a different {section} config; delete it or pass "
+                      "the config it was made with")
+  suites = {}
+  for name in meta["suites"]:
+    suites[name] = TaskSuite(name=name, **{f: arrays[f"{name}/{f}"] for f in ARRAYS})
+  return suites
+
+
+def open_or_make_suites(env: DLOEnv, cfg: Config, path: str | Path) -> dict[str, TaskSuite]:
+  """Loads the suites at ``path``, or draws and saves them there first."""
+  path = Path(path)
+  if path.exists():
+    return load_suites(path, cfg)
+  suites = make_suites(env, cfg)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  save_suites(path, suites, cfg)
+  return suites

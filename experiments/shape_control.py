@@ -1,0 +1,271 @@
+"""The shape-control benchmark: Hybrid against position-only MPC (the paper's Table I).
+
+    python -m experiments.shape_control --preset paper|quick|test [--workdir DIR]
+        [--transformers DIR] [--dynamics DIR] [--tasks FILE] [--control.grad_steps=...]
+
+Draws (or loads) the task suites (``dlom_jax.control.tasks``), loads P2FT and F2PT
+from ``--transformers`` and the dynamics model from ``--dynamics`` (defaults: the
+committed ``pretrained/`` models for the paper preset, ``runs/<preset>/...`` for the
+others), and runs every strategy of ``control.strategies`` on every task of both
+suites as one jitted program in the MJX simulator. Writes ``DIR/shape_control.json``
+(Table I beside the paper's, the extended suite with 95% intervals, per-task rows,
+wall times and the MPC's per-step latency), ``DIR/shape_control_errors.png`` (RMSE
+over time, as Fig. 9) and ``DIR/shape_control_snapshots.png`` (as Fig. 10).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.control import metrics, tasks as tasks_lib
+from dlom_jax.control.mpc import optimise_actions
+from dlom_jax.control.strategies import (Models, Setting, episodes_program, stack_settings,
+                                         strategy_setting, to_numpy)
+from dlom_jax.models import dynamics, representation
+from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import (call_times_ms, enable_compilation_cache, mjx_xla_flags, provenance,
+                            save_figure, write_json)
+
+ROOT = Path(__file__).resolve().parent.parent
+# The paper's Table I: success rates on its 8 large and 2 small tasks, and the RMSE.
+PAPER_TABLE = {
+    "hybrid": {"large": 1.0, "small": 1.0, "rmse_mm": 8.44},
+    "p_mpc": {"large": 0.125, "small": 1.0, "rmse_mm": 189.0},
+    "rl": {"large": 0.25, "small": 1.0, "rmse_mm": 94.6},
+}
+DEFINITIONS = {
+    "success": "final keypoint RMSE to the target below control.success_tol (0.01 m)",
+    "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
+               "keypoint RMSE, in mm",
+    "steps_to_success": "first control step after which the RMSE is below the success "
+                        "threshold; medians over the episodes that get there",
+    "abrupt_episodes": "episodes with a step in which a keypoint moved more than "
+                       "control.abrupt_factor times dt*(|u_xy| + |u_theta|*L) + 1 mm "
+                       "(see dlom_jax.control.metrics)",
+    "large/small": "keypoint RMSE from start to target >= tasks.large_min_rmse, or within "
+                   "[tasks.small_min_rmse, tasks.small_max_rmse] (see dlom_jax.control.tasks)",
+    "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
+    "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
+                   "steps through a rollout of the horizon) for the given number of tasks",
+}
+
+
+def default_model_dirs(preset: str) -> tuple[Path, Path]:
+  if preset == "paper":
+    return ROOT / "pretrained" / "transformers", ROOT / "pretrained" / "dynamics"
+  return Path(f"runs/{preset}/transformers"), Path(f"runs/{preset}/dynamics")
+
+
+def load_models(transformers_dir: str | Path, dynamics_dir: str | Path,
+                dynamics_name: str = "ea_pe_gat") -> Models:
+  """P2FT, F2PT and a dynamics model, each from its own checkpoint directory."""
+  p2ft, p_params = representation.load_model(Path(transformers_dir) / "p2ft")
+  f2pt, f_params = representation.load_model(Path(transformers_dir) / "f2pt")
+  dyn, d_params = dynamics.load_model(Path(dynamics_dir) / dynamics_name)
+  return Models(dyn, d_params, p2ft, p_params, f2pt, f_params)
+
+
+def check_models(models: Models, cfg: config_lib.Config) -> None:
+  k = cfg.sim.n_keypoints
+  if models.dynamics.n_keypoints != k:
+    raise ValueError(f"the dynamics model has {models.dynamics.n_keypoints} keypoints; "
+                     f"sim.n_keypoints={k}: train it on this preset's data")
+
+
+def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
+                 suite: tasks_lib.TaskSuite, cfg: config_lib.Config) -> tuple[dict, dict]:
+  """Runs every setting on every task of ``suite`` in one program; returns (out, timing)."""
+  program = episodes_program(env, models, settings, n_steps=cfg.control.n_steps,
+                             optimizer=cfg.control.optimizer)
+  starts = suite.start_states(env)
+  targets = jnp.asarray(suite.target_keypoints)
+  hyper = stack_settings(settings)
+  t0 = time.perf_counter()
+  compiled = program.lower(starts, targets, hyper).compile()
+  t1 = time.perf_counter()
+  out = to_numpy(jax.block_until_ready(compiled(starts, targets, hyper)))
+  t2 = time.perf_counter()
+  if out["unstable"].any():
+    s, b = np.argwhere(out["unstable"])[0]
+    raise RuntimeError(f"the simulator became unstable in {int(out['unstable'].sum())} "
+                       f"episode(s), first setting {settings[s].label!r}, task {b}")
+  timing = {"compile_s": t1 - t0, "run_s": t2 - t1, "episodes": len(settings) * len(suite),
+            "control_steps": cfg.control.n_steps,
+            "ms_per_control_step": 1e3 * (t2 - t1) / cfg.control.n_steps}
+  return out, timing
+
+
+def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
+                horizon: int, batch: int) -> float:
+  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks."""
+  cc = cfg.control
+  idx = np.arange(batch) % len(suite)
+  h = models.dynamics.history
+  history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
+  past = jnp.zeros((batch, h - 1, 3))
+  pose = jnp.asarray(suite.start_ee_pose[idx])
+  targets = jnp.asarray(suite.target_keypoints[idx])
+  u_max = jnp.asarray(cfg.sim.u_max)
+
+  def solve(hist, pa, po, tgt, actions):
+    return optimise_actions(models.dynamics, models.dynamics_params, hist, pa, po, actions, tgt,
+                            jnp.asarray(horizon), jnp.asarray(cc.learning_rate),
+                            jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer)[0]
+
+  fn = jax.jit(jax.vmap(solve))
+  actions = jnp.zeros((batch, horizon, 3))
+  return statistics.median(call_times_ms(fn, history, past, pose, targets, actions,
+                                         calls=cc.bench_calls, budget_s=30.0, min_calls=3))
+
+
+def plot_errors(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg, path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  large = np.nonzero(suite.large)[0][:3].tolist()
+  small = np.nonzero(~suite.large)[0][:1].tolist()
+  picks = large + small
+  fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 3.0), squeeze=False)
+  for ax, b in zip(axes[0], picks):
+    for s, label in enumerate(labels):
+      ax.plot(np.arange(1, cfg.control.n_steps + 1), 1e3 * out["rmse"][s, b], label=label)
+    ax.axhline(1e3 * cfg.control.success_tol, color="k", ls=":", lw=0.8)
+    ax.set(title=f"task {b} ({'large' if suite.large[b] else 'small'})", xlabel="control step",
+           ylabel="RMSE to target (mm)", yscale="log")
+  axes[0][0].legend()
+  fig.tight_layout()
+  save_figure(fig, path)
+
+
+def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg,
+                   path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  large = np.nonzero(suite.large)[0]
+  b = int(large[min(2, len(large) - 1)]) if len(large) else 0  # the paper shows its third task
+  t_max = cfg.control.n_steps
+  times = sorted({0, t_max // 4, t_max // 2, 3 * t_max // 4, t_max - 1})
+  fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 4.0), squeeze=False)
+  colours = plt.cm.viridis(np.linspace(0, 1, len(times)))
+  for ax, (s, label) in zip(axes[0], enumerate(labels)):
+    ax.plot(*suite.start_keypoints[b].T, "o-", color="0.6", lw=1, ms=2, label="start")
+    for c, t in zip(colours, times):
+      ax.plot(*out["keypoints"][s, b, t].T, "o-", color=c, lw=1.2, ms=2, label=f"step {t + 1}")
+    n_way = int(cfg.control.n_waypoints) if label == "hybrid" else 1
+    for w in out["waypoints"][s, b, :max(n_way - 1, 0)]:
+      ax.plot(*w.T, ":", color="tab:orange", lw=1)
+    ax.plot(*suite.target_keypoints[b].T, "k--", lw=1.5, label="target")
+    ax.set(title=f"{label}, task {b}: final {1e3 * out['rmse'][s, b, -1]:.1f} mm", aspect="equal",
+           xlabel="x (m)", ylabel="y (m)")
+  axes[0][0].legend(fontsize=7)
+  fig.tight_layout()
+  save_figure(fig, path)
+
+
+def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dynamics_dir=None,
+             tasks_path=None, bench: bool = True) -> dict:
+  """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``."""
+  workdir = Path(workdir)
+  cli.write_config(cfg, workdir)
+  env = DLOEnv(cfg.sim)
+  suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
+  t_dir, d_dir = default_model_dirs(cfg.name)
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
+  check_models(models, cfg)
+  labels = list(cfg.control.strategies)
+  settings = [strategy_setting(s, cfg.control) for s in labels]
+  # Both suites in one batch: one compile, and the GPU sees all episodes at once.
+  order = list(suites)
+  joined = tasks_lib.TaskSuite(
+      "all", **{f: np.concatenate([getattr(suites[n], f) for n in order]) for f in tasks_lib.ARRAYS})
+  latency = {}
+  if bench:  # first: it needs no simulator, so it is there even if the episodes fail
+    for label, setting in zip(labels, settings):
+      if label not in cfg.control.bench_strategies:
+        continue
+      for b in cfg.control.bench_batch_sizes:
+        latency[f"{label}_h{setting.steps_per_waypoint}_b{b}"] = mpc_latency(
+            models, cfg, joined, setting.steps_per_waypoint, b)
+        print(f"MPC solve, {label}, {b} task(s): {list(latency.values())[-1]:.1f} ms", flush=True)
+    write_json(workdir / "shape_control_latency.json",
+               {"provenance": provenance(), "mpc_step_ms": latency,
+                "control_period_ms": 1e3 * cfg.sim.control_dt})
+  out, timing = run_settings(env, models, settings, joined, cfg)
+  m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
+                              joined.start_keypoints[None], cfg.sim, cfg.control)
+  results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
+             "settings": {s.label: vars(s) for s in settings},
+             "models": {"transformers": str(transformers_dir or t_dir),
+                        "dynamics": str(dynamics_dir or d_dir)},
+             "timing": timing, "mpc_step_ms": latency,
+             "control_period_ms": 1e3 * cfg.sim.control_dt, "suites": {}, "table": {}}
+  start = 0
+  for name in order:
+    n = len(suites[name])
+    sl = slice(start, start + n)
+    start += n
+    suite = suites[name]
+    entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
+    for s, label in enumerate(labels):
+      ms = {k: v[s, sl] for k, v in m.items()}
+      entry["strategies"][label] = metrics.summarise(ms, suite.large)
+      if name == "paper":
+        entry["strategies"][label]["tasks"] = [
+            {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
+             **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
+                else v[b].item() for k, v in ms.items()},
+             "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}
+            for b in range(n)]
+    results["suites"][name] = entry
+  paper = results["suites"].get("paper", {}).get("strategies", {})
+  for label in labels:
+    if label in paper:
+      row = paper[label]
+      results["table"][label] = {
+          "ours": {"large": row.get("large", {}).get("success_rate"),
+                   "small": row.get("small", {}).get("success_rate"),
+                   "rmse_mm": row["all"]["final_rmse_mm_mean"]},
+          "paper": PAPER_TABLE.get(label)}
+  results["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"],
+                            "note": "the PPO baseline is a separate issue"}
+  write_json(workdir / "shape_control.json", results)
+  paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
+  part = {k: v[:, paper_idx] for k, v in out.items() if k != "unstable"}
+  plot_errors(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_errors.png")
+  plot_snapshots(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_snapshots.png")
+  return results
+
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--transformers", default=None, help="directory with p2ft/ and f2pt/")
+  parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
+  parser.add_argument("--tasks", default=None, help="task file (default WORKDIR/tasks.npz; "
+                      "drawn and saved there if missing)")
+  parser.add_argument("--no-bench", action="store_true", help="skip the MPC latency benchmark")
+
+
+def main(argv=None) -> None:
+  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  mjx_xla_flags()
+  enable_compilation_cache()
+  workdir = Path(args.workdir or f"runs/shape_control_{cfg.name}")
+  results = evaluate(cfg, workdir, args.transformers, args.dynamics, args.tasks,
+                     bench=not args.no_bench)
+  for label, row in results["table"].items():
+    print(f"{label}: ours {row['ours']}, paper {row['paper']}")
+  print(f"wrote {workdir / 'shape_control.json'}")
+
+
+if __name__ == "__main__":
+  main()
