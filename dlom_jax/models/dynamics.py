@@ -233,8 +233,11 @@ class DynamicsModel:
 
     keypoints (H, K, 2) the history, past_actions (H - 1, 3) the actions between them,
     ee_pose (3,) now. The end-effector pose advances by u * dt. Differentiable in
-    ``actions`` (the MPC's decision variable).
+    ``actions`` (the MPC's decision variable). Each step is rematerialised in the
+    backward pass: the graph network's edge activations would otherwise take about
+    1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step horizon.
     """
+    @jax.checkpoint
     def step(carry, u):
       kp, past, pose = carry
       acts = jnp.concatenate([past, u[None]])
