@@ -332,6 +332,9 @@ class ControlConfig:
   learning_rate: float = 0.1
   grad_steps: int = 5
   optimizer: str = "sgd"
+  # Control steps per call of the compiled closed loop; the run saves its state after
+  # each, so a long benchmark can stop (a time limit) and resume. Must divide n_steps.
+  segment_steps: int = 25
   # A step changes the shape abruptly when a keypoint moves more than this many times
   # the most a rigid motion of the end-effector's command could move it (see metrics).
   abrupt_factor: float = 3.0
@@ -355,6 +358,8 @@ class ControlConfig:
     _check(self.n_waypoints >= 1, "control.n_waypoints", self.n_waypoints, "must be positive")
     for name in ("steps_per_waypoint", "p_mpc_horizon", "grad_steps"):
       _check(getattr(self, name) >= 1, f"control.{name}", getattr(self, name), "must be positive")
+    _check(self.segment_steps >= 1 and self.n_steps % self.segment_steps == 0,
+           "control.segment_steps", self.segment_steps, f"must divide n_steps={self.n_steps}")
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.optimizer in ("sgd", "adam", "momentum"), "control.optimizer", self.optimizer,
            "choose sgd, adam or momentum")
@@ -424,7 +429,7 @@ def _quick() -> Config:
           transformer_depth=2, eval_horizon=20, bench_calls=50,
           train=TrainConfig(steps=1_500, eval_every=500, val_samples=2_048)),
       control=ControlConfig(
-          n_steps=60, steps_per_waypoint=15, p_mpc_horizon=60, grad_steps=3,
+          n_steps=60, steps_per_waypoint=15, p_mpc_horizon=60, grad_steps=3, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 3), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(15, 30), bench_batch_sizes=(1, 64),
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=20)),
@@ -450,6 +455,7 @@ def _test() -> Config:
                                            val_samples=64)),
       control=ControlConfig(
           n_steps=6, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6, grad_steps=2,
+          segment_steps=3,
           sweep_learning_rates=(0.5,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 2),
           sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),
           bench_calls=2,

@@ -16,6 +16,8 @@ over time, as Fig. 9) and ``DIR/shape_control_snapshots.png`` (as Fig. 10).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import statistics
 import time
 from pathlib import Path
@@ -27,8 +29,8 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
-from dlom_jax.control.strategies import (Models, Setting, episodes_program, stack_settings,
-                                         strategy_setting, to_numpy)
+from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
+                                         stack_settings, strategy_setting)
 from dlom_jax.models import dynamics, representation
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import (call_times_ms, enable_compilation_cache, mjx_xla_flags, provenance,
@@ -81,26 +83,53 @@ def check_models(models: Models, cfg: config_lib.Config) -> None:
 
 
 def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
-                 suite: tasks_lib.TaskSuite, cfg: config_lib.Config) -> tuple[dict, dict]:
-  """Runs every setting on every task of ``suite`` in one program; returns (out, timing)."""
-  program = episodes_program(env, models, settings, n_steps=cfg.control.n_steps,
-                             optimizer=cfg.control.optimizer)
+                 suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
+                 resume: Path | None = None) -> tuple[dict, dict]:
+  """Runs every setting on every task of ``suite`` in one program; returns (out, timing).
+
+  The episodes advance ``control.segment_steps`` control steps per call of one compiled
+  segment; with ``resume`` the run saves its state after each segment and picks up
+  from there when started again (a run may be cut short by a time limit).
+  """
+  cc = cfg.control
+  program = episodes_program(env, models, settings, n_steps=cc.n_steps,
+                             segment_steps=cc.segment_steps, optimizer=cc.optimizer)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
+  fingerprint = _fingerprint(settings, suite, cfg, models)
+  resumed = resume is not None and resume.exists()
   t0 = time.perf_counter()
-  compiled = program.lower(starts, targets, hyper).compile()
+  out, seconds = run_episodes(program, starts, targets, hyper, resume=resume,
+                              fingerprint=fingerprint, log=lambda msg: print(msg, flush=True))
   t1 = time.perf_counter()
-  out = to_numpy(jax.block_until_ready(compiled(starts, targets, hyper)))
-  t2 = time.perf_counter()
   if out["unstable"].any():
     s, b = np.argwhere(out["unstable"])[0]
     raise RuntimeError(f"the simulator became unstable in {int(out['unstable'].sum())} "
                        f"episode(s), first setting {settings[s].label!r}, task {b}")
-  timing = {"compile_s": t1 - t0, "run_s": t2 - t1, "episodes": len(settings) * len(suite),
-            "control_steps": cfg.control.n_steps,
-            "ms_per_control_step": 1e3 * (t2 - t1) / cfg.control.n_steps}
+  steady = seconds[1:]
+  timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
+            "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
+            "segment_s": seconds, "resumed": resumed,
+            "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps
+                                    if steady else None),
+            "note": "wall_s: this invocation, compile included; segment_s: each segment run "
+                    "here (the first includes the compile); ms_per_control_step: median of the "
+                    "later segments, all episodes at once"}
+  if resume is not None:
+    resume.unlink(missing_ok=True)
   return out, timing
+
+
+def _fingerprint(settings, suite, cfg, models) -> str:
+  h = hashlib.sha256()
+  h.update(json.dumps([vars(s) for s in settings], sort_keys=True).encode())
+  h.update(config_lib.to_json(cfg.sim).encode() + config_lib.to_json(cfg.control).encode())
+  for f in tasks_lib.ARRAYS:
+    h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
+  for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
+    h.update(np.asarray(leaf).tobytes())
+  return h.hexdigest()
 
 
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
@@ -201,7 +230,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,
                 "control_period_ms": 1e3 * cfg.sim.control_dt})
-  out, timing = run_settings(env, models, settings, joined, cfg)
+  out, timing = run_settings(env, models, settings, joined, cfg, workdir / "episodes.resume.npz")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control)
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
@@ -241,7 +270,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                             "note": "the PPO baseline is a separate issue"}
   write_json(workdir / "shape_control.json", results)
   paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
-  part = {k: v[:, paper_idx] for k, v in out.items() if k != "unstable"}
+  part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints")}
   plot_errors(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_errors.png")
   plot_snapshots(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_snapshots.png")
   return results

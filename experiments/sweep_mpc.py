@@ -82,7 +82,7 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
   check_models(models, cfg)
   settings = grid(cfg.control)
-  out, timing = run_settings(env, models, settings, suite, cfg)
+  out, timing = run_settings(env, models, settings, suite, cfg, workdir / "sweep.resume.npz")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               suite.start_keypoints[None], cfg.sim, cfg.control)
   rows = []
@@ -106,8 +106,8 @@ def main(argv=None) -> None:
   workdir = Path(args.workdir or f"runs/sweep_mpc_{cfg.name}")
   results = sweep(cfg, workdir, args.transformers, args.dynamics, args.tasks)
   t = results["timing"]
-  print(f"{results['n_settings']} settings x {results['n_tasks']} tasks in {t['run_s']:.1f} s "
-        f"(compile {t['compile_s']:.1f} s); best: {results['rows'][0]['label']}")
+  print(f"{results['n_settings']} settings x {results['n_tasks']} tasks in {t['wall_s']:.1f} s "
+        f"(compile included); best: {results['rows'][0]['label']}")
   print(f"wrote {workdir / 'sweep_mpc.json'}")
 
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from dlom_jax.config import get_preset
-from dlom_jax.control import force_waypoints, optimise_actions, plan_waypoints, shape_error
+from dlom_jax.control import (force_waypoints, optimise_actions, plan_waypoints, run_task,
+                              shape_error)
 from dlom_jax.models import dynamics, load_model
 from dlom_jax.sim import DLOEnv
 
@@ -121,3 +122,97 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
   assert way[..., 0].max() == 0 and (way[..., -1] == 1).all()
   single = jax.jit(episode)(waypoints[1], jnp.asarray(1.0))
   np.testing.assert_allclose(np.asarray(single["rmse"]), np.asarray(out["rmse"][1, 1]), atol=1e-5)
+
+
+def test_traced_waypoint_count_pads_with_the_target():
+  w0, w1 = jnp.array([0.0, 0.0, 0.0]), jnp.array([4.0, -4.0, 2.0])
+  way = jax.jit(lambda n: force_waypoints(w0, w1, n, max_waypoints=4))(jnp.asarray(2))
+  np.testing.assert_allclose(np.asarray(way), [[2, -2, 1], [4, -4, 2], [4, -4, 2], [4, -4, 2]],
+                             atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def controllers(problem, test_cfg):
+  from dlom_jax.control import Models
+  from dlom_jax.data.dataset import FieldStats
+  from dlom_jax.models import representation
+  model, params, *_ = problem
+  k = test_cfg.sim.n_keypoints
+  kp = FieldStats(np.zeros((k, 2), np.float32) + 0.1, np.ones((k, 2), np.float32) * 0.2)
+  wr = FieldStats(np.zeros(3, np.float32), np.array([0.01, 0.01, 0.005], np.float32))
+  nets = {}
+  for name in ("p2ft", "f2pt"):
+    m = representation.build(name, test_cfg.transformers, kp, wr)
+    nets[name] = (m, m.init(jax.random.PRNGKey(1)))
+  return Models(model, params, *nets["p2ft"], *nets["f2pt"])
+
+
+def _tasks(env, n):
+  """Start at the reset arc; targets where known actions take the rod."""
+  start = jax.jit(env.reset)()
+  moves = jnp.array([[-0.03, 0.02, 0.1], [0.02, -0.03, -0.1], [0.0, 0.04, 0.2]])[:n]
+  targets = jax.vmap(lambda u: jax.jit(env.rollout)(start, jnp.tile(u, (4, 1)))[0].keypoints)(
+      moves)
+  starts = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), start)
+  return start, starts, targets
+
+
+def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg, tmp_path):
+  from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
+  cc = test_cfg.control
+  settings = [strategy_setting("hybrid", cc), strategy_setting("p_mpc", cc)]
+  hyper = stack_settings(settings)
+  _, starts, targets = _tasks(env, 2)
+  whole = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)
+  ref, _ = run_episodes(whole, starts, targets, hyper)
+  assert ref["rmse"].shape == (2, 2, cc.n_steps) and ref["waypoints"].shape[:3] == (2, 2, 2)
+  assert (np.abs(ref["actions"]) <= np.asarray(test_cfg.sim.u_max) + 1e-6).all()
+  # P-MPC's single waypoint is the target; hybrid's last one is too.
+  np.testing.assert_allclose(ref["waypoints"][:, :, -1], np.stack([targets] * 2), atol=1e-6)
+
+  resume = tmp_path / "episodes.resume.npz"
+
+  def crash(msg):
+    if msg.startswith("control steps 3/"):
+      raise KeyboardInterrupt  # the run is cut off after its first segment was saved
+  with pytest.raises(KeyboardInterrupt):
+    run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a", log=crash)
+  assert resume.exists()
+  with pytest.raises(ValueError, match="saved by a different run"):
+    run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="b")
+  lines = []
+  out, _ = run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a",
+                        log=lines.append)
+  assert lines[0].startswith("resuming at control step 3")
+  for key in ("rmse", "keypoints", "actions", "waypoint"):
+    np.testing.assert_allclose(out[key], ref[key], atol=1e-6, err_msg=key)
+  # A batch of tasks equals the same tasks run one by one.
+  single = run_task(env, controllers, cc, jax.tree_util.tree_map(lambda x: x[1], starts),
+                    np.asarray(targets[1]), "p_mpc")
+  np.testing.assert_allclose(single["rmse"], ref["rmse"][1, 1], atol=1e-5)
+
+
+def test_single_task_entry_refuses_malformed_targets(env, controllers, test_cfg):
+  from dlom_jax.control import TaskError
+  start, _, targets = _tasks(env, 1)
+  with pytest.raises(TaskError, match=r"expected \(5, 2\)"):
+    run_task(env, controllers, test_cfg.control, start, np.zeros((11, 2)))
+  with pytest.raises(TaskError, match="allows at most"):
+    run_task(env, controllers, test_cfg.control, start, np.asarray(targets[0]) * 2)
+  with pytest.raises(ValueError, match="strategy 'rl'"):
+    run_task(env, controllers, test_cfg.control, start, np.asarray(targets[0]), "rl")
+
+
+def test_policy_strategies_share_the_episode_outputs(env, test_cfg):
+  from dlom_jax.control import run_policy_episode
+  start, _, targets = _tasks(env, 1)
+  k = test_cfg.sim.n_keypoints
+  # A stand-in for a learned policy: push the tip toward the target's tip, too fast.
+  def policy(obs):
+    tip, goal = obs[2 * k - 2:2 * k], obs[4 * k - 2:4 * k]
+    return jnp.concatenate([10.0 * (goal - tip), jnp.zeros(1)])
+  out = jax.jit(lambda s, t: run_policy_episode(env, policy, s, t, n_steps=4))(start, targets[0])
+  assert out["rmse"].shape == (4,) and out["keypoints"].shape == (4, k, 2)
+  assert (np.abs(np.asarray(out["actions"])) <= np.asarray(test_cfg.sim.u_max) + 1e-6).all()
+  assert float(out["rmse"][-1]) < float(jnp.sqrt(jnp.mean(jnp.sum(
+      (start.keypoints - targets[0]) ** 2, -1))))

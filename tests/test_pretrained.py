@@ -34,3 +34,20 @@ def test_pretrained_p2ft_and_f2pt(arcs):
     np.testing.assert_allclose(predicted[2], wrench[2], rtol=P2FT_MOMENT_RTOL)
     shape = np.asarray(f2pt.predict(f_params, wrench)).reshape(-1, 2)
     assert np.linalg.norm(shape - keypoints, axis=-1).mean() < F2PT_ARC_ERROR_M
+
+
+# A held arc stays put: the pretrained EA-PE-GAT's one-step error on those was ~0.1 mm;
+# a broken or mismatched checkpoint moves keypoints by centimetres.
+HELD_ARC_STEP_M = 2e-3
+
+
+def test_pretrained_ea_pe_gat_predicts_a_held_rod(arcs):
+  import jax.numpy as jnp
+  from dlom_jax.models import dynamics
+  model, params = dynamics.load_model(ROOT.parent / "dynamics" / "ea_pe_gat")
+  assert model.name == "ea_pe_gat" and model.n_keypoints == 11
+  for s in arcs:
+    history = jnp.repeat(s.keypoints[None], model.history, axis=0)
+    nxt = np.asarray(model.predict(params, history, jnp.zeros((model.history, 3)), s.ee_pose))
+    assert nxt.shape == (11, 2)
+    assert np.linalg.norm(nxt - np.asarray(s.keypoints), axis=-1).max() < HELD_ARC_STEP_M

@@ -1,8 +1,19 @@
-"""Control: the force-space planner, the gradient MPC and its closed loop in the simulator."""
+"""Control: the force-space planner, the gradient MPC, its closed loop in the simulator,
+the task suites, the strategies and their metrics."""
 
-from dlom_jax.control.closed_loop import Hyper, run_episode, shape_rmse
+from dlom_jax.control.closed_loop import (Hyper, episode_init, episode_segment, run_episode,
+                                          shape_rmse)
 from dlom_jax.control.mpc import OPTIMIZERS, optimise_actions, shape_error, warm_start
 from dlom_jax.control.planner import force_waypoints, plan_waypoints
+from dlom_jax.control.strategies import (EpisodesProgram, Models, Setting, episodes_program,
+                                         run_episodes, run_policy_episode, run_task,
+                                         stack_settings, strategy_setting)
+from dlom_jax.control.tasks import (TaskError, TaskSuite, check_target, load_suites,
+                                    make_suites, open_or_make_suites, save_suites)
 
-__all__ = ["OPTIMIZERS", "Hyper", "force_waypoints", "optimise_actions", "plan_waypoints",
-           "run_episode", "shape_error", "shape_rmse", "warm_start"]
+__all__ = ["OPTIMIZERS", "EpisodesProgram", "Hyper", "Models", "Setting", "TaskError",
+           "TaskSuite", "check_target", "episode_init", "episode_segment", "episodes_program",
+           "force_waypoints", "load_suites", "make_suites", "open_or_make_suites",
+           "optimise_actions", "plan_waypoints", "run_episode", "run_episodes",
+           "run_policy_episode", "run_task", "save_suites", "shape_error", "shape_rmse",
+           "stack_settings", "strategy_setting", "warm_start"]

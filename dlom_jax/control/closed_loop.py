@@ -54,7 +54,31 @@ def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
   model's final shape error (m²) for the optimised sequence, and ``unstable``, the
   simulator's flag at the end.
   """
+  carry = episode_init(model, start, max_horizon)
+  carry, out = episode_segment(env, model, params, carry, waypoints, hyper, n_steps=n_steps,
+                               max_horizon=max_horizon, max_grad_steps=max_grad_steps,
+                               optimizer=optimizer)
+  out["unstable"] = carry[0].unstable
+  return out
+
+
+def episode_init(model: DynamicsModel, start: State, max_horizon: int) -> tuple:
+  """The closed loop's carry at the start: (sim, history, past actions, action
+  sequence, waypoint index, steps on this waypoint). The rod is at rest."""
   h = model.history
+  history = jnp.repeat(start.keypoints[None], h, axis=0)
+  return (start, history, jnp.zeros((h - 1, 3)), jnp.zeros((max_horizon, 3)),
+          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def episode_segment(env: DLOEnv, model: DynamicsModel, params: Any, carry: tuple,
+                    waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
+                    max_grad_steps: int, optimizer: str = "sgd") -> tuple[tuple, dict]:
+  """``n_steps`` more control steps from ``carry``; returns (carry, per-step arrays).
+
+  Splitting an episode into segments changes nothing in it; it lets a long run
+  report progress and save its carry between segments (see run_episode's outputs).
+  """
   u_max = jnp.asarray(env.cfg.u_max)
   last = hyper.n_waypoints - 1
   target = waypoints[last]
@@ -80,9 +104,4 @@ def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
            "actions": sim.applied_u, "waypoint": way, "predicted": predicted}
     return (sim, history, past, actions, way_next, on_next), out
 
-  history = jnp.repeat(start.keypoints[None], h, axis=0)
-  init = (start, history, jnp.zeros((h - 1, 3)), jnp.zeros((max_horizon, 3)),
-          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-  (final, *_), out = jax.lax.scan(step, init, None, length=n_steps)
-  out["unstable"] = final.unstable
-  return out
+  return jax.lax.scan(step, carry, None, length=n_steps)

@@ -17,6 +17,8 @@ in through :func:`run_policy_episode`, which returns the same per-step arrays.
 from __future__ import annotations
 
 import dataclasses
+import time
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -24,12 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import ControlConfig
-from dlom_jax.control.closed_loop import Hyper, run_episode, shape_rmse
+from dlom_jax.control.closed_loop import Hyper, episode_init, episode_segment, shape_rmse
 from dlom_jax.control.planner import plan_waypoints
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
+from dlom_jax.utils import atomic_file
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,30 +80,120 @@ class Models:
   f2pt_params: Any
 
 
-def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
-                     optimizer: str = "sgd") -> Callable:
-  """Jitted ``run(starts, targets, hyper) -> out`` over S settings and B tasks.
+@dataclasses.dataclass(frozen=True)
+class EpisodesProgram:
+  """Jitted closed-loop programs over S settings x B tasks, run in segments.
 
-  ``starts``: a State with a leading (B,) axis, ``targets`` (B, K, 2), ``hyper`` from
-  :func:`stack_settings`. Every array of ``out`` (see ``run_episode``) gains leading
-  axes (S, B), plus ``waypoints`` (S, B, W, K, 2). The static sizes (longest horizon,
-  most gradient steps and waypoints) are the maxima over ``settings``.
+  ``init(starts, targets, hyper) -> (carry, waypoints)`` plans the waypoints;
+  ``segment(carry, waypoints, hyper) -> (carry, out)`` advances every episode by
+  ``segment_steps`` control steps. ``starts`` is a State with a leading (B,) axis,
+  ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`; every output gains
+  leading axes (S, B). One compiled segment serves the whole episode.
   """
+
+  init: Callable
+  segment: Callable
+  segment_steps: int
+  n_steps: int
+
+
+def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
+                     segment_steps: int | None = None, optimizer: str = "sgd") -> EpisodesProgram:
+  """Builds the programs; the static sizes (longest horizon, most gradient steps and
+  waypoints) are the maxima over ``settings``. ``segment_steps`` must divide ``n_steps``."""
+  seg = n_steps if segment_steps is None else segment_steps
+  if seg < 1 or n_steps % seg:
+    raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
   max_horizon = max(s.steps_per_waypoint for s in settings)
   max_steps = max(s.grad_steps for s in settings)
   max_way = max(s.n_waypoints for s in settings)
 
-  def episode(start: State, target: jax.Array, hyper: Hyper) -> dict:
+  def init(start: State, target: jax.Array, hyper: Hyper):
     way = plan_waypoints(models.p2ft, models.p2ft_params, models.f2pt, models.f2pt_params,
                          target, start.wrench, hyper.n_waypoints, max_way)
-    out = run_episode(env, models.dynamics, models.dynamics_params, start, way, hyper,
-                      n_steps=n_steps, max_horizon=max_horizon, max_grad_steps=max_steps,
-                      optimizer=optimizer)
-    out["waypoints"] = way
-    return out
+    return episode_init(models.dynamics, start, max_horizon), way
 
-  over_tasks = jax.vmap(episode, in_axes=(0, 0, None))
-  return jax.jit(jax.vmap(over_tasks, in_axes=(None, None, 0)))
+  def segment(carry, way: jax.Array, hyper: Hyper):
+    return episode_segment(env, models.dynamics, models.dynamics_params, carry, way, hyper,
+                           n_steps=seg, max_horizon=max_horizon, max_grad_steps=max_steps,
+                           optimizer=optimizer)
+
+  init_b = jax.vmap(jax.vmap(init, in_axes=(0, 0, None)), in_axes=(None, None, 0))
+  seg_b = jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
+  return EpisodesProgram(jax.jit(init_b), jax.jit(seg_b, donate_argnums=0), seg, n_steps)
+
+
+def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hyper: Hyper,
+                 resume: str | Path | None = None, fingerprint: str = "",
+                 log: Callable[[str], None] | None = None) -> tuple[dict, list[float]]:
+  """Runs whole episodes segment by segment.
+
+  Returns (numpy outputs (S, B, T, ...), wall seconds of each segment run here; the
+  first includes the compile).
+
+  With ``resume`` (a file path) the carry and the outputs so far are saved there
+  (atomically) after every segment, and a later call with the same ``fingerprint``
+  continues from the last saved segment instead of starting again. A file with
+  another fingerprint is refused.
+  """
+  carry, way = program.init(starts, targets, hyper)
+  leaves, treedef = jax.tree_util.tree_flatten(carry)
+  outs: list[dict] = []
+  seconds: list[float] = []
+  done = 0
+  resume = Path(resume) if resume is not None else None
+  if resume is not None and resume.exists():
+    with np.load(resume) as z:
+      saved = str(z["fingerprint"])
+      if saved != fingerprint:
+        raise ValueError(f"{resume}: saved by a different run (fingerprint {saved[:12]} != "
+                         f"{fingerprint[:12]}); delete it to start again")
+      done = int(z["done"])
+      carry = jax.tree_util.tree_unflatten(
+          treedef, [jnp.asarray(z[f"carry_{i}"]) for i in range(len(leaves))])
+      keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
+      outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
+    if log:
+      log(f"resuming at control step {done} of {program.n_steps} from {resume}")
+  while done < program.n_steps:
+    t0 = time.perf_counter()
+    carry, out = program.segment(carry, way, hyper)
+    out = to_numpy(jax.block_until_ready(out))
+    outs.append(out)
+    done += program.segment_steps
+    seconds.append(time.perf_counter() - t0)
+    if resume is not None and done < program.n_steps:
+      joined = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
+      outs = [joined]
+      arrays = {f"carry_{i}": np.asarray(x)
+                for i, x in enumerate(jax.tree_util.tree_leaves(carry))}
+      arrays.update({f"out/{k}": v for k, v in joined.items()})
+      with atomic_file(resume, "wb") as f:
+        np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done), **arrays)
+    if log:
+      log(f"control steps {done}/{program.n_steps} in {seconds[-1]:.1f} s")
+  result = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
+  result["unstable"] = np.asarray(carry[0].unstable)
+  result["waypoints"] = np.asarray(way)
+  return result, seconds
+
+
+def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, target: Any,
+             strategy: str = "hybrid") -> dict:
+  """One episode of a named strategy from ``start`` toward ``target`` (K, 2).
+
+  The convenience entry for a single task: validates the target
+  (:func:`dlom_jax.control.tasks.check_target`) and returns numpy per-step arrays
+  (see ``run_episode``) plus ``waypoints``. Batches belong in :func:`episodes_program`.
+  """
+  from dlom_jax.control.tasks import check_target
+
+  target = jnp.asarray(check_target(env.cfg, target))
+  setting = strategy_setting(strategy, cc)
+  program = episodes_program(env, models, [setting], n_steps=cc.n_steps, optimizer=cc.optimizer)
+  starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
+  out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
+  return {k: v[0, 0] for k, v in out.items()}
 
 
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,

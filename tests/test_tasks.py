@@ -1,0 +1,97 @@
+"""The shape-control task suites, target validation and the metrics."""
+
+import numpy as np
+import pytest
+
+from dlom_jax.config import apply_overrides, get_preset
+from dlom_jax.control import metrics
+from dlom_jax.control.tasks import (TaskError, check_target, load_suites, make_suites,
+                                    save_suites)
+
+
+@pytest.fixture(scope="module")
+def suites(env, test_cfg):
+  return make_suites(env, test_cfg)
+
+
+def test_suites_are_deterministic_and_classed_by_their_bounds(env, test_cfg, suites):
+  tc = test_cfg.control.tasks
+  paper, ext = suites["paper"], suites["extended"]
+  assert (int(paper.large.sum()), int((~paper.large).sum())) == (tc.n_large, tc.n_small)
+  assert len(ext) == tc.n_extended
+  for s in (paper, ext):
+    rmse = np.sqrt(np.mean(np.sum((s.start_keypoints - s.target_keypoints) ** 2, -1), -1))
+    np.testing.assert_allclose(rmse, s.initial_rmse, rtol=1e-5)
+    assert (rmse[s.large] >= tc.large_min_rmse).all()
+    assert ((rmse[~s.large] >= tc.small_min_rmse) & (rmse[~s.large] <= tc.small_max_rmse)).all()
+    for target in s.target_keypoints:  # every target is a valid shape of this rod
+      check_target(test_cfg.sim, target)
+  # No task of the paper suite reappears in the extended one.
+  pairs = lambda s: {(a.tobytes(), b.tobytes()) for a, b in zip(s.start_qpos, s.target_keypoints)}
+  assert not pairs(paper) & pairs(ext)
+  again = make_suites(env, test_cfg)["paper"]
+  np.testing.assert_array_equal(again.target_keypoints, paper.target_keypoints)
+  np.testing.assert_array_equal(again.start_qpos, paper.start_qpos)
+
+
+def test_start_states_rebuild_the_equilibria(env, jit_step, suites):
+  import jax
+  starts = suites["paper"].start_states(env)
+  first = jax.tree_util.tree_map(lambda x: x[0], starts)
+  held = jit_step(first, np.zeros(3, np.float32))  # at equilibrium: holding still keeps it
+  np.testing.assert_allclose(np.asarray(held.keypoints), suites["paper"].start_keypoints[0],
+                             atol=2e-3)
+  assert not bool(held.unstable)
+
+
+def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
+  path = tmp_path / "tasks.npz"
+  save_suites(path, suites, test_cfg)
+  loaded = load_suites(path, test_cfg)
+  np.testing.assert_array_equal(loaded["extended"].start_qvel, suites["extended"].start_qvel)
+  other = apply_overrides(test_cfg, ["--control.tasks.seed=1"])
+  with pytest.raises(TaskError, match="different tasks config"):
+    load_suites(path, other)
+  path.write_bytes(b"not a task file")
+  with pytest.raises(TaskError, match="not a readable task file"):
+    load_suites(path, test_cfg)
+
+
+def test_malformed_or_infeasible_targets_are_refused():
+  sim = get_preset("paper").sim
+  k = sim.n_keypoints
+  line = np.stack([np.linspace(0, sim.length, k), np.zeros(k)], -1)
+  check_target(sim, line)
+  with pytest.raises(TaskError, match=r"shape \(7, 2\): expected \(11, 2\)"):
+    check_target(sim, line[:7])
+  bad = line.copy()
+  bad[3, 1] = np.nan
+  with pytest.raises(TaskError, match=r"non-finite values at keypoints \[3\]"):
+    check_target(sim, bad)
+  with pytest.raises(TaskError, match="not at the clamp"):
+    check_target(sim, line + 0.1)
+  with pytest.raises(TaskError, match="allows at most"):
+    check_target(sim, line * 1.5)  # a rod 1.5 m long
+  with pytest.raises(TaskError, match="would need it to shrink"):
+    check_target(sim, line * 0.5)
+
+
+def test_metrics_on_hand_made_episodes():
+  sim, cc = get_preset("paper").sim, get_preset("paper").control
+  t, k = 6, sim.n_keypoints
+  rmse = np.array([[0.3, 0.1, 0.02, 0.008, 0.005, 0.004],   # succeeds at step 4
+                   [0.3, 0.2, 0.009, 0.02, 0.03, 0.03]])    # dips below, ends above
+  start = np.zeros((k, 2))
+  kp = np.zeros((2, t, k, 2))
+  kp[1, 3:, -1] = [0.3, 0.0]  # task 1: the tip jumps 0.3 m in one step under a small action
+  actions = np.full((2, t, 3), 0.01)
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc)
+  np.testing.assert_array_equal(m["success"], [True, False])
+  np.testing.assert_allclose(m["final_rmse_mm"], [4.0, 30.0])
+  np.testing.assert_array_equal(m["steps_to_success"], [4, 3])
+  np.testing.assert_array_equal(m["abrupt_steps"], [0, 1])
+  summary = metrics.summarise(m, np.array([True, False]))
+  assert summary["large"]["success_rate"] == 1.0 and summary["small"]["success_rate"] == 0.0
+  assert summary["all"]["abrupt_episodes"] == 1
+  lo, hi = metrics.wilson_interval(8, 10)
+  assert abs(lo - 0.490) < 2e-3 and abs(hi - 0.943) < 2e-3  # the textbook values
