@@ -14,7 +14,7 @@ export XLA_FLAGS ?= --xla_llvm_disable_expensive_passes=true
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,rl]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -369,6 +369,40 @@ class ControlConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PPOConfig:
+  """The RL baseline: brax's PPO on the MJX environment (dlom_jax.rl)."""
+
+  num_timesteps: int = 20_000_000
+  num_envs: int = 2048
+  episode_length: int = 200  # the paper's step limit
+  unroll_length: int = 20
+  batch_size: int = 256
+  num_minibatches: int = 16
+  num_updates_per_batch: int = 4
+  learning_rate: float = 3e-4
+  entropy_cost: float = 1e-3
+  discounting: float = 0.97
+  reward_scaling: float = 10.0
+  # The paper: actor and critic are each an MLP with three hidden layers of 512.
+  hidden: tuple[int, ...] = (512, 512, 512)
+  num_evals: int = 10
+  num_eval_envs: int = 256
+  include_wrench: bool = True  # the observation's optional wrench
+  # Training tasks come from the task suites' generator under another seed, so the
+  # evaluation tasks stay held out.
+  task_seed: int = 1_000
+  task_pool: int = 256
+  seed: int = 0
+
+  def validate(self) -> None:
+    _check(self.num_envs >= 1, "ppo.num_envs", self.num_envs, "must be positive")
+    _check((self.batch_size * self.num_minibatches) % self.num_envs == 0,
+           "ppo.num_minibatches", self.num_minibatches,
+           f"batch_size * num_minibatches must be a multiple of num_envs={self.num_envs}")
+    _check(self.episode_length >= 1, "ppo.episode_length", self.episode_length, "must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
 class BenchConfig:
   """Simulator benchmark sizes."""
 
@@ -391,6 +425,7 @@ class Config:
   transformers: TransformersConfig = TransformersConfig()
   dynamics: DynamicsConfig = DynamicsConfig()
   control: ControlConfig = ControlConfig()
+  ppo: PPOConfig = PPOConfig()
   bench: BenchConfig = BenchConfig()
 
   def validate(self) -> "Config":
@@ -399,6 +434,7 @@ class Config:
     self.transformers.validate()
     self.dynamics.validate()
     self.control.validate()
+    self.ppo.validate()
     return self
 
 
@@ -433,6 +469,9 @@ def _quick() -> Config:
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 3), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(15, 30), bench_batch_sizes=(1, 64),
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=20)),
+      ppo=PPOConfig(num_timesteps=200_000, num_envs=256, episode_length=60, unroll_length=10,
+                    batch_size=128, num_minibatches=8, hidden=(128, 128, 128), num_evals=5,
+                    num_eval_envs=64, task_pool=32),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
@@ -461,6 +500,9 @@ def _test() -> Config:
           bench_calls=2,
           tasks=TasksConfig(pool=8, n_large=2, n_small=1, n_extended=4,
                             small_max_rmse=0.08, large_min_rmse=0.1)),
+      ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
+                    batch_size=4, num_minibatches=2, num_updates_per_batch=1,
+                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )

@@ -196,16 +196,21 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
   return {k: v[0, 0] for k, v in out.items()}
 
 
+def policy_observation(sim: State, target: jax.Array, include_wrench: bool = True) -> jax.Array:
+  """A goal-conditioned policy's input: [keypoints (2K), target (2K), wrench (3, optional)]."""
+  parts = [sim.keypoints.reshape(-1), target.reshape(-1)]
+  return jnp.concatenate(parts + ([sim.wrench] if include_wrench else []))
+
+
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
-                       target: jax.Array, n_steps: int) -> dict:
+                       target: jax.Array, n_steps: int, include_wrench: bool = True) -> dict:
   """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
 
-  ``policy(observation) -> u`` (3,) sees the current and the target keypoints and the
-  wrench, flattened: [keypoints (2K), target (2K), wrench (3)].
+  ``policy(observation) -> u`` (3,) in m/s and rad/s, clipped to u_max by the simulator;
+  the observation is :func:`policy_observation`.
   """
   def step(sim, _):
-    obs = jnp.concatenate([sim.keypoints.reshape(-1), target.reshape(-1), sim.wrench])
-    sim = env.step(sim, policy(obs))
+    sim = env.step(sim, policy(policy_observation(sim, target, include_wrench)))
     out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
            "actions": sim.applied_u}
     return sim, out

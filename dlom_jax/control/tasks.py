@@ -34,7 +34,7 @@ from dlom_jax.config import Config, SimConfig, TasksConfig, to_dict
 from dlom_jax.sim import DLOEnv, State, workspace_radius
 from dlom_jax.utils import atomic_file
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
 ARRAYS = ("start_qpos", "start_qvel", "start_ee_pose", "start_keypoints", "start_wrench",
           "target_keypoints", "target_wrench", "target_ee_pose", "large", "initial_rmse")
 
@@ -107,24 +107,37 @@ def _rmse_matrix(shapes: np.ndarray) -> np.ndarray:
   return np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=-1))
 
 
-def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
-  """Draws the ``paper`` and ``extended`` suites of ``cfg.control.tasks`` (deterministic)."""
+def draw_equilibria(env: DLOEnv, cfg: Config, seed: int, n: int) -> dict[str, np.ndarray]:
+  """2n settled shapes: n at poses from the data policy's workspace, then their neighbours.
+
+  Returns arrays with a leading (2n,) axis: ``qpos``, ``qvel``, ``ee_pose``, ``keypoints``,
+  ``wrench`` and ``ok`` (settled and stable). Neighbour i + n lies a random move of up to
+  ``tasks.small_move`` from pose i. The task suites and the RL baseline's training tasks
+  both come from here, with different seeds.
+  """
   from dlom_jax.data.policy import sample_destination
 
-  tc: TasksConfig = cfg.control.tasks
-  root = jax.random.PRNGKey(tc.seed)
-  keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(tc.pool))
+  root = jax.random.PRNGKey(seed)
+  keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(n))
   base = np.asarray(jax.vmap(lambda k: sample_destination(k, cfg.data, env))(keys), np.float64)
-  # Each base pose has a neighbour a small random move away: random pairs of base
-  # poses are almost never close, so small-deformation tasks come from these.
-  rng = np.random.default_rng(tc.seed)
-  near = base + rng.uniform(-1, 1, base.shape) * np.asarray(tc.small_move)
+  rng = np.random.default_rng([seed, 1])
+  near = base + rng.uniform(-1, 1, base.shape) * np.asarray(cfg.control.tasks.small_move)
   near[:, 2] = np.clip(near[:, 2], -env.cfg.max_ee_angle, env.cfg.max_ee_angle)
   radius = np.linalg.norm(near[:, :2], axis=-1, keepdims=True)
   near[:, :2] *= np.minimum(1.0, workspace_radius(env.cfg) / radius)
   states, ok = env.equilibria(np.concatenate([base, near]))
-  kp_all = np.asarray(states.keypoints)
+  return {"qpos": np.asarray(states.data.qpos), "qvel": np.asarray(states.data.qvel),
+          "ee_pose": np.asarray(states.ee_pose), "keypoints": np.asarray(states.keypoints),
+          "wrench": np.asarray(states.wrench), "ok": ok}
+
+
+def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
+  """Draws the ``paper`` and ``extended`` suites of ``cfg.control.tasks`` (deterministic)."""
+  tc: TasksConfig = cfg.control.tasks
+  pool = draw_equilibria(env, cfg, tc.seed, tc.pool)
+  ok, kp_all = pool["ok"], pool["keypoints"]
   rmse_all = _rmse_matrix(kp_all)
+  rng = np.random.default_rng(tc.seed)
   n = tc.pool
   cand = [(a, b) for a in range(n) for b in range(n) if a != b]  # base to base
   cand += [(a, a + n) for a in range(n)] + [(a + n, a) for a in range(n)]  # base and neighbour
@@ -148,8 +161,7 @@ def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
            "extended": large_pairs[tc.n_large:need_large] + small_pairs[tc.n_small:need_small]}
   kp = kp_all
 
-  qpos, qvel = np.asarray(states.data.qpos), np.asarray(states.data.qvel)
-  pose, wrench = np.asarray(states.ee_pose), np.asarray(states.wrench)
+  qpos, qvel, pose, wrench = pool["qpos"], pool["qvel"], pool["ee_pose"], pool["wrench"]
   suites = {}
   for name, pairs in picks.items():
     a, b = i[pairs], j[pairs]

@@ -1,0 +1,80 @@
+"""The shape-control task as a ``brax.envs.Env`` for brax's PPO trainer.
+
+Each episode starts at a settled shape and aims at another, both drawn from a pool of
+equilibria made by the task suites' generator (:func:`dlom_jax.control.tasks.draw_equilibria`)
+under a seed of its own, so the evaluation suites stay held out. The observation is
+goal-conditioned, [keypoints (2K), target keypoints (2K), wrench (3, optional)]
+(:func:`dlom_jax.control.strategies.policy_observation`); the action in [-1, 1]^3 is
+scaled to ±u_max; the reward is the negative keypoint RMSE to the target (m), as in the
+paper. An unstable simulation ends the episode. brax's training wrappers add the
+episode limit (200 steps) and the automatic resets.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+from dlom_jax.control.closed_loop import shape_rmse
+from dlom_jax.control.strategies import policy_observation
+from dlom_jax.sim import DLOEnv
+
+
+class ShapeControlEnv(Env):
+  """Random (start, target) pairs from ``pool`` (arrays from ``draw_equilibria``)."""
+
+  def __init__(self, sim: DLOEnv, pool: dict, *, include_wrench: bool = True,
+               success_tol: float = 0.01):
+    ok = np.asarray(pool["ok"], bool)
+    if ok.sum() < 2:
+      raise ValueError(f"the task pool has {int(ok.sum())} usable equilibria; need at least 2")
+    self.sim = sim
+    self.pool = {k: jnp.asarray(np.asarray(pool[k])[ok])
+                 for k in ("qpos", "qvel", "ee_pose", "keypoints", "wrench")}
+    self.n_pool = int(ok.sum())
+    self.include_wrench = include_wrench
+    self.success_tol = success_tol
+    self.u_max = jnp.asarray(sim.cfg.u_max, jnp.float32)
+
+  def _obs(self, sim_state, target):
+    return policy_observation(sim_state, target, self.include_wrench)
+
+  def reset(self, rng: jax.Array) -> State:
+    k_start, k_target = jax.random.split(rng)
+    i = jax.random.randint(k_start, (), 0, self.n_pool)
+    j = jax.random.randint(k_target, (), 0, self.n_pool - 1)
+    j = j + (j >= i)  # any other shape of the pool
+    p = jax.tree_util.tree_map(lambda x: x[i], self.pool)
+    sim = self.sim.state_from(p["qpos"], p["qvel"], p["ee_pose"], p["keypoints"], p["wrench"])
+    target = self.pool["keypoints"][j]
+    rmse = shape_rmse(sim.keypoints, target)
+    zero = jnp.zeros(())
+    return State(pipeline_state=sim, obs=self._obs(sim, target), reward=zero, done=zero,
+                 metrics={"rmse": rmse, "success": zero}, info={"target": target})
+
+  def step(self, state: State, action: jax.Array) -> State:
+    u = jnp.clip(action, -1.0, 1.0) * self.u_max
+    sim = self.sim.step(state.pipeline_state, u)
+    target = state.info["target"]
+    rmse = shape_rmse(sim.keypoints, target)
+    unstable = sim.unstable
+    obs = jnp.where(unstable, 0.0, self._obs(sim, target))  # keep the learner finite
+    reward = jnp.where(unstable, -1.0, -rmse)
+    return state.replace(pipeline_state=sim, obs=obs, reward=reward,
+                         done=unstable.astype(jnp.float32),
+                         metrics={**state.metrics, "rmse": jnp.where(unstable, 1.0, rmse),
+                                  "success": (rmse < self.success_tol).astype(jnp.float32)})
+
+  @property
+  def observation_size(self) -> int:
+    return 4 * self.sim.cfg.n_keypoints + (3 if self.include_wrench else 0)
+
+  @property
+  def action_size(self) -> int:
+    return 3
+
+  @property
+  def backend(self) -> str:
+    return "mjx"
