@@ -25,6 +25,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+	cd notebooks && ../$(PY) -m pytest -q --nbmake -p no:cacheprovider .
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_sim --preset quick

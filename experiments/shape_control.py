@@ -10,7 +10,8 @@ others), and runs every strategy of ``control.strategies`` on every task of both
 suites as one jitted program in the MJX simulator. Writes ``DIR/shape_control.json``
 (Table I beside the paper's, the extended suite with 95% intervals, per-task rows,
 wall times and the MPC's per-step latency), ``DIR/shape_control_errors.png`` (RMSE
-over time, as Fig. 9) and ``DIR/shape_control_snapshots.png`` (as Fig. 10).
+over time, as Fig. 9), ``DIR/shape_control_snapshots.png`` (as Fig. 10) and an animation
+``DIR/shape_control_<strategy>.gif`` of the snapshot task for each strategy.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from dlom_jax.models import dynamics, representation
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import (call_times_ms, enable_compilation_cache, mjx_xla_flags, provenance,
                             save_figure, write_json)
+from dlom_jax.viz import animate_episode
 
 ROOT = Path(__file__).resolve().parent.parent
 # The paper's Table I: success rates on its 8 large and 2 small tasks, and the RMSE.
@@ -103,10 +105,10 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   out, seconds = run_episodes(program, starts, targets, hyper, resume=resume,
                               fingerprint=fingerprint, log=lambda msg: print(msg, flush=True))
   t1 = time.perf_counter()
-  if out["unstable"].any():
-    s, b = np.argwhere(out["unstable"])[0]
-    raise RuntimeError(f"the simulator became unstable in {int(out['unstable'].sum())} "
-                       f"episode(s), first setting {settings[s].label!r}, task {b}")
+  if out["unstable"].any():  # failures of that episode, not of the benchmark
+    bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
+    print(f"warning: the simulator became unstable in {len(bad)} episode(s) (setting, task): "
+          f"{bad[:10]}; they count as failures", flush=True)
   steady = seconds[1:]
   timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
             "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
@@ -175,14 +177,19 @@ def plot_errors(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg, p
   save_figure(fig, path)
 
 
+def snapshot_task(suite: tasks_lib.TaskSuite) -> int:
+  """The task shown in snapshots and animations: the third large one, as in the paper."""
+  large = np.nonzero(suite.large)[0]
+  return int(large[min(2, len(large) - 1)]) if len(large) else 0
+
+
 def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg,
                    path: Path) -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  large = np.nonzero(suite.large)[0]
-  b = int(large[min(2, len(large) - 1)]) if len(large) else 0  # the paper shows its third task
+  b = snapshot_task(suite)
   t_max = cfg.control.n_steps
   times = sorted({0, t_max // 4, t_max // 2, 3 * t_max // 4, t_max - 1})
   fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 4.0), squeeze=False)
@@ -232,7 +239,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                 "control_period_ms": 1e3 * cfg.sim.control_dt})
   out, timing = run_settings(env, models, settings, joined, cfg, workdir / "episodes.resume.npz")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              joined.start_keypoints[None], cfg.sim, cfg.control)
+                              joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": str(transformers_dir or t_dir),
@@ -270,9 +277,16 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                             "note": "the PPO baseline is a separate issue"}
   write_json(workdir / "shape_control.json", results)
   paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
-  part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints")}
+  part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints", "waypoint")}
   plot_errors(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_errors.png")
-  plot_snapshots(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_snapshots.png")
+  paper_suite = joined.take(paper_idx)
+  plot_snapshots(part, labels, paper_suite, cfg, workdir / "shape_control_snapshots.png")
+  b = snapshot_task(paper_suite)
+  for s, label in enumerate(labels):
+    animate_episode(part["keypoints"][s, b], paper_suite.target_keypoints[b],
+                    workdir / f"shape_control_{label}.gif", start=paper_suite.start_keypoints[b],
+                    waypoints=part["waypoints"][s, b], waypoint_index=part["waypoint"][s, b],
+                    rmse=part["rmse"][s, b], title=f"{label}, task {b}")
   return results
 
 

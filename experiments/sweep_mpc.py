@@ -49,8 +49,9 @@ def markdown(rows: list[dict]) -> str:
   for r in rows:
     s = r["summary"]
     cell = lambda c: "–" if c not in s else f"{s[c]['success_rate']:.0%}"
+    mean = s["all"]["final_rmse_mm_mean"]
     lines.append(f"| {r['label']} | {cell('large')} | {cell('small')} | {cell('all')} | "
-                 f"{s['all']['final_rmse_mm_mean']:.1f} |")
+                 f"{'–' if mean is None else f'{mean:.1f}'} |")
   return "\n".join(lines) + "\n"
 
 
@@ -63,7 +64,7 @@ def plot(rows: list[dict], path: Path) -> None:
   fig, (a, b) = plt.subplots(1, 2, figsize=(11, 0.28 * len(rows) + 1.5), sharey=True)
   a.barh(y, [r["summary"]["all"]["success_rate"] for r in rows], color="tab:green")
   a.set(xlabel="success rate", xlim=(0, 1), yticks=y, yticklabels=[r["label"] for r in rows])
-  b.barh(y, [r["summary"]["all"]["final_rmse_mm_mean"] for r in rows], color="tab:blue")
+  b.barh(y, [r["summary"]["all"]["final_rmse_mm_mean"] or np.nan for r in rows], color="tab:blue")
   b.set(xlabel="mean final RMSE (mm)", xscale="log")
   a.invert_yaxis()
   fig.tight_layout()
@@ -84,13 +85,13 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   settings = grid(cfg.control)
   out, timing = run_settings(env, models, settings, suite, cfg, workdir / "sweep.resume.npz")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              suite.start_keypoints[None], cfg.sim, cfg.control)
+                              suite.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
   rows = []
   for s, setting in enumerate(settings):
     summary = metrics.summarise({k: v[s] for k, v in m.items()}, suite.large)
     rows.append({"label": setting.label, "setting": vars(setting), "summary": summary})
   rows.sort(key=lambda r: (-r["summary"]["all"]["success_rate"],
-                           r["summary"]["all"]["final_rmse_mm_mean"]))
+                           r["summary"]["all"]["final_rmse_mm_mean"] or float("inf")))
   results = {"provenance": provenance(), "preset": cfg.name, "suite": cfg.control.sweep_suite,
              "n_tasks": len(suite), "n_settings": len(settings), "timing": timing, "rows": rows}
   write_json(workdir / "sweep_mpc.json", results)

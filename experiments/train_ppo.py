@@ -40,7 +40,7 @@ def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -
   for name, suite in suites.items():
     out = to_numpy(run(suite.start_states(sim), jnp.asarray(suite.target_keypoints)))
     m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                                suite.start_keypoints, cfg.sim, cfg.control)
+                                suite.start_keypoints, cfg.sim, cfg.control, out["unstable"])
     entry = metrics.summarise(m, suite.large)
     entry["unstable_episodes"] = int(out["unstable"].sum())
     if name == "paper":

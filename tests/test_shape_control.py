@@ -3,21 +3,37 @@
 import json
 
 import numpy as np
+import pytest
 
 from dlom_jax.config import apply_overrides, get_preset
 
 
-def test_shape_control_and_sweep_run_end_to_end(tmp_path):
-  from experiments import shape_control, sweep_mpc, train_dynamics, train_transformers
+def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypatch):
+  from experiments import reproduce, sweep_mpc
   cfg = apply_overrides(get_preset("test"), [
       "--transformers.models=p2ft,f2pt", "--transformers.train.steps=50",
       "--transformers.train.eval_every=50", "--dynamics.models=ea_pe_gat",
       "--dynamics.train.steps=50"]).validate()
-  data = tmp_path / "dataset"
-  train_transformers.train_and_evaluate(cfg, tmp_path / "transformers", data, progress=False)
-  train_dynamics.train_all(cfg, tmp_path / "dynamics", data, progress=False)
-  results = shape_control.evaluate(cfg, tmp_path / "sc", tmp_path / "transformers",
-                                   tmp_path / "dynamics")
+  stages = ("collect", "transformers", "dynamics", "shape_control", "sweep", "report")
+  real_sweep = sweep_mpc.sweep
+
+  def broken(*args, **kwargs):
+    raise RuntimeError("injected failure")
+  monkeypatch.setattr(sweep_mpc, "sweep", broken)
+  with pytest.raises(reproduce.StageError, match="stage 'sweep' failed .*injected failure"):
+    reproduce.reproduce(cfg, tmp_path, stages, progress=False)
+  record = json.loads((tmp_path / "stages.json").read_text())
+  assert record["failed"]["stage"] == "sweep" and "shape_control" in record["done"]
+  monkeypatch.setattr(sweep_mpc, "sweep", real_sweep)
+  done_at = record["done"]["shape_control"]["at"]
+  record = reproduce.reproduce(cfg, tmp_path, stages, progress=False)  # resumes at the sweep
+  assert record["done"]["shape_control"]["at"] == done_at and "failed" not in record
+  assert set(record["done"]) == set(stages)
+  other = apply_overrides(cfg, ["--seed=1"]).validate()
+  with pytest.raises(reproduce.StageError, match="different config"):
+    reproduce.reproduce(other, tmp_path, stages, progress=False)
+
+  results = json.loads((tmp_path / "control" / "shape_control.json").read_text())
   tc = cfg.control.tasks
   for name in ("hybrid", "p_mpc"):
     paper = results["suites"]["paper"]["strategies"][name]
@@ -28,17 +44,20 @@ def test_shape_control_and_sweep_run_end_to_end(tmp_path):
     assert results["table"][name]["paper"] is not None
   assert results["mpc_step_ms"]["hybrid_h3_b1"] > 0
   for f in ("shape_control.json", "shape_control_errors.png", "shape_control_snapshots.png",
-            "tasks.npz", "config.json"):
-    assert (tmp_path / "sc" / f).exists(), f
-  assert not (tmp_path / "sc" / "episodes.resume.npz").exists()  # removed once done
-  json.loads((tmp_path / "sc" / "shape_control.json").read_text())
+            "shape_control_hybrid.gif", "shape_control_p_mpc.gif", "tasks.npz", "config.json"):
+    assert (tmp_path / "control" / f).exists(), f
+  assert not (tmp_path / "control" / "episodes.resume.npz").exists()  # removed once done
 
-  sweep = sweep_mpc.sweep(cfg, tmp_path / "sc", tmp_path / "transformers", tmp_path / "dynamics")
+  sweep = json.loads((tmp_path / "control" / "sweep_mpc.json").read_text())
   assert sweep["n_settings"] == len(sweep_mpc.grid(cfg.control)) == len(sweep["rows"])
   rates = [r["summary"]["all"]["success_rate"] for r in sweep["rows"]]
   assert rates == sorted(rates, reverse=True)
-  assert (tmp_path / "sc" / "sweep_mpc.md").read_text().count("\n") == 2 + len(sweep["rows"])
+  assert (tmp_path / "control" / "sweep_mpc.md").read_text().count("\n") == 2 + len(sweep["rows"])
   assert np.isfinite(sweep["timing"]["wall_s"])
+  report = (tmp_path / "REPORT.md").read_text()
+  for section in ("## Data", "## Representation transformers", "## Shape control",
+                  "## MPC sweep", "| hybrid |", "commit `"):
+    assert section in report, section
 
 
 def test_sweep_grid_skips_repeats_of_position_only_rows():

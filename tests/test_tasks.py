@@ -93,5 +93,10 @@ def test_metrics_on_hand_made_episodes():
   summary = metrics.summarise(m, np.array([True, False]))
   assert summary["large"]["success_rate"] == 1.0 and summary["small"]["success_rate"] == 0.0
   assert summary["all"]["abrupt_episodes"] == 1
+  # An unstable episode is a failure whatever its RMSE says, and stays out of the means.
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, np.array([True, False]))
+  np.testing.assert_array_equal(m["success"], [False, False])
+  summary = metrics.summarise(m, np.array([True, True]))
+  assert summary["all"]["unstable_episodes"] == 1 and summary["all"]["final_rmse_mm_mean"] == 30.0
   lo, hi = metrics.wilson_interval(8, 10)
   assert abs(lo - 0.490) < 2e-3 and abs(hi - 0.943) < 2e-3  # the textbook values

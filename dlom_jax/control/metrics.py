@@ -12,7 +12,9 @@
   quasi-statically stays within a small multiple of that; a snap-through between
   equilibria exceeds it many times over.
 
-Success rates get Wilson 95% intervals, mean RMSEs percentile-bootstrap 95% intervals.
+Success rates get Wilson 95% intervals, mean RMSEs percentile-bootstrap 95% intervals. An
+episode in which the simulator became unstable (a NaN, or the weld to the gripper tore)
+is a failure, counted apart, and its RMSE is left out of the means.
 """
 
 from __future__ import annotations
@@ -25,13 +27,18 @@ from dlom_jax.config import ControlConfig, SimConfig
 
 
 def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray,
-                    start_keypoints: np.ndarray, sim: SimConfig, cc: ControlConfig) -> dict:
+                    start_keypoints: np.ndarray, sim: SimConfig, cc: ControlConfig,
+                    unstable: np.ndarray | None = None) -> dict:
   """Per-episode metrics for arrays with any leading axes (...).
 
   rmse (..., T) m, keypoints (..., T, K, 2), actions (..., T, 3) as applied,
-  start_keypoints (..., K, 2) (broadcastable). Returns arrays of shape (...).
+  start_keypoints (..., K, 2) (broadcastable), unstable (...) the simulator's flag.
+  An unstable episode counts as a failure; its final RMSE is NaN (left out of means).
+  Returns arrays of shape (...).
   """
   rmse = np.asarray(rmse, np.float64)
+  bad = np.zeros(rmse.shape[:-1], bool) if unstable is None else np.asarray(unstable, bool)
+  rmse = np.where(bad[..., None], np.nan, rmse)
   below = rmse < cc.success_tol
   first = np.argmax(below, axis=-1).astype(np.float64) + 1
   steps = np.where(below.any(axis=-1), first, np.nan)
@@ -41,9 +48,12 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
   u = np.asarray(actions, np.float64)
   bound = sim.control_dt * (np.linalg.norm(u[..., :2], axis=-1) + np.abs(u[..., 2]) * sim.length)
   ratio = moved / (bound + 1e-3)
-  return {"success": rmse[..., -1] < cc.success_tol, "final_rmse_mm": 1e3 * rmse[..., -1],
-          "steps_to_success": steps, "abrupt_steps": (ratio > cc.abrupt_factor).sum(axis=-1),
-          "max_move_ratio": ratio.max(axis=-1)}
+  with np.errstate(invalid="ignore"):
+    success = (rmse[..., -1] < cc.success_tol) & ~bad
+  return {"success": success, "final_rmse_mm": 1e3 * rmse[..., -1],
+          "steps_to_success": steps, "abrupt_steps": np.where(bad, 0, (ratio > cc.abrupt_factor)
+                                                             .sum(axis=-1)),
+          "max_move_ratio": np.where(bad, np.nan, ratio.max(axis=-1)), "unstable": bad}
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -78,12 +88,15 @@ def summarise(m: dict, large: np.ndarray) -> dict:
       continue
     k = int(m["success"][sel].sum())
     rmse = m["final_rmse_mm"][sel]
+    rmse = rmse[np.isfinite(rmse)]
     steps = m["steps_to_success"][sel]
     reached = steps[np.isfinite(steps)]
     out[name] = {
         "n": n, "success_rate": k / n, "success_ci95": wilson_interval(k, n),
-        "final_rmse_mm_mean": float(rmse.mean()), "final_rmse_mm_ci95": bootstrap_mean_ci(rmse),
-        "final_rmse_mm_median": float(np.median(rmse)),
+        "final_rmse_mm_mean": float(rmse.mean()) if rmse.size else None,
+        "final_rmse_mm_ci95": bootstrap_mean_ci(rmse),
+        "final_rmse_mm_median": float(np.median(rmse)) if rmse.size else None,
+        "unstable_episodes": int(m["unstable"][sel].sum()) if "unstable" in m else 0,
         "steps_to_success_median": float(np.median(reached)) if reached.size else None,
         "abrupt_episodes": int((m["abrupt_steps"][sel] > 0).sum()),
     }

@@ -30,7 +30,7 @@ from dlom_jax.control.closed_loop import Hyper, episode_init, episode_segment, s
 from dlom_jax.control.planner import plan_waypoints
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
-from dlom_jax.sim import DLOEnv
+from dlom_jax.sim import DLOEnv, SimulationError
 from dlom_jax.sim.env import State
 from dlom_jax.utils import atomic_file
 
@@ -193,7 +193,13 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps, optimizer=cc.optimizer)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
-  return {k: v[0, 0] for k, v in out.items()}
+  out = {k: v[0, 0] for k, v in out.items()}
+  if out["unstable"]:
+    finite = np.isfinite(out["rmse"])
+    why = ("the weld to the gripper tore" if finite.all()
+           else f"non-finite state from control step {int(np.argmin(finite)) + 1}")
+    raise SimulationError(f"{strategy}: the simulator became unstable during the episode ({why})")
+  return out
 
 
 def policy_observation(sim: State, target: jax.Array, include_wrench: bool = True) -> jax.Array:

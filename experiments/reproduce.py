@@ -1,0 +1,221 @@
+"""The whole pipeline, stage by stage, resumable, with a generated report.
+
+    python -m experiments.reproduce --preset paper|quick|test [--workdir DIR]
+        [--stages collect,transformers,...] [any --section.field=value]
+
+Stages, in order: ``collect`` (the dataset), ``transformers`` (P2FT, F2PT and the
+alternatives), ``dynamics`` (the five dynamics models), ``prediction`` (their
+multi-step errors), ``shape_control`` (Hybrid and P-MPC on the task suites), ``sweep``
+(the MPC grid), ``ppo`` (the RL baseline; skipped with a message without the ``rl``
+extra) and ``report``. Each stage writes under DIR and is recorded in
+``DIR/stages.json`` once done. A stage that fails stops the run with its error, and
+the same command resumes: finished stages are skipped, and the unfinished one picks up
+from its own checkpoints (dataset chunks, training checkpoints, closed-loop segments).
+``DIR/REPORT.md`` sets every result beside the paper's, with the device, commit, date
+and config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import traceback
+from pathlib import Path
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.utils import atomic_write_text, enable_compilation_cache, mjx_xla_flags, utc_now
+
+STAGES = ("collect", "transformers", "dynamics", "prediction", "shape_control", "sweep", "ppo",
+          "report")
+
+
+class StageError(RuntimeError):
+  """A stage failed; rerunning the same command resumes it."""
+
+
+def _run_stage(stage: str, cfg: config_lib.Config, workdir: Path, progress: bool) -> str | None:
+  """Runs one stage; returns a note when it was skipped on purpose."""
+  from experiments import (collect_data, eval_prediction, shape_control, sweep_mpc,
+                           train_dynamics, train_transformers)
+  data = workdir / "dataset"
+  if stage == "collect":
+    collect_data.collect_and_summarise(cfg, workdir, data, progress=progress)
+  elif stage == "transformers":
+    train_transformers.train_and_evaluate(cfg, workdir / "transformers", data, progress=progress)
+  elif stage == "dynamics":
+    train_dynamics.train_all(cfg, workdir / "dynamics", data, progress=progress)
+  elif stage == "prediction":
+    eval_prediction.evaluate(cfg, workdir / "dynamics", data, progress=progress)
+  elif stage == "shape_control":
+    shape_control.evaluate(cfg, workdir / "control", workdir / "transformers",
+                           workdir / "dynamics")
+  elif stage == "sweep":
+    sweep_mpc.sweep(cfg, workdir / "control", workdir / "transformers", workdir / "dynamics")
+  elif stage == "ppo":
+    if importlib.util.find_spec("brax") is None:
+      return "skipped: brax is not installed (pip install -e '.[rl]')"
+    from experiments import train_ppo
+    train_ppo.train_and_evaluate(cfg, workdir / "control")
+  elif stage == "report":
+    atomic_write_text(workdir / "REPORT.md", report(cfg, workdir))
+  else:
+    raise ValueError(f"stage {stage!r}: choose from {STAGES}")
+  return None
+
+
+def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
+              progress: bool = True) -> dict:
+  """Runs the stages not yet done; returns the stage record."""
+  workdir = Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  record_path = workdir / "stages.json"
+  resolved = json.loads(config_lib.to_json(cfg))
+  record = {"config": resolved, "done": {}}
+  if record_path.exists():
+    record = json.loads(record_path.read_text())
+    if record["config"] != resolved:
+      raise StageError(f"{workdir} holds a run of a different config; use another --workdir "
+                       "or delete it")
+  cli.write_config(cfg, workdir)
+  for stage in stages:
+    if stage in record["done"]:
+      print(f"[{stage}] done at {record['done'][stage]['at']}, skipped", flush=True)
+      continue
+    print(f"[{stage}] running", flush=True)
+    try:
+      note = _run_stage(stage, cfg, workdir, progress)
+    except Exception as e:
+      record["failed"] = {"stage": stage, "error": f"{type(e).__name__}: {e}", "at": utc_now()}
+      atomic_write_text(record_path, json.dumps(record, indent=2) + "\n")
+      raise StageError(f"stage {stage!r} failed ({type(e).__name__}: {e}); fix the cause and "
+                       "rerun the same command to resume from it") from e
+    record.pop("failed", None)
+    record["done"][stage] = {"at": utc_now(), **({"note": note} if note else {})}
+    atomic_write_text(record_path, json.dumps(record, indent=2) + "\n")
+    if note:
+      print(f"[{stage}] {note}", flush=True)
+  return record
+
+
+def _load(path: Path) -> dict | None:
+  return json.loads(path.read_text()) if path.exists() else None
+
+
+def _fmt(x, spec=".3g") -> str:
+  if x is None:
+    return "–"
+  if isinstance(x, (list, tuple)):
+    return ", ".join(_fmt(v, spec) for v in x)
+  return format(x, spec)
+
+
+def _prov(r: dict) -> str:
+  p = r["provenance"]
+  return (f"`{p['command']}` · commit `{p['commit'][:7]}` · "
+          f"{', '.join(p['device']['devices'])} · {p['date']}")
+
+
+def report(cfg: config_lib.Config, workdir: Path) -> str:
+  """REPORT.md: every result of the run beside the paper's, with provenance."""
+  lines = [f"# Reproduction report: preset `{cfg.name}`", "",
+           f"Generated {utc_now()} by `python -m experiments.reproduce`. The resolved config "
+           "is in [`config.json`](config.json).", ""]
+  col = _load(workdir / f"collect_{cfg.name}.json")
+  if col:
+    d, t = col["dataset"], col["timing_s"]
+    lines += ["## Data", "", _prov(col), "",
+              f"{d['n_trajectories']} trajectories × {d['n_steps']} steps "
+              f"({d['n_unstable']} unstable) in {t['total_wall_including_compile']:.1f} s, "
+              f"compile {t['compile']:.1f} s.", "",
+              f"![coverage](coverage_{cfg.name}.png)", ""]
+  tr = _load(workdir / "transformers" / "transformers.json")
+  if tr:
+    lines += ["## Representation transformers (paper: Representation Transformers)", "",
+              _prov(tr), "", "| model | ours | paper | inference (ms) | paper (ms) |",
+              "| --- | --- | --- | --- | --- |"]
+    for name, m in tr["models"].items():
+      ours = m.get("mae", m.get("keypoint_error_mm"))
+      paper = m["paper"].get("mae", m["paper"].get("keypoint_error_mm"))
+      lines.append(f"| {name} | {_fmt(ours)} | {_fmt(paper)} | "
+                   f"{_fmt(m['inference']['default_device']['median_ms'])} | "
+                   f"{_fmt(m['paper']['inference_ms'])} |")
+    lines += ["", "![cases](transformers/transformers_cases.png)", ""]
+  dy = _load(workdir / "dynamics" / "dynamics.json")
+  if dy:
+    lines += ["## Dynamics models (paper: Fig. 6 and 7)", "", _prov(dy), "",
+              "| model | RMSE step 1 (mm) | step 20 (mm) | inference batch 1 (ms) |",
+              "| --- | --- | --- | --- |"]
+    for name, m in dy["models"].items():
+      lines.append(f"| {name} | {_fmt(m['rmse_mm'][0])} | {_fmt(m['rmse_mm'][-1])} | "
+                   f"{_fmt(m['inference_ms']['1'])} |")
+    lines += ["", "| ratio | ours | paper |", "| --- | --- | --- |"]
+    for key, r in dy["ratios"].items():
+      lines.append(f"| {key} | {_fmt(r['ours'])} | {r['paper']} |")
+    lines += ["", "![rmse](dynamics/dynamics_rmse.png) ![time](dynamics/dynamics_time.png)", ""]
+  sc = _load(workdir / "control" / "shape_control.json")
+  if sc:
+    lines += ["## Shape control (paper: Table I, Figs. 9 and 10)", "", _prov(sc), "",
+              "| strategy | success large | success small | RMSE (mm) | paper large | "
+              "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, row in sc["table"].items():
+      ours, paper = row.get("ours") or {}, row.get("paper") or {}
+      lines.append(f"| {name} | {_fmt(ours.get('large'), '.0%')} | "
+                   f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
+                   f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
+                   f"{_fmt(paper.get('rmse_mm'))} |")
+    ext = sc["suites"].get("extended", {}).get("strategies", {})
+    if ext:
+      lines += ["", "Extended suite (95% intervals):", "",
+                "| strategy | tasks | success | interval | mean RMSE (mm) | interval |",
+                "| --- | --- | --- | --- | --- | --- |"]
+      for name, s in ext.items():
+        a = s["all"]
+        lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
+                     f"{_fmt(a['success_ci95'], '.2f')} | {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
+                     f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+    lines += ["", "![errors](control/shape_control_errors.png)",
+              "![snapshots](control/shape_control_snapshots.png)", ""]
+  sw = _load(workdir / "control" / "sweep_mpc.json")
+  if sw:
+    lines += ["## MPC sweep", "", _prov(sw), "",
+              f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite) in "
+              f"{sw['timing']['wall_s']:.1f} s; the table is in "
+              "[`control/sweep_mpc.md`](control/sweep_mpc.md).", "",
+              "![sweep](control/sweep_mpc.png)", ""]
+  pp = _load(workdir / "control" / "ppo.json")
+  if pp:
+    sps = pp["training"].get("env_steps_per_s")
+    lines += ["## PPO baseline", "", _prov(pp), "",
+              f"Training throughput: {_fmt(sps, '.0f')} environment steps/s.", "",
+              "![curve](control/ppo_curve.png)", ""]
+  return "\n".join(lines) + "\n"
+
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--stages", default=",".join(STAGES),
+                      help=f"comma-separated subset of {','.join(STAGES)}")
+  parser.add_argument("--no-progress", action="store_true")
+
+
+def main(argv=None) -> None:
+  mjx_xla_flags()
+  cfg, args = cli.parse(__doc__, argv, default_preset="quick", add_arguments=_flags)
+  enable_compilation_cache()
+  stages = tuple(s for s in args.stages.split(",") if s)
+  unknown = [s for s in stages if s not in STAGES]
+  if unknown:
+    raise SystemExit(f"--stages: unknown {unknown}; choose from {','.join(STAGES)}")
+  workdir = Path(args.workdir or f"runs/reproduce_{cfg.name}")
+  try:
+    reproduce(cfg, workdir, stages, progress=not args.no_progress)
+  except StageError as e:
+    traceback.print_exception(e.__cause__)
+    print(f"error: {e}", file=sys.stderr)
+    raise SystemExit(1) from None
+  print(f"wrote {workdir / 'REPORT.md'}" if "report" in stages else "done")
+
+
+if __name__ == "__main__":
+  main()
