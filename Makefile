@@ -23,9 +23,11 @@ demo: $(STAMP)
 	$(PY) -m experiments.train_transformers --preset quick --workdir runs/quick/transformers \
 	  --dataset runs/quick/dataset
 
+# Two workers: XLA compiles one program per core, and compiling is most of the suite's time.
+# Whole files go to one worker, so a module's compiled fixtures are built once.
 test: $(STAMP)
-	$(PY) -m pytest -q tests
-	cd notebooks && ../$(PY) -m pytest -q --nbmake -p no:cacheprovider .
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
+	cd notebooks && ../$(PY) -m pytest -q -n 2 --nbmake -p no:cacheprovider .
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_sim --preset quick

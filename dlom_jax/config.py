@@ -203,6 +203,8 @@ class TrainConfig:
   eval_every: int = 2_500  # steps between validation, checkpoint and metrics line
   val_samples: int = 16_384  # validation subset (fixed), to keep evaluation cheap
   seed: int = 0
+  # Split every batch over all local devices (jax.sharding); the same steps, spread out.
+  data_parallel: bool = False
 
   def validate(self, where: str) -> None:
     _check(self.steps >= 1, f"{where}.steps", self.steps, "must be positive")

@@ -103,7 +103,8 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   resumed = resume is not None and resume.exists()
   t0 = time.perf_counter()
   out, seconds = run_episodes(program, starts, targets, hyper, resume=resume,
-                              fingerprint=fingerprint, log=lambda msg: print(msg, flush=True))
+                              fingerprint=fingerprint, log=lambda msg: print(msg, flush=True),
+                              devices=jax.local_devices())
   t1 = time.perf_counter()
   if out["unstable"].any():  # failures of that episode, not of the benchmark
     bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
@@ -111,6 +112,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
           f"{bad[:10]}; they count as failures", flush=True)
   steady = seconds[1:]
   timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
+            "devices": [str(d) for d in jax.local_devices()],
             "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
             "segment_s": seconds, "resumed": resumed,
             "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps

@@ -186,6 +186,9 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   assert lines[0].startswith("resuming at control step 3")
   for key in ("rmse", "keypoints", "actions", "waypoint"):
     np.testing.assert_allclose(out[key], ref[key], atol=1e-6, err_msg=key)
+  # Sharded over the two CPU devices, task by task, it is the same computation.
+  sharded, _ = run_episodes(whole, starts, targets, hyper, devices=jax.devices())
+  np.testing.assert_allclose(sharded["rmse"], ref["rmse"], atol=1e-6)
   # A batch of tasks equals the same tasks run one by one.
   single = run_task(env, controllers, cc, jax.tree_util.tree_map(lambda x: x[1], starts),
                     np.asarray(targets[1]), "p_mpc")

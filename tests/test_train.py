@@ -74,6 +74,26 @@ def test_tiny_training_run_reaches_loss_threshold(tmp_path, data):
   assert lines[-1]["lr"] < lines[0]["lr"]
 
 
+def test_data_parallel_training_takes_the_same_steps(tmp_path, data):
+  import dataclasses
+  assert len(jax.local_devices()) == 2  # conftest forces two CPU devices
+  model = p2ft(data)
+  params = model.init(jax.random.PRNGKey(0))
+  train, val, _, _ = data
+  # Few steps: Adam amplifies float reassociation where gradients are near zero.
+  tc = dataclasses.replace(TC, steps=30, eval_every=30)
+  one = fit(model.loss, params, train, val, tc, tmp_path / "one", card=model.card(),
+            progress=False)
+  two = fit(model.loss, params, train, val, dataclasses.replace(tc, data_parallel=True),
+            tmp_path / "two", card=model.card(), progress=False)
+  for a, b in zip(jax.tree_util.tree_leaves(one.params), jax.tree_util.tree_leaves(two.params)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-5)
+  np.testing.assert_allclose(one.best_val, two.best_val, rtol=1e-4)
+  with pytest.raises(ValueError, match="multiple of the 2 local devices"):
+    fit(model.loss, params, train, val, dataclasses.replace(tc, data_parallel=True, batch_size=63),
+        tmp_path / "odd", card=model.card(), progress=False)
+
+
 def _leaves_equal(a, b):
   la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
   assert len(la) == len(lb)

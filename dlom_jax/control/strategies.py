@@ -123,19 +123,40 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   return EpisodesProgram(jax.jit(init_b), jax.jit(seg_b, donate_argnums=0), seg, n_steps)
 
 
+def shard_tasks(tree: Any, devices: list | None) -> Any:
+  """Places arrays with a leading task axis (B, ...) across ``devices`` along that axis.
+
+  XLA then partitions the vmapped closed loop by task (no communication: the tasks are
+  independent). With one device, or B not divisible by the device count, the arrays stay
+  where they are.
+  """
+  if not devices or len(devices) < 2:
+    return tree
+  n = len(devices)
+  size = jax.tree_util.tree_leaves(tree)[0].shape[0]
+  if size % n:
+    return tree
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("tasks",))
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tasks"))
+  return jax.device_put(tree, sharding)
+
+
 def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hyper: Hyper,
                  resume: str | Path | None = None, fingerprint: str = "",
-                 log: Callable[[str], None] | None = None) -> tuple[dict, list[float]]:
+                 log: Callable[[str], None] | None = None,
+                 devices: list | None = None) -> tuple[dict, list[float]]:
   """Runs whole episodes segment by segment.
 
   Returns (numpy outputs (S, B, T, ...), wall seconds of each segment run here; the
-  first includes the compile).
+  first includes the compile). ``devices`` (e.g. ``jax.local_devices()``) shards the
+  tasks over them (:func:`shard_tasks`).
 
   With ``resume`` (a file path) the carry and the outputs so far are saved there
   (atomically) after every segment, and a later call with the same ``fingerprint``
   continues from the last saved segment instead of starting again. A file with
   another fingerprint is refused.
   """
+  starts, targets = shard_tasks((starts, targets), devices)
   carry, way = program.init(starts, targets, hyper)
   leaves, treedef = jax.tree_util.tree_flatten(carry)
   outs: list[dict] = []

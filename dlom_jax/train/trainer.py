@@ -197,6 +197,18 @@ def make_eval(loss_fn: LossFn, batch_size: int = 1024) -> Callable[[Any, dict], 
   return jax.jit(evaluate)
 
 
+def _data_parallel_sharding(tc: TrainConfig):
+  """The batch's sharding over all local devices, or None (one device, or not asked for)."""
+  devices = jax.local_devices()
+  if not tc.data_parallel or len(devices) < 2:
+    return None
+  if tc.batch_size % len(devices):
+    raise ValueError(f"train.batch_size={tc.batch_size} must be a multiple of the "
+                     f"{len(devices)} local devices for data parallelism")
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+
+
 def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: TrainConfig,
         workdir: str | Path, *, card: dict, progress: bool = True,
         stop_after_evals: Optional[int] = None, desc: str = "train",
@@ -239,10 +251,15 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
   k_batch, k_noise = jax.random.split(base)
   schedule = learning_rate(tc)
 
+  batch_sharding = _data_parallel_sharding(tc)
+
   def one_step(state: TrainState, data: dict):
     idx = jax.random.randint(jax.random.fold_in(k_batch, state.step), (tc.batch_size,), 0,
                              n_train)
     batch = jax.tree_util.tree_map(lambda a: a[idx], data)
+    if batch_sharding is not None:
+      # Each device takes a slice of the batch; XLA sums the gradients across them.
+      batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
     loss, grads = jax.value_and_grad(loss_fn)(state.params, batch,
                                               jax.random.fold_in(k_noise, state.step))
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
