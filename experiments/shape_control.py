@@ -128,7 +128,10 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
 def _fingerprint(settings, suite, cfg, models) -> str:
   h = hashlib.sha256()
   h.update(json.dumps([vars(s) for s in settings], sort_keys=True).encode())
-  h.update(config_lib.to_json(cfg.sim).encode() + config_lib.to_json(cfg.control).encode())
+  # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
+  cc = cfg.control
+  h.update(config_lib.to_json(cfg.sim).encode())
+  h.update(json.dumps([cc.n_steps, cc.segment_steps, cc.optimizer]).encode())
   for f in tasks_lib.ARRAYS:
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
@@ -239,6 +242,8 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,
                 "control_period_ms": 1e3 * cfg.sim.control_dt})
+  elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
+    latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
   out, timing = run_settings(env, models, settings, joined, cfg, workdir / "episodes.resume.npz")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
@@ -297,7 +302,8 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
   parser.add_argument("--tasks", default=None, help="task file (default WORKDIR/tasks.npz; "
                       "drawn and saved there if missing)")
-  parser.add_argument("--no-bench", action="store_true", help="skip the MPC latency benchmark")
+  parser.add_argument("--no-bench", action="store_true",
+                      help="skip the MPC latency benchmark (an earlier call's result is kept)")
 
 
 def main(argv=None) -> None:
