@@ -298,7 +298,7 @@ class TasksConfig:
   """The shape-control task suite (dlom_jax.control.tasks), drawn from a seed."""
 
   seed: int = 0
-  pool: int = 64  # equilibria drawn; tasks are ordered pairs of them
+  pool: int = 64  # poses drawn, each with a neighbour: 2 x pool equilibria to pair up
   n_large: int = 8  # the paper's suite: 8 large and 2 small deformations
   n_small: int = 2
   n_extended: int = 100  # the extended suite, for statistics
