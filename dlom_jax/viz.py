@@ -22,7 +22,7 @@ def animate_episode(keypoints: np.ndarray, target: np.ndarray, path: str | Path,
   import matplotlib.pyplot as plt
   from matplotlib.animation import FuncAnimation, PillowWriter
 
-  from dlom_jax.utils import atomic_file
+  from dlom_jax.utils import publish
 
   frames = np.arange(0, len(keypoints), stride)
   every = np.concatenate([keypoints.reshape(-1, 2), target] +
@@ -53,10 +53,12 @@ def animate_episode(keypoints: np.ndarray, target: np.ndarray, path: str | Path,
 
   anim = FuncAnimation(fig, draw, frames=frames, blit=False)
   path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.stem}.tmp.gif")
-  anim.save(tmp, writer=PillowWriter(fps=fps))
-  plt.close(fig)
-  with atomic_file(path, "wb") as f:
-    f.write(tmp.read_bytes())
-  tmp.unlink()
+  try:
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    publish(tmp, path)  # renamed into place only once complete
+  finally:
+    plt.close(fig)
+    tmp.unlink(missing_ok=True)
   return path

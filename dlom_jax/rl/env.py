@@ -22,6 +22,11 @@ from dlom_jax.control.strategies import policy_observation
 from dlom_jax.sim import DLOEnv
 
 
+def observation_size(n_keypoints: int, include_wrench: bool) -> int:
+  """Length of :func:`policy_observation`'s vector."""
+  return 4 * n_keypoints + (3 if include_wrench else 0)
+
+
 class ShapeControlEnv(Env):
   """Random (start, target) pairs from ``pool`` (arrays from ``draw_equilibria``)."""
 
@@ -69,7 +74,7 @@ class ShapeControlEnv(Env):
 
   @property
   def observation_size(self) -> int:
-    return 4 * self.sim.cfg.n_keypoints + (3 if self.include_wrench else 0)
+    return observation_size(self.sim.cfg.n_keypoints, self.include_wrench)
 
   @property
   def action_size(self) -> int:

@@ -22,7 +22,7 @@ import numpy as np
 
 from dlom_jax.config import Config
 from dlom_jax.control.tasks import draw_equilibria
-from dlom_jax.rl.env import ShapeControlEnv
+from dlom_jax.rl.env import ShapeControlEnv, observation_size
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import atomic_write_text
 
@@ -46,16 +46,13 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
 
   Writes ``WORKDIR/metrics.jsonl`` (one line per evaluation) and the brax checkpoints.
   """
-  from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as ppo_train
 
   pc = cfg.ppo
   workdir = Path(workdir).absolute()
   workdir.mkdir(parents=True, exist_ok=True)
   env = env or make_env(cfg)
-  factory = functools.partial(ppo_networks.make_ppo_networks,
-                              policy_hidden_layer_sizes=pc.hidden,
-                              value_hidden_layer_sizes=pc.hidden)  # as networks() below
+  factory = network_factory(cfg)
   curve: list[dict] = []
   t0 = time.perf_counter()
 
@@ -92,14 +89,13 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
           "curve": curve}
 
 
-def networks(cfg: Config, observation_size: int):
-  """The PPO networks of ``cfg.ppo`` (observation normaliser, actor, critic)."""
-  from brax.training.acme import running_statistics
+def network_factory(cfg: Config):
+  """brax's PPO network factory with the sizes of ``cfg.ppo`` (trainer and loader share it)."""
   from brax.training.agents.ppo import networks as ppo_networks
 
-  return ppo_networks.make_ppo_networks(
-      observation_size, 3, preprocess_observations_fn=running_statistics.normalize,
-      policy_hidden_layer_sizes=cfg.ppo.hidden, value_hidden_layer_sizes=cfg.ppo.hidden)
+  return functools.partial(ppo_networks.make_ppo_networks,
+                           policy_hidden_layer_sizes=cfg.ppo.hidden,
+                           value_hidden_layer_sizes=cfg.ppo.hidden)
 
 
 def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.Array]:
@@ -109,14 +105,16 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
   writes in this release, so the networks are rebuilt from the config instead.)
   """
   from brax.training import checkpoint
+  from brax.training.acme import running_statistics
   from brax.training.agents.ppo import networks as ppo_networks
 
   path = latest_checkpoint(workdir)
   if path is None:
     raise FileNotFoundError(f"{workdir}: no PPO checkpoint under checkpoints/")
   params = checkpoint.load(path.absolute())
-  obs_size = 4 * cfg.sim.n_keypoints + (3 if cfg.ppo.include_wrench else 0)
-  make_policy = ppo_networks.make_inference_fn(networks(cfg, obs_size))
+  nets = network_factory(cfg)(observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench), 3,
+                              preprocess_observations_fn=running_statistics.normalize)
+  make_policy = ppo_networks.make_inference_fn(nets)
   inference = make_policy((params[0], params[1]), deterministic=True)
   u_max = jnp.asarray(cfg.sim.u_max, jnp.float32)
 
