@@ -59,17 +59,27 @@ def test_learning_rate_decays_from_1e3_to_1e6():
   np.testing.assert_allclose(float(lr(999)), 1e-6, rtol=1e-4)
 
 
-def test_tiny_training_run_reaches_loss_threshold(tmp_path, data):
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory, data):
+  """One uninterrupted run of TC, which the resume tests compare against."""
+  model = p2ft(data)
+  train, val, _, _ = data
+  run = tmp_path_factory.mktemp("straight")
+  result = fit(model.loss, model.init(jax.random.PRNGKey(0)), train, val, TC, run,
+               card=model.card(), progress=False)
+  return result, run
+
+
+def test_tiny_training_run_reaches_loss_threshold(straight, data):
   model = p2ft(data)
   params = model.init(jax.random.PRNGKey(0))
-  train, val, _, _ = data
+  _, val, _, _ = data
   initial = float(model.loss(params, jax.tree_util.tree_map(jnp.asarray, val),
                              jax.random.PRNGKey(0)))
-  result = fit(model.loss, params, train, val, TC, tmp_path / "run", card=model.card(),
-               progress=False)
+  result, run = straight
   assert initial > 0.5
   assert result.best_val < LOSS_THRESHOLD, (initial, result.best_val)
-  lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+  lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
   assert [l["step"] for l in lines] == [150, 300, 450, 600]
   assert lines[-1]["lr"] < lines[0]["lr"]
 
@@ -101,12 +111,11 @@ def _leaves_equal(a, b):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_interrupted_run_resumes_exactly(tmp_path, data):
+def test_interrupted_run_resumes_exactly(tmp_path, data, straight):
   model = p2ft(data)
   params = model.init(jax.random.PRNGKey(0))
   train, val, _, _ = data
-  straight = fit(model.loss, params, train, val, TC, tmp_path / "straight", card=model.card(),
-                 progress=False)
+  straight, _ = straight
   part = fit(model.loss, params, train, val, TC, tmp_path / "resumed", card=model.card(),
              progress=False, stop_after_evals=2)
   assert int(part.state.step) == 300
@@ -138,13 +147,12 @@ def test_eval_is_the_exact_mean_over_any_set_size(n):
                              (n - 1) / 2, rtol=1e-6)
 
 
-def test_crash_between_best_and_latest_checkpoint_resumes(tmp_path, data):
+def test_crash_between_best_and_latest_checkpoint_resumes(tmp_path, data, straight):
   # The best checkpoint of a step is written, then the process dies before the latest.
   model = p2ft(data)
   params = model.init(jax.random.PRNGKey(0))
   train, val, _, _ = data
-  straight = fit(model.loss, params, train, val, TC, tmp_path / "straight", card=model.card(),
-                 progress=False)
+  straight, _ = straight
   fit(model.loss, params, train, val, TC, tmp_path / "crashed", card=model.card(),
       progress=False, stop_after_evals=2)
   latest = tmp_path / "crashed" / "checkpoints" / "latest"
