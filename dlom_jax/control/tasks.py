@@ -135,8 +135,8 @@ def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
   """Draws the ``paper`` and ``extended`` suites of ``cfg.control.tasks`` (deterministic)."""
   tc: TasksConfig = cfg.control.tasks
   pool = draw_equilibria(env, cfg, tc.seed, tc.pool)
-  ok, kp_all = pool["ok"], pool["keypoints"]
-  rmse_all = _rmse_matrix(kp_all)
+  ok, kp = pool["ok"], pool["keypoints"]
+  rmse_all = _rmse_matrix(kp)
   rng = np.random.default_rng(tc.seed)
   n = tc.pool
   cand = [(a, b) for a in range(n) for b in range(n) if a != b]  # base to base
@@ -159,8 +159,6 @@ def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
         "the RMSE bounds")
   picks = {"paper": large_pairs[:tc.n_large] + small_pairs[:tc.n_small],
            "extended": large_pairs[tc.n_large:need_large] + small_pairs[tc.n_small:need_small]}
-  kp = kp_all
-
   qpos, qvel, pose, wrench = pool["qpos"], pool["qvel"], pool["ee_pose"], pool["wrench"]
   suites = {}
   for name, pairs in picks.items():
