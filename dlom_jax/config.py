@@ -330,9 +330,12 @@ class ControlConfig:
   steps_per_waypoint: int = 50
   switch_tol: float = 0.03  # m
   p_mpc_horizon: int = 200  # position-only MPC: the target alone, one long horizon
-  # Algorithm 1's solver. The paper gives neither N nor the learning rate.
+  # Algorithm 1's solver. The paper gives neither N nor the learning rate. One control
+  # step costs N x horizon model steps forward and backward (about 1.6 ms each for one
+  # task on an H100), so N is kept small; the warm start carries the optimisation on
+  # from one control step to the next.
   learning_rate: float = 0.1
-  grad_steps: int = 5
+  grad_steps: int = 2
   optimizer: str = "sgd"
   # Control steps per call of the compiled closed loop; the run saves its state after
   # each, so a long benchmark can stop (a time limit) and resume. Must divide n_steps.

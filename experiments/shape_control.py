@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -215,8 +216,12 @@ def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg
 
 
 def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dynamics_dir=None,
-             tasks_path=None, bench: bool = True) -> dict:
-  """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``."""
+             tasks_path=None, bench: bool = True, episodes: bool = True) -> dict:
+  """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``.
+
+  ``bench=False`` keeps an earlier call's latency; ``episodes=False`` measures only the
+  latency (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
+  """
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
@@ -241,7 +246,11 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
         print(f"MPC solve, {label}, {b} task(s): {list(latency.values())[-1]:.1f} ms", flush=True)
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,
+                "grad_steps": cfg.control.grad_steps,
+                "xla_flags": os.environ.get("XLA_FLAGS", ""),
                 "control_period_ms": 1e3 * cfg.sim.control_dt})
+    if not episodes:
+      return {"mpc_step_ms": latency}
   elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
     latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
   out, timing = run_settings(env, models, settings, joined, cfg, workdir / "episodes.resume.npz")
@@ -304,6 +313,8 @@ def _flags(parser: argparse.ArgumentParser) -> None:
                       "drawn and saved there if missing)")
   parser.add_argument("--no-bench", action="store_true",
                       help="skip the MPC latency benchmark (an earlier call's result is kept)")
+  parser.add_argument("--bench-only", action="store_true",
+                      help="measure the MPC latency only, without running the episodes")
 
 
 def main(argv=None) -> None:
@@ -311,8 +322,13 @@ def main(argv=None) -> None:
   mjx_xla_flags()
   enable_compilation_cache()
   workdir = Path(args.workdir or f"runs/shape_control_{cfg.name}")
+  if args.no_bench and args.bench_only:
+    raise SystemExit("--no-bench and --bench-only exclude each other")
   results = evaluate(cfg, workdir, args.transformers, args.dynamics, args.tasks,
-                     bench=not args.no_bench)
+                     bench=not args.no_bench, episodes=not args.bench_only)
+  if args.bench_only:
+    print(f"wrote {workdir / 'shape_control_latency.json'}")
+    return
   for label, row in results["table"].items():
     print(f"{label}: ours {row['ours']}, paper {row['paper']}")
   print(f"wrote {workdir / 'shape_control.json'}")
