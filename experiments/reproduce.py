@@ -99,8 +99,17 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
   return record
 
 
-def _load(path: Path) -> dict | None:
-  return json.loads(path.read_text()) if path.exists() else None
+def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
+  """A stage's result and its folder relative to ``workdir`` ("" or ``stage_dir/``).
+
+  A run of this module keeps each stage in its folder; ``results/`` holds the same files
+  side by side (each from its own run), so the report reads either layout.
+  """
+  for rel in (f"{stage_dir}/", ""):
+    path = workdir / rel / name
+    if path.exists():
+      return json.loads(path.read_text()), rel
+  return None, ""
 
 
 def _fmt(x, spec=".3g") -> str:
@@ -122,7 +131,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
            f"Generated {utc_now()} by `python -m experiments.reproduce`. The resolved config "
            "is in [`config.json`](config.json).", ""]
-  col = _load(workdir / f"collect_{cfg.name}.json")
+  col, _ = _load(workdir, ".", f"collect_{cfg.name}.json")
   if col:
     d, t = col["dataset"], col["timing_s"]
     lines += ["## Data", "", _prov(col), "",
@@ -130,7 +139,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               f"({d['n_unstable']} unstable) in {t['total_wall_including_compile']:.1f} s, "
               f"compile {t['compile']:.1f} s.", "",
               f"![coverage](coverage_{cfg.name}.png)", ""]
-  tr = _load(workdir / "transformers" / "transformers.json")
+  tr, d = _load(workdir, "transformers", "transformers.json")
   if tr:
     lines += ["## Representation transformers (paper: Representation Transformers)", "",
               _prov(tr), "", "| model | ours | paper | inference (ms) | paper (ms) |",
@@ -141,8 +150,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
       lines.append(f"| {name} | {_fmt(ours)} | {_fmt(paper)} | "
                    f"{_fmt(m['inference']['default_device']['median_ms'])} | "
                    f"{_fmt(m['paper']['inference_ms'])} |")
-    lines += ["", "![cases](transformers/transformers_cases.png)", ""]
-  dy = _load(workdir / "dynamics" / "dynamics.json")
+    lines += ["", f"![cases]({d}transformers_cases.png)", ""]
+  dy, d = _load(workdir, "dynamics", "dynamics.json")
   if dy:
     lines += ["## Dynamics models (paper: Fig. 6 and 7)", "", _prov(dy), "",
               "| model | RMSE step 1 (mm) | step 20 (mm) | inference batch 1 (ms) |",
@@ -153,8 +162,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     lines += ["", "| ratio | ours | paper |", "| --- | --- | --- |"]
     for key, r in dy["ratios"].items():
       lines.append(f"| {key} | {_fmt(r['ours'])} | {r['paper']} |")
-    lines += ["", "![rmse](dynamics/dynamics_rmse.png) ![time](dynamics/dynamics_time.png)", ""]
-  sc = _load(workdir / "control" / "shape_control.json")
+    lines += ["", f"![rmse]({d}dynamics_rmse.png) ![time]({d}dynamics_time.png)", ""]
+  sc, d = _load(workdir, "control", "shape_control.json")
   if sc:
     lines += ["## Shape control (paper: Table I, Figs. 9 and 10)", "", _prov(sc), "",
               "| strategy | success large | success small | RMSE (mm) | paper large | "
@@ -175,21 +184,21 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
         lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
                      f"{_fmt(a['success_ci95'], '.2f')} | {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
                      f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
-    lines += ["", "![errors](control/shape_control_errors.png)",
-              "![snapshots](control/shape_control_snapshots.png)", ""]
-  sw = _load(workdir / "control" / "sweep_mpc.json")
+    lines += ["", f"![errors]({d}shape_control_errors.png)",
+              f"![snapshots]({d}shape_control_snapshots.png)", ""]
+  sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",
               f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite) in "
               f"{sw['timing']['wall_s']:.1f} s; the table is in "
-              "[`control/sweep_mpc.md`](control/sweep_mpc.md).", "",
-              "![sweep](control/sweep_mpc.png)", ""]
-  pp = _load(workdir / "control" / "ppo.json")
+              f"[`{d}sweep_mpc.md`]({d}sweep_mpc.md).", "",
+              f"![sweep]({d}sweep_mpc.png)", ""]
+  pp, d = _load(workdir, "control", "ppo.json")
   if pp:
     sps = pp["training"].get("env_steps_per_s")
     lines += ["## PPO baseline", "", _prov(pp), "",
               f"Training throughput: {_fmt(sps, '.0f')} environment steps/s.", "",
-              "![curve](control/ppo_curve.png)", ""]
+              f"![curve]({d}ppo_curve.png)", ""]
   return "\n".join(lines) + "\n"
 
 

@@ -233,8 +233,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
   settings = [strategy_setting(s, cfg.control) for s in labels]
   # Both suites in one batch: one compile, and the GPU sees all episodes at once.
   order = list(suites)
-  joined = tasks_lib.TaskSuite(
-      "all", **{f: np.concatenate([getattr(suites[n], f) for n in order]) for f in tasks_lib.ARRAYS})
+  joined = tasks_lib.join_suites(suites)
   latency = {}
   if bench:  # first: it needs no simulator, so it is there even if the episodes fail
     for label, setting in zip(labels, settings):

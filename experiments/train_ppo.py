@@ -33,12 +33,21 @@ from experiments.shape_control import PAPER_TABLE
 
 
 def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -> dict:
-  """Per-suite summaries (and per-task rows for the paper suite) of a policy."""
+  """Per-suite summaries (and per-task rows for the paper suite) of a policy.
+
+  Every suite's episodes run as one vmapped program (one compile of the 40-capsule
+  simulator, not one per suite size).
+  """
   run = jax.jit(jax.vmap(lambda s, t: run_policy_episode(
       sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench)))
-  results = {}
-  for name, suite in suites.items():
-    out = to_numpy(run(suite.start_states(sim), jnp.asarray(suite.target_keypoints)))
+  order = list(suites)
+  joined = tasks_lib.join_suites(suites)
+  every = to_numpy(run(joined.start_states(sim), jnp.asarray(joined.target_keypoints)))
+  results, start = {}, 0
+  for name in order:
+    suite = suites[name]
+    out = {k: v[start:start + len(suite)] for k, v in every.items()}
+    start += len(suite)
     m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                                 suite.start_keypoints, cfg.sim, cfg.control, out["unstable"])
     entry = metrics.summarise(m, suite.large)

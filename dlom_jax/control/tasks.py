@@ -71,6 +71,12 @@ class TaskSuite:
                                     self.start_keypoints, self.start_wrench)
 
 
+def join_suites(suites: dict[str, TaskSuite]) -> TaskSuite:
+  """The suites' tasks end to end, in the dict's order (to run them as one batch)."""
+  return TaskSuite("all", **{f: np.concatenate([getattr(s, f) for s in suites.values()])
+                             for f in ARRAYS})
+
+
 def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
                  min_extent: float = 0.8) -> np.ndarray:
   """Validates a target shape for the rod of ``cfg``; returns it as (K, 2) float32.
