@@ -290,7 +290,8 @@ class DynamicsConfig:
     self.train.validate("dynamics.train")
 
 
-STRATEGIES = ("hybrid", "p_mpc")
+# hybrid_anchored is ours: the hybrid strategy with the planner's end-point correction.
+STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -409,7 +410,7 @@ class PPOConfig:
 
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
-  """Simulator benchmark sizes."""
+  """Simulator and multi-device scaling benchmark sizes."""
 
   batch_sizes: tuple[int, ...] = (1, 16, 256, 1024, 4096)
   n_control_steps: int = 20
@@ -417,6 +418,16 @@ class BenchConfig:
   cpu_batch_sizes: tuple[int, ...] = (1, 16, 256)
   paper_trajectories: int = 3000
   paper_steps: int = 150
+  # experiments.bench_scaling: device counts (empty: 1, 2, 4, ... and all local devices;
+  # 1 is always added, as every efficiency is against it).
+  scaling_device_counts: tuple[int, ...] = ()
+  scaling_data_factor: int = 8  # collection: the preset's data.n_trajectories times this
+  scaling_task_factor: int = 1  # sweep: the suite's tasks repeated this many times at least
+  # Sweep: closed-loop segments (control.segment_steps each) run per device count, the
+  # first with the compile; 0 runs whole episodes. The per-step cost does not change
+  # along an episode, so a few segments give the steady state.
+  scaling_sweep_segments: int = 3
+  scaling_train_steps: int = 500  # training: steps of the warm-up chunk and of the timed one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -458,25 +469,28 @@ def _paper() -> Config:
 
 def _quick() -> Config:
   # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
-  # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch.
+  # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
+  # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
+  # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7),
       data=DataConfig(n_trajectories=256, n_steps=60, chunk_trajectories=128),
       transformers=TransformersConfig(
           vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
-          train=TrainConfig(steps=3_000, eval_every=500, val_samples=4_096)),
+          train=TrainConfig(steps=2_000, eval_every=500, val_samples=4_096)),
       dynamics=DynamicsConfig(
-          transformer_depth=2, eval_horizon=20, bench_calls=50,
-          train=TrainConfig(steps=1_500, eval_every=500, val_samples=2_048)),
+          latent=64, mlp_layers=2, transformer_depth=1, transformer_heads=4,
+          transformer_mlp_dim=128, eval_horizon=20, bench_calls=50,
+          train=TrainConfig(steps=1_000, batch_size=64, eval_every=500, val_samples=2_048)),
       control=ControlConfig(
-          n_steps=60, steps_per_waypoint=15, p_mpc_horizon=60, grad_steps=3, segment_steps=20,
-          sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 3), sweep_waypoints=(1, 4),
-          sweep_switch_tols=(0.03,), sweep_horizons=(15, 30), bench_batch_sizes=(1, 64),
-          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=20)),
-      ppo=PPOConfig(num_timesteps=200_000, num_envs=256, episode_length=60, unroll_length=10,
-                    batch_size=128, num_minibatches=8, hidden=(128, 128, 128), num_evals=5,
-                    num_eval_envs=64, task_pool=32),
+          n_steps=40, steps_per_waypoint=10, p_mpc_horizon=40, grad_steps=2, segment_steps=20,
+          sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
+          sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1, 32),
+          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10)),
+      ppo=PPOConfig(num_timesteps=100_000, num_envs=128, episode_length=40, unroll_length=10,
+                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=3,
+                    num_eval_envs=32, task_pool=32),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )

@@ -87,14 +87,16 @@ def check_models(models: Models, cfg: config_lib.Config) -> None:
 
 def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
                  suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
-                 resume: Path | None = None) -> tuple[dict, dict]:
+                 resume: Path | None = None, devices: list | None = None) -> tuple[dict, dict]:
   """Runs every setting on every task of ``suite`` in one program; returns (out, timing).
 
   The episodes advance ``control.segment_steps`` control steps per call of one compiled
   segment; with ``resume`` the run saves its state after each segment and picks up
-  from there when started again (a run may be cut short by a time limit).
+  from there when started again (a run may be cut short by a time limit). The tasks are
+  sharded over ``devices`` (default: all local devices) when their count divides by it.
   """
   cc = cfg.control
+  devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps, optimizer=cc.optimizer)
   starts = suite.start_states(env)
@@ -105,7 +107,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   t0 = time.perf_counter()
   out, seconds = run_episodes(program, starts, targets, hyper, resume=resume,
                               fingerprint=fingerprint, log=lambda msg: print(msg, flush=True),
-                              devices=jax.local_devices())
+                              devices=devices)
   t1 = time.perf_counter()
   if out["unstable"].any():  # failures of that episode, not of the benchmark
     bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
@@ -113,7 +115,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
           f"{bad[:10]}; they count as failures", flush=True)
   steady = seconds[1:]
   timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
-            "devices": [str(d) for d in jax.local_devices()],
+            "devices": [str(d) for d in devices],
             "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
             "segment_s": seconds, "resumed": resumed,
             "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps
@@ -204,7 +206,7 @@ def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg
     ax.plot(*suite.start_keypoints[b].T, "o-", color="0.6", lw=1, ms=2, label="start")
     for c, t in zip(colours, times):
       ax.plot(*out["keypoints"][s, b, t].T, "o-", color=c, lw=1.2, ms=2, label=f"step {t + 1}")
-    n_way = int(cfg.control.n_waypoints) if label == "hybrid" else 1
+    n_way = int(cfg.control.n_waypoints) if label.startswith("hybrid") else 1
     for w in out["waypoints"][s, b, :max(n_way - 1, 0)]:
       ax.plot(*w.T, ":", color="tab:orange", lw=1)
     ax.plot(*suite.target_keypoints[b].T, "k--", lw=1.5, label="target")

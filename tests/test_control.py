@@ -38,6 +38,29 @@ def test_planner_ends_on_the_target():
   assert np.linalg.norm(tipw - tip0) < np.linalg.norm(tip1 - tip0)
 
 
+def test_anchored_planner_runs_from_the_measured_shape_to_the_target():
+  env = DLOEnv(get_preset("paper").sim)
+  start, goal = env.reset(bend=1.5, forward=False), env.reset(bend=-2.5, forward=False)
+  p2ft, p_params = load_model(PRETRAINED / "p2ft")
+  f2pt, f_params = load_model(PRETRAINED / "f2pt")
+  plan = jax.jit(lambda anchor, n: plan_waypoints(
+      p2ft, p_params, f2pt, f_params, goal.keypoints, start.wrench, n, 8,
+      start=start.keypoints, anchor=anchor))
+  paper, anchored = np.asarray(plan(0.0, 4)), np.asarray(plan(1.0, 4))
+  np.testing.assert_allclose(paper, np.asarray(plan_waypoints(
+      p2ft, p_params, f2pt, f_params, goal.keypoints, start.wrench, 4, 8)), atol=1e-5)
+  np.testing.assert_array_equal(anchored[3:], np.broadcast_to(goal.keypoints, (5, 11, 2)))
+  # The correction is F2PT's residual at the two ends, interpolated like the wrenches.
+  ends = np.asarray(f2pt.predict(f_params, jnp.stack([
+      start.wrench, p2ft.predict(p_params, goal.keypoints.reshape(-1))]))).reshape(2, 11, 2)
+  frac = np.arange(1, 4)[:, None, None] / 4
+  fix = (1 - frac) * (np.asarray(start.keypoints) - ends[0]) + frac * (
+      np.asarray(goal.keypoints) - ends[1])
+  np.testing.assert_allclose(anchored[:3], paper[:3] + fix, atol=1e-5)
+  # One waypoint and no correction: with n = 1 both planners give the target alone.
+  np.testing.assert_array_equal(np.asarray(plan(1.0, 1)), np.asarray(plan(0.0, 1)))
+
+
 @pytest.fixture(scope="module")
 def problem(test_cfg):
   cfg = test_cfg.dynamics

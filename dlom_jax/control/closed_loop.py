@@ -36,6 +36,9 @@ class Hyper:
   steps_per_waypoint: jax.Array
   switch_tol: jax.Array  # () m, RMSE to the waypoint that moves on to the next
   n_waypoints: jax.Array  # () int32, waypoints in use (the last is the target)
+  # () in [0, 1]: the planner's end-point correction of F2PT (planner.plan_waypoints);
+  # read when the waypoints are planned, not by the loop.
+  anchor: jax.Array | float = 0.0
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:

@@ -4,6 +4,8 @@
   wrench, waypoints are interpolated in force space from the sensed wrench and F2PT
   maps them back to shapes (:func:`dlom_jax.control.planner.plan_waypoints`); the
   gradient MPC tracks them in turn, ``steps_per_waypoint`` steps each at most.
+* ``hybrid_anchored`` (ours): ``hybrid`` with the planner's end-point correction of
+  F2PT's error (``anchor``; see :mod:`dlom_jax.control.planner`).
 * ``p_mpc``: position-only MPC. The target is the only waypoint and the horizon is
   ``p_mpc_horizon`` (200 steps) from the start, shrinking.
 
@@ -45,17 +47,18 @@ class Setting:
   n_waypoints: int
   steps_per_waypoint: int
   switch_tol: float
+  anchor: float = 0.0  # the planner's end-point correction (0: the paper's planner)
 
 
 def strategy_setting(name: str, cc: ControlConfig) -> Setting:
   """The named strategy's setting under ``cc`` (hybrid or p_mpc)."""
-  if name == "hybrid":
+  if name in ("hybrid", "hybrid_anchored"):
     return Setting(name, cc.learning_rate, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
-                   cc.switch_tol)
+                   cc.switch_tol, anchor=float(name == "hybrid_anchored"))
   if name == "p_mpc":
     return Setting(name, cc.learning_rate, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0)
-  raise ValueError(f"strategy {name!r}: choose one of ('hybrid', 'p_mpc'); learned policies "
-                   "run through run_policy_episode")
+  raise ValueError(f"strategy {name!r}: choose one of ('hybrid', 'hybrid_anchored', 'p_mpc'); "
+                   "learned policies run through run_policy_episode")
 
 
 def stack_settings(settings: list[Setting]) -> Hyper:
@@ -65,7 +68,8 @@ def stack_settings(settings: list[Setting]) -> Hyper:
       grad_steps=jnp.asarray([s.grad_steps for s in settings], jnp.int32),
       steps_per_waypoint=jnp.asarray([s.steps_per_waypoint for s in settings], jnp.int32),
       switch_tol=jnp.asarray([s.switch_tol for s in settings], jnp.float32),
-      n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32))
+      n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32),
+      anchor=jnp.asarray([s.anchor for s in settings], jnp.float32))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,7 +114,8 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
 
   def init(start: State, target: jax.Array, hyper: Hyper):
     way = plan_waypoints(models.p2ft, models.p2ft_params, models.f2pt, models.f2pt_params,
-                         target, start.wrench, hyper.n_waypoints, max_way)
+                         target, start.wrench, hyper.n_waypoints, max_way,
+                         start=start.keypoints, anchor=hyper.anchor)
     return episode_init(models.dynamics, start, max_horizon), way
 
   def segment(carry, way: jax.Array, hyper: Hyper):
