@@ -1,5 +1,5 @@
 # Two commands do all the set-up on a fresh machine with only Python:
-#   make demo   # the main job (quick preset, CPU)
+#   make demo   # the main job: the whole pipeline on the quick preset (CPU)
 #   make test   # the test suite
 PYTHON ?= python3
 VENV ?= .venv
@@ -18,10 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m experiments.sim_demo --preset quick
-	$(PY) -m experiments.collect_data --preset quick --workdir runs/quick
-	$(PY) -m experiments.train_transformers --preset quick --workdir runs/quick/transformers \
-	  --dataset runs/quick/dataset
+	$(PY) -m experiments.reproduce --preset quick --workdir runs/quick
 
 # Two workers: XLA compiles one program per core, and compiling is most of the suite's time.
 # Whole files go to one worker, so a module's compiled fixtures are built once.

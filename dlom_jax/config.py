@@ -486,7 +486,7 @@ def _quick() -> Config:
       control=ControlConfig(
           n_steps=40, steps_per_waypoint=10, p_mpc_horizon=40, grad_steps=2, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
-          sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1, 32),
+          sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10)),
       ppo=PPOConfig(num_timesteps=100_000, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=3,

@@ -23,6 +23,7 @@ import os
 import statistics
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -146,7 +147,7 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
                 horizon: int, batch: int) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks."""
   cc = cfg.control
-  idx = np.arange(batch) % len(suite)
+  idx = np.arange(batch) % len(suite.start_keypoints)
   h = models.dynamics.history
   history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
   past = jnp.zeros((batch, h - 1, 3))
@@ -163,6 +164,16 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
   actions = jnp.zeros((batch, horizon, 3))
   return statistics.median(call_times_ms(fn, history, past, pose, targets, actions,
                                          calls=cc.bench_calls, budget_s=30.0, min_calls=3))
+
+
+def _arc_inputs(env: DLOEnv, n: int = 8) -> SimpleNamespace:
+  """Start and target shapes for timing the solve: settled arcs bent one way and the other."""
+  bends = np.linspace(0.5, 2.5, n)
+  starts = [env.reset(bend=b, forward=False) for b in bends]
+  goals = [env.reset(bend=-b, forward=False) for b in bends]
+  return SimpleNamespace(start_keypoints=np.stack([np.asarray(x.keypoints) for x in starts]),
+                         start_ee_pose=np.stack([np.asarray(x.ee_pose) for x in starts]),
+                         target_keypoints=np.stack([np.asarray(x.keypoints) for x in goals]))
 
 
 def plot_errors(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg, path: Path) -> None:
@@ -227,15 +238,18 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
-  suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
   t_dir, d_dir = default_model_dirs(cfg.name)
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
   check_models(models, cfg)
   labels = list(cfg.control.strategies)
   settings = [strategy_setting(s, cfg.control) for s in labels]
-  # Both suites in one batch: one compile, and the GPU sees all episodes at once.
-  order = list(suites)
-  joined = tasks_lib.join_suites(suites)
+  if episodes:
+    suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
+    # Both suites in one batch: one compile, and the GPU sees all episodes at once.
+    order = list(suites)
+    joined = tasks_lib.join_suites(suites)
+  else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
+    joined = _arc_inputs(env)
   latency = {}
   if bench:  # first: it needs no simulator, so it is there even if the episodes fail
     for label, setting in zip(labels, settings):
