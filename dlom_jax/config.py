@@ -423,9 +423,10 @@ class BenchConfig:
   scaling_device_counts: tuple[int, ...] = ()
   scaling_data_factor: int = 8  # collection: the preset's data.n_trajectories times this
   scaling_task_factor: int = 1  # sweep: the suite's tasks repeated this many times at least
-  # Sweep: closed-loop segments (control.segment_steps each) run per device count, the
-  # first with the compile; 0 runs whole episodes. The per-step cost does not change
-  # along an episode, so a few segments give the steady state.
+  # Sweep: closed-loop segments of control.segment_steps (shorter if the episode is too
+  # short for as many) run per device count, the first with the compile; 0 runs whole
+  # episodes. The per-step cost does not change along an episode, so a few segments give
+  # the steady state.
   scaling_sweep_segments: int = 3
   scaling_train_steps: int = 500  # training: steps of the warm-up chunk and of the timed one
 
@@ -472,6 +473,8 @@ def _quick() -> Config:
   # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
   # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
+  # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
+  # here it has only to show that the RL stage runs.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7),
@@ -488,8 +491,8 @@ def _quick() -> Config:
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10)),
-      ppo=PPOConfig(num_timesteps=100_000, num_envs=128, episode_length=40, unroll_length=10,
-                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=3,
+      ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
+                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=32, task_pool=32),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),

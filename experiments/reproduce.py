@@ -2,6 +2,7 @@
 
     python -m experiments.reproduce --preset paper|quick|test [--workdir DIR]
         [--stages collect,transformers,...] [any --section.field=value]
+    python -m experiments.reproduce --preset paper --workdir results --stages report
 
 Stages, in order: ``collect`` (the dataset), ``transformers`` (P2FT, F2PT and the
 alternatives), ``dynamics`` (the five dynamics models), ``prediction`` (their
@@ -12,7 +13,8 @@ extra) and ``report``. Each stage writes under DIR and is recorded in
 the same command resumes: finished stages are skipped, and the unfinished one picks up
 from its own checkpoints (dataset chunks, training checkpoints, closed-loop segments).
 ``DIR/REPORT.md`` sets every result beside the paper's, with the device, commit, date
-and config.
+and config. The second form draws the report alone over a folder that holds the result
+files of separate runs side by side, such as ``results/``.
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
                        "or delete it")
   cli.write_config(cfg, workdir)
   for stage in stages:
-    if stage in record["done"]:
+    if stage in record["done"] and stage != "report":  # the report is redrawn every time
       print(f"[{stage}] done at {record['done'][stage]['at']}, skipped", flush=True)
       continue
     print(f"[{stage}] running", flush=True)
@@ -129,8 +131,11 @@ def _prov(r: dict) -> str:
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
-           f"Generated {utc_now()} by `python -m experiments.reproduce`. The resolved config "
-           "is in [`config.json`](config.json).", ""]
+           f"Generated {utc_now()} by `python -m experiments.reproduce`. " + (
+               "The resolved config is in [`config.json`](config.json)."
+               if (workdir / "config.json").exists() else
+               "The results come from separate runs; each section names its command, commit, "
+               "device and date, and each run's config is in its JSON."), ""]
   col, _ = _load(workdir, ".", f"collect_{cfg.name}.json")
   if col:
     d, t = col["dataset"], col["timing_s"]
@@ -199,6 +204,14 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     lines += ["## PPO baseline", "", _prov(pp), "",
               f"Training throughput: {_fmt(sps, '.0f')} environment steps/s.", "",
               f"![curve]({d}ppo_curve.png)", ""]
+  missing = [what for what, r in (("data (collect)", col), ("transformers", tr),
+                                   ("dynamics models (prediction)", dy),
+                                   ("shape control (Table I)", sc), ("MPC sweep", sw),
+                                   ("PPO baseline", pp)) if r is None]
+  if missing:
+    lines += ["## Not in this report", "",
+              "No result file was found for: " + ", ".join(missing) + ". Run those stages "
+              "(`--stages ...`) to add them.", ""]
   return "\n".join(lines) + "\n"
 
 
@@ -217,6 +230,12 @@ def main(argv=None) -> None:
   if unknown:
     raise SystemExit(f"--stages: unknown {unknown}; choose from {','.join(STAGES)}")
   workdir = Path(args.workdir or f"runs/reproduce_{cfg.name}")
+  if stages == ("report",) and not (workdir / "stages.json").exists():
+    # A folder of results from separate runs (such as results/): only the report is drawn,
+    # and no stage record or config is written there.
+    atomic_write_text(workdir / "REPORT.md", report(cfg, workdir))
+    print(f"wrote {workdir / 'REPORT.md'}")
+    return
   try:
     reproduce(cfg, workdir, stages, progress=not args.no_progress)
   except StageError as e:

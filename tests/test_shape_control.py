@@ -1,6 +1,7 @@
 """The shape-control experiments run end to end on the test preset."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -35,13 +36,13 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
 
   results = json.loads((tmp_path / "control" / "shape_control.json").read_text())
   tc = cfg.control.tasks
-  for name in ("hybrid", "p_mpc"):
+  for name in ("hybrid", "p_mpc", "hybrid_anchored"):
     paper = results["suites"]["paper"]["strategies"][name]
     assert paper["all"]["n"] == tc.n_large + tc.n_small
     assert len(paper["tasks"]) == tc.n_large + tc.n_small
     assert 0.0 <= paper["all"]["success_rate"] <= 1.0
     assert results["suites"]["extended"]["strategies"][name]["all"]["n"] == tc.n_extended
-    assert results["table"][name]["paper"] is not None
+    assert (results["table"][name]["paper"] is not None) == (name != "hybrid_anchored")
   assert results["mpc_step_ms"]["hybrid_h3_b1"] > 0
   for f in ("shape_control.json", "shape_control_errors.png", "shape_control_snapshots.png",
             "shape_control_hybrid.gif", "shape_control_p_mpc.gif", "tasks.npz", "config.json"):
@@ -56,8 +57,16 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   assert np.isfinite(sweep["timing"]["wall_s"])
   report = (tmp_path / "REPORT.md").read_text()
   for section in ("## Data", "## Representation transformers", "## Shape control",
-                  "## MPC sweep", "| hybrid |", "commit `"):
+                  "## MPC sweep", "| hybrid |", "| hybrid_anchored |", "commit `"):
     assert section in report, section
+  assert "No result file was found for: dynamics models (prediction), PPO baseline." in report
+  # results/ keeps each run's files side by side; the report reads that layout too.
+  flat = tmp_path / "flat"
+  flat.mkdir()
+  shutil.copy(tmp_path / "control" / "shape_control.json", flat)
+  text = reproduce.report(cfg, flat)
+  assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
+  assert "## Data" not in text and "data (collect), transformers" in text
 
 
 def test_sweep_grid_skips_repeats_of_position_only_rows():

@@ -197,9 +197,10 @@ def make_eval(loss_fn: LossFn, batch_size: int = 1024) -> Callable[[Any, dict], 
   return jax.jit(evaluate)
 
 
-def _data_parallel_sharding(tc: TrainConfig):
-  """The batch's sharding over all local devices, or None (one device, or not asked for)."""
-  devices = jax.local_devices()
+def _data_parallel_sharding(tc: TrainConfig, devices: Optional[list] = None):
+  """The batch's sharding over ``devices`` (default: all local devices), or None (one
+  device, or not asked for)."""
+  devices = jax.local_devices() if devices is None else list(devices)
   if not tc.data_parallel or len(devices) < 2:
     return None
   if tc.batch_size % len(devices):
@@ -209,24 +210,62 @@ def _data_parallel_sharding(tc: TrainConfig):
   return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
 
+def initial_state(params: Any, tc: TrainConfig) -> TrainState:
+  """Step 0 of training ``params`` with the optimizer of ``tc``."""
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                    opt_state=optimizer(tc).init(params),
+                    best_val=jnp.asarray(jnp.inf, jnp.float32),
+                    best_step=jnp.asarray(-1, jnp.int32))
+
+
+def train_chunk_program(loss_fn: LossFn, tc: TrainConfig, n_train: int,
+                        devices: Optional[list] = None) -> Callable:
+  """``jit((state, data, n) -> (state, mean loss))``: n (static) training steps in ``lax.scan``.
+
+  ``data`` holds ``n_train`` samples (leading axis); step s draws its batch of
+  ``tc.batch_size`` and its noise from ``fold_in(key, s)``. The state is donated. With
+  ``tc.data_parallel`` the batch is split over ``devices`` (default: all local devices).
+  """
+  opt = optimizer(tc)
+  k_batch, k_noise = jax.random.split(jax.random.PRNGKey(tc.seed))
+  batch_sharding = _data_parallel_sharding(tc, devices)
+
+  def one_step(state: TrainState, data: dict):
+    idx = jax.random.randint(jax.random.fold_in(k_batch, state.step), (tc.batch_size,), 0,
+                             n_train)
+    batch = jax.tree_util.tree_map(lambda a: a[idx], data)
+    if batch_sharding is not None:
+      # Each device takes a slice of the batch; XLA sums the gradients across them.
+      batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
+    loss, grads = jax.value_and_grad(loss_fn)(state.params, batch,
+                                              jax.random.fold_in(k_noise, state.step))
+    updates, opt_state = opt.update(grads, state.opt_state, state.params)
+    return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
+                         opt_state=opt_state), loss
+
+  def chunk(state, data, n):
+    state, losses = jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=n)
+    return state, jnp.mean(losses)
+
+  return jax.jit(chunk, static_argnums=2, donate_argnums=0)
+
+
 def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: TrainConfig,
         workdir: str | Path, *, card: dict, progress: bool = True,
         stop_after_evals: Optional[int] = None, desc: str = "train",
-        val_loss_fn: Optional[LossFn] = None) -> FitResult:
+        val_loss_fn: Optional[LossFn] = None, devices: Optional[list] = None) -> FitResult:
   """Trains ``params`` on ``loss_fn``, resuming from ``workdir`` if it holds a checkpoint.
 
   ``card`` (JSON-able) is stored beside the checkpoints and must match on resume.
   ``val_loss_fn`` (default ``loss_fn``) scores the validation set, e.g. without the
   training noise. ``stop_after_evals`` stops after that many evaluations (to test
-  resuming).
+  resuming). ``devices`` (default: all local devices) are those ``tc.data_parallel``
+  splits the batch over.
   """
   workdir = Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   write_card(workdir, card)
-  opt = optimizer(tc)
-  state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt.init(params),
-                     best_val=jnp.asarray(jnp.inf, jnp.float32),
-                     best_step=jnp.asarray(-1, jnp.int32))
+  state = initial_state(params, tc)
   latest, best = _managers(workdir)
   resumed_from = None
   best_params = params
@@ -247,30 +286,8 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
   val_data = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[np.sort(pick)]),
                                     val_data)
   evaluate = make_eval(val_loss_fn or loss_fn)
-  base = jax.random.PRNGKey(tc.seed)
-  k_batch, k_noise = jax.random.split(base)
   schedule = learning_rate(tc)
-
-  batch_sharding = _data_parallel_sharding(tc)
-
-  def one_step(state: TrainState, data: dict):
-    idx = jax.random.randint(jax.random.fold_in(k_batch, state.step), (tc.batch_size,), 0,
-                             n_train)
-    batch = jax.tree_util.tree_map(lambda a: a[idx], data)
-    if batch_sharding is not None:
-      # Each device takes a slice of the batch; XLA sums the gradients across them.
-      batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
-    loss, grads = jax.value_and_grad(loss_fn)(state.params, batch,
-                                              jax.random.fold_in(k_noise, state.step))
-    updates, opt_state = opt.update(grads, state.opt_state, state.params)
-    return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
-                         opt_state=opt_state), loss
-
-  def chunk(state, data, n):
-    state, losses = jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=n)
-    return state, jnp.mean(losses)
-
-  train_chunk = jax.jit(chunk, static_argnums=2, donate_argnums=0)
+  train_chunk = train_chunk_program(loss_fn, tc, n_train, devices)
 
   from tqdm.auto import tqdm
 
