@@ -235,6 +235,8 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
   ``bench=False`` keeps an earlier call's latency; ``episodes=False`` measures only the
   latency (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
   """
+  if not (bench or episodes):
+    raise ValueError("bench=False with episodes=False leaves nothing to run")
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
