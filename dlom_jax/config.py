@@ -430,6 +430,12 @@ class BenchConfig:
   scaling_sweep_segments: int = 3
   scaling_train_steps: int = 500  # training: steps of the warm-up chunk and of the timed one
 
+  def validate(self) -> None:
+    for name in ("scaling_data_factor", "scaling_task_factor", "scaling_train_steps"):
+      _check(getattr(self, name) >= 1, f"bench.{name}", getattr(self, name), "must be positive")
+    _check(self.scaling_sweep_segments >= 0, "bench.scaling_sweep_segments",
+           self.scaling_sweep_segments, "must be non-negative")
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -452,6 +458,7 @@ class Config:
     self.dynamics.validate()
     self.control.validate()
     self.ppo.validate()
+    self.bench.validate()
     return self
 
 

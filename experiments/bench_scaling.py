@@ -298,12 +298,7 @@ def bench_scaling(cfg: config_lib.Config, workdir: str | Path, parts=PARTS,
   unknown = set(parts) - set(PARTS)
   if unknown or not parts:
     raise ValueError(f"parts {sorted(unknown) or 'none'}: choose from {PARTS}")
-  for name in ("scaling_data_factor", "scaling_task_factor", "scaling_train_steps"):
-    if getattr(cfg.bench, name) < 1:
-      raise ValueError(f"bench.{name}={getattr(cfg.bench, name)}: must be positive")
-  if cfg.bench.scaling_sweep_segments < 0:
-    raise ValueError(f"bench.scaling_sweep_segments={cfg.bench.scaling_sweep_segments}: "
-                     "must be non-negative")
+  cfg.bench.validate()  # also checked by cli.parse; a config built in code may skip that
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   devices = jax.local_devices()

@@ -248,7 +248,6 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
   if episodes:
     suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
     # Both suites in one batch: one compile, and the GPU sees all episodes at once.
-    order = list(suites)
     joined = tasks_lib.join_suites(suites)
   else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
     joined = _arc_inputs(env)
@@ -279,12 +278,9 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                         "dynamics": str(dynamics_dir or d_dir)},
              "timing": timing, "mpc_step_ms": latency,
              "control_period_ms": 1e3 * cfg.sim.control_dt, "suites": {}, "table": {}}
-  start = 0
-  for name in order:
-    n = len(suites[name])
-    sl = slice(start, start + n)
-    start += n
+  for name, sl in tasks_lib.suite_slices(suites).items():
     suite = suites[name]
+    n = len(suite)
     entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
     for s, label in enumerate(labels):
       ms = {k: v[s, sl] for k, v in m.items()}

@@ -40,14 +40,12 @@ def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -
   """
   run = jax.jit(jax.vmap(lambda s, t: run_policy_episode(
       sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench)))
-  order = list(suites)
   joined = tasks_lib.join_suites(suites)
   every = to_numpy(run(joined.start_states(sim), jnp.asarray(joined.target_keypoints)))
-  results, start = {}, 0
-  for name in order:
+  results = {}
+  for name, sl in tasks_lib.suite_slices(suites).items():
     suite = suites[name]
-    out = {k: v[start:start + len(suite)] for k, v in every.items()}
-    start += len(suite)
+    out = {k: v[sl] for k, v in every.items()}
     m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                                 suite.start_keypoints, cfg.sim, cfg.control, out["unstable"])
     entry = metrics.summarise(m, suite.large)

@@ -49,3 +49,12 @@ def test_derived_physics():
   assert sim.bending_stiffness == pytest.approx(0.012272, rel=1e-4)
   assert sim.relaxation_time == pytest.approx(4.074, rel=1e-3)
   assert sim.n_substeps == 10
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--bench.scaling_data_factor=0"], "bench.scaling_data_factor=0: must be positive"),
+    (["--bench.scaling_sweep_segments=-1"], "bench.scaling_sweep_segments=-1: must be non-neg"),
+])
+def test_impossible_scaling_benchmark_is_refused(args, needle):
+  with pytest.raises(ConfigError, match=needle):
+    config.apply_overrides(config.get_preset("paper"), args).validate()

@@ -77,6 +77,15 @@ def join_suites(suites: dict[str, TaskSuite]) -> TaskSuite:
                              for f in ARRAYS})
 
 
+def suite_slices(suites: dict[str, TaskSuite]) -> dict[str, slice]:
+  """Where each suite's tasks lie in :func:`join_suites` (name -> slice of the task axis)."""
+  out, start = {}, 0
+  for name, suite in suites.items():
+    out[name] = slice(start, start + len(suite))
+    start += len(suite)
+  return out
+
+
 def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
                  min_extent: float = 0.8) -> np.ndarray:
   """Validates a target shape for the rod of ``cfg``; returns it as (K, 2) float32.
