@@ -60,7 +60,9 @@ DEFINITIONS = {
                    "[tasks.small_min_rmse, tasks.small_max_rmse] (see dlom_jax.control.tasks)",
     "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
     "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
-                   "steps through a rollout of the horizon) for the given number of tasks",
+                   "steps through a rollout of the horizon) for the given number of tasks "
+                   "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
+                   "in the backward pass",
 }
 
 
@@ -144,8 +146,12 @@ def _fingerprint(settings, suite, cfg, models) -> str:
 
 
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
-                horizon: int, batch: int) -> float:
-  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks."""
+                horizon: int, batch: int, remat: bool = True) -> float:
+  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks.
+
+  ``remat=False`` keeps the rollout's activations for the backward pass instead of
+  recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``).
+  """
   cc = cfg.control
   idx = np.arange(batch) % len(suite.start_keypoints)
   h = models.dynamics.history
@@ -158,7 +164,8 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
   def solve(hist, pa, po, tgt, actions):
     return optimise_actions(models.dynamics, models.dynamics_params, hist, pa, po, actions, tgt,
                             jnp.asarray(horizon), jnp.asarray(cc.learning_rate),
-                            jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer)[0]
+                            jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer,
+                            remat=remat)[0]
 
   fn = jax.jit(jax.vmap(solve))
   actions = jnp.zeros((batch, horizon, 3))
@@ -257,9 +264,11 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
       if label not in cfg.control.bench_strategies:
         continue
       for b in cfg.control.bench_batch_sizes:
-        latency[f"{label}_h{setting.steps_per_waypoint}_b{b}"] = mpc_latency(
-            models, cfg, joined, setting.steps_per_waypoint, b)
-        print(f"MPC solve, {label}, {b} task(s): {list(latency.values())[-1]:.1f} ms", flush=True)
+        # One task's activations fit; batches need the rematerialised backward pass.
+        for remat in (True, False) if b == 1 else (True,):
+          key = f"{label}_h{setting.steps_per_waypoint}_b{b}" + ("" if remat else "_no_remat")
+          latency[key] = mpc_latency(models, cfg, joined, setting.steps_per_waypoint, b, remat)
+          print(f"MPC solve, {key}: {latency[key]:.1f} ms", flush=True)
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,
                 "grad_steps": cfg.control.grad_steps,

@@ -25,12 +25,12 @@ OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax
 
 def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
                 ee_pose: jax.Array, actions: jax.Array, target: jax.Array,
-                horizon: jax.Array) -> jax.Array:
+                horizon: jax.Array, remat: bool = True) -> jax.Array:
   """|X̂_horizon - X^d|² after the first ``horizon`` of ``actions`` (T_max, 3).
 
   Actions after the horizon do not reach the state it reads, so their gradient is zero.
   """
-  traj = model.rollout(params, history, past_actions, ee_pose, actions)
+  traj = model.rollout(params, history, past_actions, ee_pose, actions, remat=remat)
   final = jax.lax.dynamic_index_in_dim(traj, horizon - 1, keepdims=False)
   return jnp.sum(jnp.square(final - target))
 
@@ -39,17 +39,19 @@ def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
                      past_actions: jax.Array, ee_pose: jax.Array, actions: jax.Array,
                      target: jax.Array, horizon: jax.Array, learning_rate: jax.Array,
                      n_steps: jax.Array, u_max: jax.Array, max_steps: int,
-                     optimizer: str = "sgd") -> tuple[jax.Array, jax.Array]:
+                     optimizer: str = "sgd", remat: bool = True) -> tuple[jax.Array, jax.Array]:
   """Improves ``actions`` (T_max, 3) by ``n_steps`` (<= max_steps) projected gradient steps.
 
   Returns (actions, the shape error before the last update). ``optimizer`` names an
-  optax optimizer in OPTIMIZERS; the paper uses SGD.
+  optax optimizer in OPTIMIZERS; the paper uses SGD. ``remat``: see
+  :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
   """
   if optimizer not in OPTIMIZERS:
     raise ValueError(f"optimizer {optimizer!r}: choose one of {sorted(OPTIMIZERS)}")
   opt = OPTIMIZERS[optimizer](learning_rate)
   loss_and_grad = jax.value_and_grad(
-      lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon))
+      lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon,
+                            remat))
 
   def body(i, carry):
     u, state, _ = carry

@@ -107,7 +107,9 @@ class GraphDynamics(nn.Module):
       for _ in range(self.gru_layers):
         cell = nn.GRUCell(self.latent, kernel_init=KERNEL_INIT,
                           recurrent_kernel_init=KERNEL_INIT, bias_init=BIAS_INIT)
-        h = nn.RNN(cell)(h)
+        # Unrolled over the H (a few) states: no loop nested in the rollout's scan, whose
+        # per-iteration overhead dominates a step of this small network on a GPU.
+        h = nn.RNN(cell, unroll=h.shape[1])(h)
       props = h[:, -1]
     else:
       props = MLP(hidden, self.latent)(history.reshape(history.shape[0], -1))
@@ -228,16 +230,16 @@ class DynamicsModel:
     return jnp.mean(jnp.square((pred - target)[:, 1:] / self.stats.step_std))
 
   def rollout(self, params: Any, keypoints: jax.Array, past_actions: jax.Array,
-              ee_pose: jax.Array, actions: jax.Array) -> jax.Array:
+              ee_pose: jax.Array, actions: jax.Array, remat: bool = True) -> jax.Array:
     """Open-loop prediction (T, K, 2) under ``actions`` (T, 3), in ``lax.scan``.
 
     keypoints (H, K, 2) the history, past_actions (H - 1, 3) the actions between them,
     ee_pose (3,) now. The end-effector pose advances by u * dt. Differentiable in
-    ``actions`` (the MPC's decision variable). Each step is rematerialised in the
-    backward pass: the graph network's edge activations would otherwise take about
-    1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step horizon.
+    ``actions`` (the MPC's decision variable). With ``remat`` each step is
+    rematerialised in the backward pass: the graph network's edge activations would
+    otherwise take about 1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step
+    horizon. A single task can afford them and save the recomputed forward pass.
     """
-    @jax.checkpoint
     def step(carry, u):
       kp, past, pose = carry
       acts = jnp.concatenate([past, u[None]])
@@ -245,6 +247,7 @@ class DynamicsModel:
       carry = (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], pose + u * self.dt)
       return carry, nxt
 
+    step = jax.checkpoint(step) if remat else step
     _, traj = jax.lax.scan(step, (keypoints, past_actions, ee_pose), actions)
     return traj
 
