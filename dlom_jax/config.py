@@ -308,6 +308,11 @@ class TasksConfig:
   small_min_rmse: float = 0.015
   small_max_rmse: float = 0.05
   small_move: tuple[float, float, float] = (0.04, 0.04, 0.15)  # m, m, rad: neighbour poses
+  # Feasible in the episode: moving the gripper straight from the start pose to the
+  # target's at u_max takes at most this many control steps (0: no limit). Half of the
+  # paper's 200 leaves the rest for the rod's path; without it a tenth of the large pairs
+  # could not be done in 200 steps by any strategy.
+  max_travel_steps: int = 100
 
   def validate(self) -> None:
     _check(self.pool >= 2, "control.tasks.pool", self.pool, "need at least 2 equilibria")
@@ -316,6 +321,8 @@ class TasksConfig:
            "need 0 < small_min_rmse <= small_max_rmse < large_min_rmse")
     _check(0.0 <= self.extended_small_fraction <= 1.0, "control.tasks.extended_small_fraction",
            self.extended_small_fraction, "must lie in [0, 1]")
+    _check(self.max_travel_steps >= 0, "control.tasks.max_travel_steps", self.max_travel_steps,
+           "must be >= 0 (0: no limit)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,6 +378,9 @@ class ControlConfig:
            "choose sgd, adam or momentum")
     _check(self.sweep_suite in ("paper", "extended"), "control.sweep_suite", self.sweep_suite,
            "choose paper or extended")
+    _check(self.tasks.max_travel_steps <= self.n_steps, "control.tasks.max_travel_steps",
+           self.tasks.max_travel_steps, f"must not exceed control.n_steps={self.n_steps}, "
+           "or some tasks could not be done within an episode")
     self.tasks.validate()
 
 
@@ -481,7 +491,8 @@ def _quick() -> Config:
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
   # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
   # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
-  # here it has only to show that the RL stage runs.
+  # here it has only to show that the RL stage runs. The 40-step episodes are too short
+  # for any large task (its drawn ones need 41 to 310 gripper steps), so none is filtered.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7),
@@ -497,7 +508,7 @@ def _quick() -> Config:
           n_steps=40, steps_per_waypoint=10, p_mpc_horizon=40, grad_steps=2, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
-          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10)),
+          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=32, task_pool=32),
@@ -528,7 +539,7 @@ def _test() -> Config:
           sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),
           bench_calls=2,
           tasks=TasksConfig(pool=8, n_large=2, n_small=1, n_extended=4,
-                            small_max_rmse=0.08, large_min_rmse=0.1)),
+                            small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
                     hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),

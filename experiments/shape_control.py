@@ -7,10 +7,11 @@ Draws (or loads) the task suites (``dlom_jax.control.tasks``), loads P2FT and F2
 from ``--transformers`` and the dynamics model from ``--dynamics`` (defaults: the
 committed ``pretrained/`` models for the paper preset, ``runs/<preset>/...`` for the
 others), and runs every strategy of ``control.strategies`` on every task of both
-suites as one jitted program in the MJX simulator. Writes ``DIR/shape_control.json``
-(Table I beside the paper's, the extended suite with 95% intervals, per-task rows,
-wall times and the MPC's per-step latency), ``DIR/shape_control_errors.png`` (RMSE
-over time, as Fig. 9), ``DIR/shape_control_snapshots.png`` (as Fig. 10) and an animation
+suites in the MJX simulator, as one jitted program per MPC horizon. Writes
+``DIR/shape_control.json`` (Table I beside the paper's, the extended suite with 95%
+intervals, per-task rows, wall times and the MPC's per-step latency),
+``DIR/shape_control_errors.png`` (RMSE over time, as Fig. 9),
+``DIR/shape_control_snapshots.png`` (as Fig. 10) and an animation
 ``DIR/shape_control_<strategy>.gif`` of the snapshot task for each strategy.
 """
 
@@ -58,6 +59,9 @@ DEFINITIONS = {
                        "(see dlom_jax.control.metrics)",
     "large/small": "keypoint RMSE from start to target >= tasks.large_min_rmse, or within "
                    "[tasks.small_min_rmse, tasks.small_max_rmse] (see dlom_jax.control.tasks)",
+    "travel_steps": "control steps the gripper needs to move straight from the start pose to "
+                    "the target's at u_max (a lower bound for any strategy); every task has at "
+                    "most tasks.max_travel_steps",
     "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
     "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
                    "steps through a rollout of the horizon) for the given number of tasks "
@@ -129,6 +133,40 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   if resume is not None:
     resume.unlink(missing_ok=True)
   return out, timing
+
+
+def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
+                   suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
+                   resume_stem: Path | None = None) -> tuple[dict, dict]:
+  """:func:`run_settings` once per horizon (``steps_per_waypoint``), merged in the order of
+  ``settings``; returns (out, timing).
+
+  One program rolls every setting's model out over the longest horizon among them, so
+  the 50-step Hybrid batched with the 200-step P-MPC would pay for 200 steps; a program
+  per horizon costs one more compile instead. Each group resumes from its own file,
+  ``<resume_stem>_h<horizon>.resume.npz``. Waypoint arrays are padded to the most
+  waypoints with the last one (the target).
+  """
+  groups: dict[int, list[int]] = {}
+  for i, setting in enumerate(settings):
+    groups.setdefault(setting.steps_per_waypoint, []).append(i)
+  outs, timing = [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
+  for h, idx in sorted(groups.items()):
+    resume = None if resume_stem is None else resume_stem.with_name(
+        f"{resume_stem.name}_h{h}.resume.npz")
+    out, t = run_settings(env, models, [settings[i] for i in idx], suite, cfg, resume)
+    outs.append(out)
+    timing["programs"][f"h{h}"] = {"settings": [settings[i].label for i in idx], **t}
+    timing["wall_s"] += t["wall_s"]
+    timing["episodes"] += t["episodes"]
+  n_way = max(o["waypoints"].shape[2] for o in outs)
+  for o in outs:
+    pad = n_way - o["waypoints"].shape[2]
+    if pad:
+      o["waypoints"] = np.concatenate([o["waypoints"]] + [o["waypoints"][:, :, -1:]] * pad, 2)
+  order = np.argsort([i for idx in (groups[h] for h in sorted(groups)) for i in idx])
+  merged = {k: np.concatenate([o[k] for o in outs], axis=0)[order] for k in outs[0]}
+  return merged, timing
 
 
 def _fingerprint(settings, suite, cfg, models) -> str:
@@ -278,7 +316,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
       return {"mpc_step_ms": latency}
   elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
     latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
-  out, timing = run_settings(env, models, settings, joined, cfg, workdir / "episodes.resume.npz")
+  out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
@@ -295,8 +333,10 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
       ms = {k: v[s, sl] for k, v in m.items()}
       entry["strategies"][label] = metrics.summarise(ms, suite.large)
       if name == "paper":
+        travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
         entry["strategies"][label]["tasks"] = [
             {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
+             "travel_steps": int(travel[b]),
              **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
                 else v[b].item() for k, v in ms.items()},
              "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}

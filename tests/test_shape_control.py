@@ -47,7 +47,11 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   for f in ("shape_control.json", "shape_control_errors.png", "shape_control_snapshots.png",
             "shape_control_hybrid.gif", "shape_control_p_mpc.gif", "tasks.npz", "config.json"):
     assert (tmp_path / "control" / f).exists(), f
-  assert not (tmp_path / "control" / "episodes.resume.npz").exists()  # removed once done
+  assert not list((tmp_path / "control").glob("*.resume.npz"))  # removed once done
+  # One program per horizon: Hybrid's 3 steps, P-MPC's 6.
+  programs = results["timing"]["programs"]
+  assert programs["h3"]["settings"] == ["hybrid", "hybrid_anchored"]
+  assert programs["h6"]["settings"] == ["p_mpc"]
 
   sweep = json.loads((tmp_path / "control" / "sweep_mpc.json").read_text())
   assert sweep["n_settings"] == len(sweep_mpc.grid(cfg.control)) == len(sweep["rows"])
@@ -67,6 +71,31 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   text = reproduce.report(cfg, flat)
   assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
   assert "## Data" not in text and "data (collect), transformers" in text
+
+
+def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_path):
+  from dlom_jax.control.strategies import Setting
+  from experiments import shape_control
+  calls = []
+
+  def fake_run(env, models, settings, suite, cfg, resume=None, devices=None):
+    calls.append(([s.label for s in settings], resume.name))
+    n, b, t = len(settings), 2, 4
+    tag = np.asarray([s.learning_rate for s in settings])
+    way = np.stack([np.full((b, max(x.n_waypoints for x in settings), 1, 2), i) for i in range(n)])
+    return ({"rmse": np.broadcast_to(tag[:, None, None], (n, b, t)).copy(), "waypoints": way,
+             "unstable": np.zeros((n, b), bool)},
+            {"wall_s": 1.0, "episodes": n * b})
+  monkeypatch.setattr(shape_control, "run_settings", fake_run)
+  settings = [Setting("a", 1.0, 1, 1, 200, 0.0), Setting("b", 2.0, 1, 4, 50, 0.03),
+              Setting("c", 3.0, 1, 1, 200, 0.0), Setting("d", 4.0, 1, 2, 50, 0.03)]
+  out, timing = shape_control.run_by_horizon(None, None, settings, None, None,
+                                             tmp_path / "episodes")
+  assert calls == [(["b", "d"], "episodes_h50.resume.npz"),
+                   (["a", "c"], "episodes_h200.resume.npz")]
+  np.testing.assert_array_equal(out["rmse"][:, 0, 0], [1.0, 2.0, 3.0, 4.0])
+  assert out["waypoints"].shape == (4, 2, 4, 1, 2)  # padded to the most waypoints
+  assert timing["wall_s"] == 2.0 and timing["episodes"] == 8
 
 
 def test_sweep_grid_skips_repeats_of_position_only_rows():

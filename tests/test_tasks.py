@@ -5,8 +5,9 @@ import pytest
 
 from dlom_jax.config import apply_overrides, get_preset
 from dlom_jax.control import metrics
+from dlom_jax.config import ConfigError
 from dlom_jax.control.tasks import (TaskError, check_target, load_suites, make_suites,
-                                    save_suites)
+                                    save_suites, travel_steps)
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,27 @@ def test_suites_are_deterministic_and_classed_by_their_bounds(env, test_cfg, sui
   again = make_suites(env, test_cfg)["paper"]
   np.testing.assert_array_equal(again.target_keypoints, paper.target_keypoints)
   np.testing.assert_array_equal(again.start_qpos, paper.start_qpos)
+
+
+def test_travel_steps_bound_every_task(env, test_cfg, suites):
+  sim = test_cfg.sim  # u_max * dt: 5 mm, 5 mm and 0.02 rad per control step
+  assert travel_steps([0, 0, 0], [0.05, -0.02, 0.1], sim) == 10
+  assert travel_steps([0.1, 0, 0.2], [0.1, 0, -0.1], sim) == 15  # the angle is not wrapped
+  np.testing.assert_array_equal(travel_steps(np.zeros((2, 3)), [[0.0051, 0, 0], [0, 0, 0]], sim),
+                                [2, 0])
+  # The test preset draws no limit; 220 steps drops the two pairs beyond it (256 and 310).
+  unlimited = np.concatenate([travel_steps(s.start_ee_pose, s.target_ee_pose, sim)
+                              for s in suites.values()])
+  assert unlimited.max() > 220
+  cfg = apply_overrides(test_cfg, ["--control.n_steps=300",
+                                   "--control.tasks.max_travel_steps=220"]).validate()
+  for s in make_suites(env, cfg).values():
+    assert (travel_steps(s.start_ee_pose, s.target_ee_pose, sim) <= 220).all()
+  tight = apply_overrides(cfg, ["--control.tasks.max_travel_steps=150"]).validate()
+  with pytest.raises(TaskError, match="max_travel_steps"):
+    make_suites(env, tight)
+  with pytest.raises(ConfigError, match="max_travel_steps=400"):
+    apply_overrides(cfg, ["--control.tasks.max_travel_steps=400"]).validate()
 
 
 def test_start_states_rebuild_the_equilibria(env, jit_step, suites):

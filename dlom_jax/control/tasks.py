@@ -13,6 +13,10 @@ shapes are (RMSE over the keypoints, the paper's metric):
 * **small** deformation: ``tasks.small_min_rmse`` <= RMSE <= ``tasks.small_max_rmse``
   (0.015 to 0.05 m): already near the goal, yet not within the 0.01 m success band.
 
+Every task can be done within an episode: moving the gripper straight from the start
+pose to the target's at u_max takes at most ``tasks.max_travel_steps`` control steps
+(100, half of the paper's 200; :func:`travel_steps`).
+
 The ``paper`` suite has the paper's 8 large and 2 small tasks; the ``extended`` suite
 (100 by default, a fifth of them small) uses other pairs, for statistics. A suite is
 saved as one ``.npz`` holding the shapes, wrenches, poses and the simulator state at
@@ -117,6 +121,24 @@ def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
   return arr.astype(np.float32)
 
 
+def travel_steps(start_pose: Any, target_pose: Any, cfg: SimConfig) -> np.ndarray:
+  """(...,) control steps the gripper needs from ``start_pose`` to ``target_pose`` (..., 3)
+  at u_max, each axis at its own limit: a lower bound on any strategy's episode.
+
+  The angle is not wrapped: turning the gripper through a full turn winds the rod.
+  """
+  move = np.abs(np.asarray(target_pose, np.float64) - np.asarray(start_pose, np.float64))
+  per_step = np.asarray(cfg.u_max, np.float64) * cfg.control_dt
+  return np.ceil(np.max(move / per_step, axis=-1) - 1e-9).astype(np.int64)
+
+
+def feasible(start_pose: Any, target_pose: Any, cfg: Config) -> np.ndarray:
+  """(...,) bool: the pair's gripper move fits ``control.tasks.max_travel_steps`` (0: any)."""
+  limit = cfg.control.tasks.max_travel_steps
+  steps = travel_steps(start_pose, target_pose, cfg.sim)
+  return steps <= limit if limit else np.ones(steps.shape, bool)
+
+
 def _rmse_matrix(shapes: np.ndarray) -> np.ndarray:
   d = shapes[:, None] - shapes[None]
   return np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=-1))
@@ -156,7 +178,9 @@ def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
   n = tc.pool
   cand = [(a, b) for a in range(n) for b in range(n) if a != b]  # base to base
   cand += [(a, a + n) for a in range(n)] + [(a + n, a) for a in range(n)]  # base and neighbour
-  cand = [(a, b) for a, b in cand if ok[a] and ok[b]]
+  pose = pool["ee_pose"]
+  fits = feasible(pose[:, None], pose[None], cfg)
+  cand = [(a, b) for a, b in cand if ok[a] and ok[b] and fits[a, b]]
   i, j = (np.array([c[0] for c in cand], int), np.array([c[1] for c in cand], int))
   r = rmse_all[i, j]
   large = r >= tc.large_min_rmse
@@ -171,7 +195,7 @@ def make_suites(env: DLOEnv, cfg: Config) -> dict[str, TaskSuite]:
     raise TaskError(
         f"tasks.pool={tc.pool} gives {len(large_pairs)} large and {len(small_pairs)} small "
         f"pairs; the suites need {need_large} and {need_small}: raise tasks.pool or relax "
-        "the RMSE bounds")
+        "the RMSE bounds or tasks.max_travel_steps")
   picks = {"paper": large_pairs[:tc.n_large] + small_pairs[:tc.n_small],
            "extended": large_pairs[tc.n_large:need_large] + small_pairs[tc.n_small:need_small]}
   qpos, qvel, pose, wrench = pool["qpos"], pool["qvel"], pool["ee_pose"], pool["wrench"]

@@ -2,7 +2,8 @@
 
 Each episode starts at a settled shape and aims at another, both drawn from a pool of
 equilibria made by the task suites' generator (:func:`dlom_jax.control.tasks.draw_equilibria`)
-under a seed of its own, so the evaluation suites stay held out. The observation is
+under a seed of its own, so the evaluation suites stay held out; like the suites' tasks,
+the pairs are those the gripper can travel within ``tasks.max_travel_steps``. The observation is
 goal-conditioned, [keypoints (2K), target keypoints (2K), wrench (3, optional)]
 (:func:`dlom_jax.control.strategies.policy_observation`); the action in [-1, 1]^3 is
 scaled to ±u_max; the reward is the negative keypoint RMSE to the target (m), as in the
@@ -28,17 +29,29 @@ def observation_size(n_keypoints: int, include_wrench: bool) -> int:
 
 
 class ShapeControlEnv(Env):
-  """Random (start, target) pairs from ``pool`` (arrays from ``draw_equilibria``)."""
+  """Random (start, target) pairs from ``pool`` (arrays from ``draw_equilibria``).
+
+  ``pairs`` (P, 2) lists the allowed (start, target) indices into the pool's usable
+  (``ok``) equilibria; by default every ordered pair of distinct ones.
+  """
 
   def __init__(self, sim: DLOEnv, pool: dict, *, include_wrench: bool = True,
-               success_tol: float = 0.01):
+               success_tol: float = 0.01, pairs: np.ndarray | None = None):
     ok = np.asarray(pool["ok"], bool)
-    if ok.sum() < 2:
-      raise ValueError(f"the task pool has {int(ok.sum())} usable equilibria; need at least 2")
+    n = int(ok.sum())
+    if n < 2:
+      raise ValueError(f"the task pool has {n} usable equilibria; need at least 2")
+    if pairs is None:
+      pairs = np.argwhere(~np.eye(n, dtype=bool))
+    pairs = np.asarray(pairs)
+    if pairs.ndim != 2 or pairs.shape[1] != 2 or not len(pairs):
+      raise ValueError(f"pairs of shape {pairs.shape}: expected (P >= 1, 2) pool indices")
+    if pairs.min() < 0 or pairs.max() >= n or (pairs[:, 0] == pairs[:, 1]).any():
+      raise ValueError(f"pairs must index two different ones of the {n} usable equilibria")
     self.sim = sim
     self.pool = {k: jnp.asarray(np.asarray(pool[k])[ok])
                  for k in ("qpos", "qvel", "ee_pose", "keypoints", "wrench")}
-    self.n_pool = int(ok.sum())
+    self.pairs = jnp.asarray(pairs, jnp.int32)
     self.include_wrench = include_wrench
     self.success_tol = success_tol
     self.u_max = jnp.asarray(sim.cfg.u_max, jnp.float32)
@@ -47,10 +60,7 @@ class ShapeControlEnv(Env):
     return policy_observation(sim_state, target, self.include_wrench)
 
   def reset(self, rng: jax.Array) -> State:
-    k_start, k_target = jax.random.split(rng)
-    i = jax.random.randint(k_start, (), 0, self.n_pool)
-    j = jax.random.randint(k_target, (), 0, self.n_pool - 1)
-    j = j + (j >= i)  # any other shape of the pool
+    i, j = self.pairs[jax.random.randint(rng, (), 0, self.pairs.shape[0])]
     p = jax.tree_util.tree_map(lambda x: x[i], self.pool)
     sim = self.sim.state_from(p["qpos"], p["qvel"], p["ee_pose"], p["keypoints"], p["wrench"])
     target = self.pool["keypoints"][j]

@@ -21,18 +21,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import Config
-from dlom_jax.control.tasks import draw_equilibria
+from dlom_jax.control.tasks import draw_equilibria, feasible
 from dlom_jax.rl.env import ShapeControlEnv, observation_size
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import atomic_write_text
 
 
 def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
-  """The training environment: its own pool of equilibria (seed ``ppo.task_seed``)."""
+  """The training environment: its own pool of equilibria (seed ``ppo.task_seed``), paired
+  as the task suites are (within ``control.tasks.max_travel_steps``)."""
   sim = sim or DLOEnv(cfg.sim)
   pool = draw_equilibria(sim, cfg, cfg.ppo.task_seed, cfg.ppo.task_pool)
+  pose = np.asarray(pool["ee_pose"])[np.asarray(pool["ok"], bool)]
+  fits = feasible(pose[:, None], pose[None], cfg) & ~np.eye(len(pose), dtype=bool)
+  if not fits.any():
+    raise ValueError(f"no pair of the PPO task pool (ppo.task_pool={cfg.ppo.task_pool}) fits "
+                     f"control.tasks.max_travel_steps={cfg.control.tasks.max_travel_steps}")
   return ShapeControlEnv(sim, pool, include_wrench=cfg.ppo.include_wrench,
-                         success_tol=cfg.control.success_tol)
+                         success_tol=cfg.control.success_tol, pairs=np.argwhere(fits))
 
 
 def latest_checkpoint(workdir: str | Path) -> Path | None:
