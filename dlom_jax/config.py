@@ -310,8 +310,8 @@ class TasksConfig:
   small_move: tuple[float, float, float] = (0.04, 0.04, 0.15)  # m, m, rad: neighbour poses
   # Feasible in the episode: moving the gripper straight from the start pose to the
   # target's at u_max takes at most this many control steps (0: no limit). Half of the
-  # paper's 200 leaves the rest for the rod's path; without it a tenth of the large pairs
-  # could not be done in 200 steps by any strategy.
+  # paper's 200 leaves the rest for the rod's path. Without it, 19 of the 110 tasks first
+  # drawn for the paper preset needed more than 200 steps of gripper travel alone.
   max_travel_steps: int = 100
 
   def validate(self) -> None:
