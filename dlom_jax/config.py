@@ -493,6 +493,7 @@ def _quick() -> Config:
   # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
   # here it has only to show that the RL stage runs. The 40-step episodes are too short
   # for any large task (its drawn ones need 41 to 310 gripper steps), so none is filtered.
+  # PPO's task pool is as large as the suites', so its equilibria reuse their compile.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7),
@@ -511,7 +512,7 @@ def _quick() -> Config:
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
-                    num_eval_envs=32, task_pool=32),
+                    num_eval_envs=32, task_pool=24),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
@@ -542,7 +543,7 @@ def _test() -> Config:
                             small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
-                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
+                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=8),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )
