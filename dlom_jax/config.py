@@ -493,7 +493,8 @@ def _quick() -> Config:
   # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
   # here it has only to show that the RL stage runs. The 40-step episodes are too short
   # for any large task (its drawn ones need 41 to 310 gripper steps), so none is filtered.
-  # PPO's task pool is as large as the suites', so its equilibria reuse their compile.
+  # PPO's task pool is small (16 equilibria): on 2 cores the equilibrium search itself,
+  # not its compile, takes about 3 minutes for the suites' 48 and 1.5 for these 16.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7),
@@ -512,7 +513,7 @@ def _quick() -> Config:
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
-                    num_eval_envs=32, task_pool=24),
+                    num_eval_envs=8, task_pool=8),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
