@@ -544,7 +544,7 @@ def _test() -> Config:
                             small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
-                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=8),
+                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )

@@ -275,8 +275,7 @@ class DLOEnv:
              damping: Optional[float] = None, policy=None) -> tuple[State, jax.Array]:
     """Holds the end-effector still (or follows ``policy(state) -> u``) for ``n_steps``.
 
-    ``n_steps`` may be traced (a loop of dynamic length), so that one compiled program
-    serves every length. Returns (state, settled) where ``settled`` means no keypoint moved more than
+    Returns (state, settled) where ``settled`` means no keypoint moved more than
     ``cfg.settle_tol * cfg.control_dt`` metres during the last control step, i.e. its
     speed fell below ``cfg.settle_tol`` m/s. ``damping`` temporarily replaces the joint
     damping: the static equilibrium does not depend on it, so a near-critical value
@@ -288,13 +287,14 @@ class DLOEnv:
     if policy is None:
       policy = lambda s: jnp.zeros(3, float)
 
-    def body(_, carry):
+    def body(carry, _):
       s, _ = carry
       nxt = self.step(s, policy(s), model)
       moved = jnp.max(jnp.linalg.norm(nxt.keypoints - s.keypoints, axis=-1))
-      return nxt, moved
+      return (nxt, moved), None
 
-    state, moved = jax.lax.fori_loop(0, n_steps, body, (state, jnp.asarray(jnp.inf, float)))
+    (state, moved), _ = jax.lax.scan(body, (state, jnp.asarray(jnp.inf, float)), None,
+                                     length=n_steps)
     return state, moved <= self.cfg.settle_tol * self.cfg.control_dt
 
   def critical_damping(self) -> float:
@@ -356,8 +356,7 @@ class DLOEnv:
     start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
     n_move = max(self.path_steps(p, start) for p in flat)
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
-    state, settled = _equilibrium_fn(self)(jnp.asarray(flat, float),
-                                           jnp.asarray(n_move + n_settle, jnp.int32))
+    state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
     return state, np.asarray(settled) & ~np.asarray(state.unstable)
 
   def state_from(self, qpos: jax.Array, qvel: jax.Array, ee_pose: jax.Array,
@@ -409,16 +408,14 @@ def _substeps(model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
 
 
 @functools.lru_cache(maxsize=32)
-def _equilibrium_fn(env: DLOEnv):
-  # The step count is traced: pools whose longest path differs (the task suites', PPO's)
-  # share one compiled program per batch size, here and in the persistent cache.
+def _equilibrium_fn(env: DLOEnv, n_steps: int):
   damping = env.critical_damping()
 
-  def one(pose, n_steps):
+  def one(pose):
     return env.settle(env.reset(), n_steps, damping=damping,
                       policy=lambda s: env.move_command(s, pose))
 
-  return jax.jit(jax.vmap(one, in_axes=(0, None)))
+  return jax.jit(jax.vmap(one))
 
 
 def raise_if_unstable(state: State, where: str = "simulation") -> None:
