@@ -150,8 +150,9 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   groups: dict[int, list[int]] = {}
   for i, setting in enumerate(settings):
     groups.setdefault(setting.steps_per_waypoint, []).append(i)
-  outs, timing = [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
+  outs, run_order, timing = [], [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
   for h, idx in sorted(groups.items()):
+    run_order += idx
     resume = None if resume_stem is None else resume_stem.with_name(
         f"{resume_stem.name}_h{h}.resume.npz")
     out, t = run_settings(env, models, [settings[i] for i in idx], suite, cfg, resume)
@@ -164,7 +165,7 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
     pad = n_way - o["waypoints"].shape[2]
     if pad:
       o["waypoints"] = np.concatenate([o["waypoints"]] + [o["waypoints"][:, :, -1:]] * pad, 2)
-  order = np.argsort([i for idx in (groups[h] for h in sorted(groups)) for i in idx])
+  order = np.argsort(run_order)  # from the run order back to the settings' order
   merged = {k: np.concatenate([o[k] for o in outs], axis=0)[order] for k in outs[0]}
   return merged, timing
 
@@ -329,11 +330,11 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
     suite = suites[name]
     n = len(suite)
     entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
+    travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
     for s, label in enumerate(labels):
       ms = {k: v[s, sl] for k, v in m.items()}
       entry["strategies"][label] = metrics.summarise(ms, suite.large)
       if name == "paper":
-        travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
         entry["strategies"][label]["tasks"] = [
             {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
              "travel_steps": int(travel[b]),
