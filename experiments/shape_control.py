@@ -184,6 +184,16 @@ def _fingerprint(settings, suite, cfg, models) -> str:
   return h.hexdigest()
 
 
+def merge_rl_row(table: dict, ppo_results: dict) -> dict:
+  """Puts the RL row and per-suite summaries of ``ppo.json`` into a ``shape_control.json``
+  dict, in place (whichever of the two experiments finishes last writes the full table)."""
+  table["table"]["rl"] = {**ppo_results["table"]["rl"], "source": "ppo.json"}
+  table.setdefault("suites", {})
+  for name, entry in ppo_results["suites"].items():
+    table["suites"].setdefault(name, {"strategies": {}})["strategies"]["rl"] = entry
+  return table
+
+
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
                 horizon: int, batch: int, remat: bool = True) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks.
@@ -353,7 +363,9 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                    "rmse_mm": row["all"]["final_rmse_mm_mean"]},
           "paper": PAPER_TABLE.get(label)}
   results["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"],
-                            "note": "the PPO baseline is a separate issue"}
+                            "note": "no ppo.json here yet: run experiments.train_ppo"}
+  if (workdir / "ppo.json").exists():  # PPO evaluated first (or in parallel): its row joins
+    merge_rl_row(results, json.loads((workdir / "ppo.json").read_text()))
   write_json(workdir / "shape_control.json", results)
   paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
   part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints", "waypoint")}

@@ -10,7 +10,8 @@ through the same episode outputs and metrics as the MPC strategies. Writes
 ``DIR/ppo/`` (brax checkpoints, ``metrics.jsonl``), ``DIR/ppo.json`` (training curve,
 throughput, the RL row of Table I beside the paper's, the extended suite with 95%
 intervals) and ``DIR/ppo_curve.png``. If ``DIR/shape_control.json`` exists, its table
-gains the RL row. Needs the ``rl`` extra (brax).
+gains the RL row (and ``experiments.shape_control`` adds it from ``DIR/ppo.json`` when that
+runs later). Needs the ``rl`` extra (brax).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dlom_jax.control.strategies import run_policy_episode, to_numpy
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import (enable_compilation_cache, mjx_xla_flags, provenance, save_figure,
                             write_json)
-from experiments.shape_control import PAPER_TABLE
+from experiments.shape_control import PAPER_TABLE, merge_rl_row
 
 
 def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -> dict:
@@ -99,12 +100,7 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
   write_json(workdir / "ppo.json", results)
   table = workdir / "shape_control.json"
   if table.exists():
-    sc = json.loads(table.read_text())
-    sc["table"]["rl"] = {**row, "source": "ppo.json"}
-    sc.setdefault("suites", {})
-    for name, entry in evaluation.items():
-      sc["suites"].setdefault(name, {"strategies": {}})["strategies"]["rl"] = entry
-    write_json(table, sc)
+    write_json(table, merge_rl_row(json.loads(table.read_text()), results))
   return results
 
 

@@ -109,3 +109,17 @@ def test_sweep_grid_skips_repeats_of_position_only_rows():
   # One waypoint has no switching threshold: one row instead of two.
   assert labels == ["lr=0.1 N=2 W=1 tol=0 H=50", "lr=0.1 N=2 W=4 tol=0.02 H=50",
                     "lr=0.1 N=2 W=4 tol=0.03 H=50"]
+
+
+def test_rl_row_joins_the_table_whichever_experiment_writes_last():
+  from experiments.shape_control import PAPER_TABLE, merge_rl_row
+  table = {"table": {"hybrid": {}, "rl": {"ours": None}},
+           "suites": {"paper": {"strategies": {"hybrid": {"all": {}}}}}}
+  ppo = {"table": {"rl": {"ours": {"large": 0.5, "small": 1.0, "rmse_mm": 40.0},
+                          "paper": PAPER_TABLE["rl"]}},
+         "suites": {"paper": {"all": {"n": 10}}, "extended": {"all": {"n": 100}}}}
+  merged = merge_rl_row(table, ppo)
+  assert merged["table"]["rl"]["ours"]["large"] == 0.5
+  assert merged["table"]["rl"]["source"] == "ppo.json"
+  assert set(merged["suites"]["paper"]["strategies"]) == {"hybrid", "rl"}
+  assert merged["suites"]["extended"]["strategies"]["rl"] == {"all": {"n": 100}}
