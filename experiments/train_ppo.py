@@ -81,7 +81,7 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   sim = DLOEnv(cfg.sim)
-  summary = {}
+  summary = ppo.training_summary(workdir / "ppo")  # an earlier run's, if evaluating only
   if train:
     summary = ppo.train(cfg, workdir / "ppo", ppo.make_env(cfg, sim),
                         log=lambda m: print(m, flush=True))

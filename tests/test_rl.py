@@ -1,5 +1,6 @@
 """The PPO baseline's pipeline on the test preset: brax trains, checkpoints and plays."""
 
+import json
 import subprocess
 import sys
 
@@ -34,6 +35,7 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   losses = [v for k, v in last.items() if k.startswith("training/") and "loss" in k]
   assert losses and np.isfinite(losses).all(), last
   assert ppo.latest_checkpoint(tmp_path) is not None
+  assert ppo.training_summary(tmp_path) == json.loads(json.dumps(summary))  # for --eval-only
 
   policy = ppo.load_policy(tmp_path, test_cfg)
   act = jax.jit(policy)

@@ -50,7 +50,8 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
           log: Callable[[str], None] | None = None) -> dict:
   """Trains PPO; returns a summary with the training curve and throughput.
 
-  Writes ``WORKDIR/metrics.jsonl`` (one line per evaluation) and the brax checkpoints.
+  Writes ``WORKDIR/metrics.jsonl`` (one line per evaluation), the brax checkpoints and,
+  once done, the summary as ``WORKDIR/summary.json``.
   """
   from brax.training.agents.ppo import train as ppo_train
 
@@ -88,11 +89,20 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   sps = ((steps[-1] - steps[0]) / (walls[-1] - walls[0])
          if len(curve) > 1 and walls[-1] > walls[0] else None)
   n_params = int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params[1])))
-  return {"train_s": train_s, "env_steps": steps[-1] if steps else 0,
-          "env_steps_per_s": sps, "sps_note": "env steps between the first and last "
-          "evaluation over the wall time between them (evaluation episodes included)",
-          "restored_from": str(restore) if restore else None, "actor_params": n_params,
-          "curve": curve}
+  summary = {"train_s": train_s, "env_steps": steps[-1] if steps else 0,
+             "env_steps_per_s": sps, "sps_note": "env steps between the first and last "
+             "evaluation over the wall time between them (evaluation episodes included)",
+             "restored_from": str(restore) if restore else None, "actor_params": n_params,
+             "curve": curve}
+  # Kept beside the checkpoints, so an evaluation-only run still reports the training.
+  atomic_write_text(workdir / "summary.json", json.dumps(summary, indent=1) + "\n")
+  return summary
+
+
+def training_summary(workdir: str | Path) -> dict:
+  """What the last finished :func:`train` in ``workdir`` returned ({} if none finished)."""
+  path = Path(workdir) / "summary.json"
+  return json.loads(path.read_text()) if path.exists() else {}
 
 
 def network_factory(cfg: Config):
