@@ -202,7 +202,7 @@ def bench_sweep(cfg: config_lib.Config, devices: list, counts: list[int], transf
   rows, reference = [], None
   for n in counts:
     out, timing = run_settings(env, models, settings, tasks, cfg, devices=devices[:n])
-    seconds = timing["segment_s"]
+    seconds = timing["segment_s"][0]  # no resume file: a single invocation
     # The fastest, not the median: on several devices the second segment compiles again
     # (the carry comes back from the segment sharded otherwise than from the planner).
     steady = min(seconds[1:]) if len(seconds) > 1 else None

@@ -99,8 +99,10 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
 
   The episodes advance ``control.segment_steps`` control steps per call of one compiled
   segment; with ``resume`` the run saves its state after each segment and picks up
-  from there when started again (a run may be cut short by a time limit). The tasks are
-  sharded over ``devices`` (default: all local devices) when their count divides by it.
+  from there when started again (a run may be cut short by a time limit), and a run
+  that finished is read back rather than run again; the caller deletes the file once the
+  results are written. The tasks are sharded over ``devices`` (default: all local
+  devices) when their count divides by it.
   """
   cc = cfg.control
   devices = jax.local_devices() if devices is None else list(devices)
@@ -112,27 +114,31 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   fingerprint = _fingerprint(settings, suite, cfg, models)
   resumed = resume is not None and resume.exists()
   t0 = time.perf_counter()
-  out, seconds = run_episodes(program, starts, targets, hyper, resume=resume,
-                              fingerprint=fingerprint, log=lambda msg: print(msg, flush=True),
-                              devices=devices)
+  out, invocations = run_episodes(program, starts, targets, hyper, resume=resume,
+                                  fingerprint=fingerprint,
+                                  log=lambda msg: print(msg, flush=True), devices=devices)
   t1 = time.perf_counter()
   if out["unstable"].any():  # failures of that episode, not of the benchmark
     bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
     print(f"warning: the simulator became unstable in {len(bad)} episode(s) (setting, task): "
           f"{bad[:10]}; they count as failures", flush=True)
-  steady = seconds[1:]
+  steady = [x for inv in invocations for x in inv[1:]]
   timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
             "devices": [str(d) for d in devices],
             "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
-            "segment_s": seconds, "resumed": resumed,
+            "segment_s": invocations, "resumed": resumed,
             "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps
                                     if steady else None),
-            "note": "wall_s: this invocation, compile included; segment_s: each segment run "
-                    "here (the first includes the compile); ms_per_control_step: median of the "
-                    "later segments, all episodes at once"}
-  if resume is not None:
-    resume.unlink(missing_ok=True)
+            "note": "wall_s: this invocation, compile included; segment_s: the segments' wall "
+                    "times, one list per invocation that ran any (each list's first includes "
+                    "its compile); ms_per_control_step: median of the other segments, all "
+                    "episodes at once"}
   return out, timing
+
+
+def resume_file(stem: Path, horizon: int) -> Path:
+  """Where :func:`run_by_horizon` keeps the state of the program for one horizon."""
+  return stem.with_name(f"{stem.name}_h{horizon}.resume.npz")
 
 
 def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
@@ -144,8 +150,9 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   One program rolls every setting's model out over the longest horizon among them, so
   the 50-step Hybrid batched with the 200-step P-MPC would pay for 200 steps; a program
   per horizon costs one more compile instead. Each group resumes from its own file,
-  ``<resume_stem>_h<horizon>.resume.npz``. Waypoint arrays are padded to the most
-  waypoints with the last one (the target).
+  ``<resume_stem>_h<horizon>.resume.npz`` (:func:`resume_file`), which also keeps a
+  finished group's outputs while the next runs, so a rerun after a cut-off skips it.
+  Waypoint arrays are padded to the most waypoints with the last one (the target).
   """
   groups: dict[int, list[int]] = {}
   for i, setting in enumerate(settings):
@@ -153,8 +160,7 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   outs, run_order, timing = [], [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
   for h, idx in sorted(groups.items()):
     run_order += idx
-    resume = None if resume_stem is None else resume_stem.with_name(
-        f"{resume_stem.name}_h{h}.resume.npz")
+    resume = None if resume_stem is None else resume_file(resume_stem, h)
     out, t = run_settings(env, models, [settings[i] for i in idx], suite, cfg, resume)
     outs.append(out)
     timing["programs"][f"h{h}"] = {"settings": [settings[i].label for i in idx], **t}
@@ -378,6 +384,8 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                     workdir / f"shape_control_{label}.gif", start=paper_suite.start_keypoints[b],
                     waypoints=part["waypoints"][s, b], waypoint_index=part["waypoint"][s, b],
                     rmse=part["rmse"][s, b], title=f"{label}, task {b}")
+  for h in {s.steps_per_waypoint for s in settings}:  # everything is written: not needed
+    resume_file(workdir / "episodes", h).unlink(missing_ok=True)
   return results
 
 

@@ -83,7 +83,8 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
   check_models(models, cfg)
   settings = grid(cfg.control)
-  out, timing = run_settings(env, models, settings, suite, cfg, workdir / "sweep.resume.npz")
+  resume = workdir / "sweep.resume.npz"
+  out, timing = run_settings(env, models, settings, suite, cfg, resume)
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               suite.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
   rows = []
@@ -97,6 +98,7 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   write_json(workdir / "sweep_mpc.json", results)
   atomic_write_text(workdir / "sweep_mpc.md", markdown(rows))
   plot(rows, workdir / "sweep_mpc.png")
+  resume.unlink(missing_ok=True)
   return results
 
 

@@ -204,11 +204,22 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   with pytest.raises(ValueError, match="saved by a different run"):
     run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="b")
   lines = []
-  out, _ = run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a",
-                        log=lines.append)
+  out, seconds = run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a",
+                              log=lines.append)
   assert lines[0].startswith("resuming at control step 3")
   for key in ("rmse", "keypoints", "actions", "waypoint"):
     np.testing.assert_allclose(out[key], ref[key], atol=1e-6, err_msg=key)
+  assert whole.segment._cache_size() == 1  # the resumed carry did not compile it again
+  segments = cc.n_steps // 3
+  assert [len(s) for s in seconds] == [1, segments - 1]  # the cut-off run's, then this one's
+  # A finished run is read back, with its times, rather than run again.
+  def no_segment(msg):
+    assert not msg.startswith("control steps"), msg
+  again, seconds_again = run_episodes(whole, starts, targets, hyper, resume=resume,
+                                      fingerprint="a", log=no_segment)
+  assert seconds_again == seconds
+  for key in ("rmse", "keypoints", "actions", "waypoint", "unstable", "waypoints"):
+    np.testing.assert_array_equal(again[key], out[key], err_msg=key)
   # Sharded over the two CPU devices, task by task, it is the same computation.
   sharded, _ = run_episodes(whole, starts, targets, hyper, devices=jax.devices())
   np.testing.assert_allclose(sharded["rmse"], ref["rmse"], atol=1e-6)

@@ -19,6 +19,7 @@ in through :func:`run_policy_episode`, which returns the same per-step arrays.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -149,23 +150,31 @@ def shard_tasks(tree: Any, devices: list | None) -> Any:
 def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hyper: Hyper,
                  resume: str | Path | None = None, fingerprint: str = "",
                  log: Callable[[str], None] | None = None,
-                 devices: list | None = None) -> tuple[dict, list[float]]:
+                 devices: list | None = None) -> tuple[dict, list[list[float]]]:
   """Runs whole episodes segment by segment.
 
-  Returns (numpy outputs (S, B, T, ...), wall seconds of each segment run here; the
-  first includes the compile). ``devices`` (e.g. ``jax.local_devices()``) shards the
-  tasks over them (:func:`shard_tasks`).
+  Returns (numpy outputs (S, B, T, ...), the wall seconds of the segments, one list per
+  invocation that ran any: each list's first includes that invocation's compile).
+  ``devices`` (e.g. ``jax.local_devices()``) shards the tasks over them (:func:`shard_tasks`).
 
-  With ``resume`` (a file path) the carry and the outputs so far are saved there
-  (atomically) after every segment, and a later call with the same ``fingerprint``
-  continues from the last saved segment instead of starting again. A file with
-  another fingerprint is refused.
+  With ``resume`` (a file path) the carry, the outputs so far and the segment times are
+  saved there (atomically) after every segment, the last one included, and a later call
+  with the same ``fingerprint`` continues from the last saved segment instead of starting
+  again; once all segments are saved it runs none and returns what the file holds. A
+  file with another fingerprint is refused. The caller deletes the file once it has
+  kept the results.
   """
   starts, targets = shard_tasks((starts, targets), devices)
   carry, way = program.init(starts, targets, hyper)
   leaves, treedef = jax.tree_util.tree_flatten(carry)
+  # A fresh carry and one read back from the file are both committed to the init's
+  # placement: otherwise the segment's signature would differ on resuming, compiling it
+  # again (and missing the persistent cache).
+  shardings = [x.sharding for x in leaves]
+  carry = jax.tree_util.tree_unflatten(
+      treedef, [jax.device_put(x, s) for x, s in zip(leaves, shardings)])
   outs: list[dict] = []
-  seconds: list[float] = []
+  invocations: list[list[float]] = []
   done = 0
   resume = Path(resume) if resume is not None else None
   if resume is not None and resume.exists():
@@ -176,11 +185,13 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
                          f"{fingerprint[:12]}); delete it to start again")
       done = int(z["done"])
       carry = jax.tree_util.tree_unflatten(
-          treedef, [jnp.asarray(z[f"carry_{i}"]) for i in range(len(leaves))])
+          treedef, [jax.device_put(z[f"carry_{i}"], s) for i, s in enumerate(shardings)])
       keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
+      invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
     if log:
       log(f"resuming at control step {done} of {program.n_steps} from {resume}")
+  seconds: list[float] = []
   while done < program.n_steps:
     t0 = time.perf_counter()
     carry, out = program.segment(carry, way, hyper)
@@ -188,20 +199,23 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     outs.append(out)
     done += program.segment_steps
     seconds.append(time.perf_counter() - t0)
-    if resume is not None and done < program.n_steps:
+    if resume is not None:
       joined = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
       outs = [joined]
       arrays = {f"carry_{i}": np.asarray(x)
                 for i, x in enumerate(jax.tree_util.tree_leaves(carry))}
       arrays.update({f"out/{k}": v for k, v in joined.items()})
       with atomic_file(resume, "wb") as f:
-        np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done), **arrays)
+        np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done),
+                 segment_s=np.asarray(json.dumps(invocations + [seconds])), **arrays)
     if log:
       log(f"control steps {done}/{program.n_steps} in {seconds[-1]:.1f} s")
+  if seconds:
+    invocations.append(seconds)
   result = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
   result["unstable"] = np.asarray(carry[0].unstable)
   result["waypoints"] = np.asarray(way)
-  return result, seconds
+  return result, invocations
 
 
 def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, target: Any,
