@@ -81,11 +81,12 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   sim = DLOEnv(cfg.sim)
-  summary = ppo.training_summary(workdir / "ppo")  # an earlier run's, if evaluating only
   if train:
     summary = ppo.train(cfg, workdir / "ppo", ppo.make_env(cfg, sim),
                         log=lambda m: print(m, flush=True))
     plot_curve(summary["curve"], workdir / "ppo_curve.png")
+  else:  # evaluating only: the training an earlier run reported
+    summary = ppo.training_summary(workdir / "ppo")
   suites = tasks_lib.open_or_make_suites(sim, cfg, tasks_path or workdir / "tasks.npz")
   policy = ppo.load_policy(workdir / "ppo", cfg)
   evaluation = evaluate_policy(cfg, sim, policy, suites)
