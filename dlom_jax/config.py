@@ -399,9 +399,10 @@ class PPOConfig:
   entropy_cost: float = 1e-3
   discounting: float = 0.97
   reward_scaling: float = 10.0
-  # Gradient-norm clip per update (0: none, brax's default). A first paper-scale run
-  # without it logged a mean KL of 1411 per update from a few far-off samples.
-  max_grad_norm: float = 0.0
+  # Gradient-norm clip per update (0: none, brax's own default). A first paper-scale run
+  # without it logged a mean KL of 1411 per update from a few far-off samples; 1.0 is
+  # what mujoco_playground's brax PPO configs use.
+  max_grad_norm: float = 1.0
   # The paper: actor and critic are each an MLP with three hidden layers of 512.
   hidden: tuple[int, ...] = (512, 512, 512)
   num_evals: int = 10
@@ -549,8 +550,7 @@ def _test() -> Config:
                             small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
-                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4,
-                    max_grad_norm=1.0),  # the clip's path through brax is tested
+                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )
