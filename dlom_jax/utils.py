@@ -93,6 +93,16 @@ def provenance(command: str | None = None) -> dict[str, Any]:
   }
 
 
+def display_path(path: str | os.PathLike) -> str:
+  """``path`` relative to the working directory when it lies inside it, so that results
+  name a run's inputs as the repository does, not as one machine's file system."""
+  path = Path(path)
+  try:
+    return str(path.resolve().relative_to(Path.cwd().resolve()))
+  except ValueError:
+    return str(path)
+
+
 def _umask_mode(mode: int = 0o666) -> int:
   umask = os.umask(0)
   os.umask(umask)

@@ -54,8 +54,8 @@ from dlom_jax.data import collect, load_dataset, open_or_collect
 from dlom_jax.models import dynamics
 from dlom_jax.sim import DLOEnv
 from dlom_jax.train.trainer import initial_state, train_chunk_program
-from dlom_jax.utils import (enable_compilation_cache, mjx_xla_flags, provenance, save_figure,
-                            write_json)
+from dlom_jax.utils import (display_path, enable_compilation_cache, mjx_xla_flags, provenance,
+                            save_figure, write_json)
 from experiments.shape_control import check_models, default_model_dirs, load_models, run_settings
 from experiments.sweep_mpc import grid
 from experiments.train_dynamics import build_model, one_step_windows
@@ -225,7 +225,8 @@ def bench_sweep(cfg: config_lib.Config, devices: list, counts: list[int], transf
   return {"suite": cc.sweep_suite, "suite_tasks": len(suite), "n_tasks": len(tasks),
           "n_settings": len(settings), "episodes": len(settings) * len(tasks),
           "control_steps": cfg.control.n_steps, "segment_steps": cfg.control.segment_steps,
-          "models": {"transformers": str(transformers_dir), "dynamics": str(dynamics_dir)},
+          "models": {"transformers": display_path(transformers_dir),
+                     "dynamics": display_path(dynamics_dir)},
           "runs": rows}
 
 

@@ -37,8 +37,8 @@ from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_
                                          stack_settings, strategy_setting)
 from dlom_jax.models import dynamics, representation
 from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import (call_times_ms, enable_compilation_cache, mjx_xla_flags, provenance,
-                            save_figure, write_json)
+from dlom_jax.utils import (call_times_ms, display_path, enable_compilation_cache, mjx_xla_flags,
+                            provenance, save_figure, write_json)
 from dlom_jax.viz import animate_episode
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -338,8 +338,8 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "settings": {s.label: vars(s) for s in settings},
-             "models": {"transformers": str(transformers_dir or t_dir),
-                        "dynamics": str(dynamics_dir or d_dir)},
+             "models": {"transformers": display_path(transformers_dir or t_dir),
+                        "dynamics": display_path(dynamics_dir or d_dir)},
              "timing": timing, "mpc_step_ms": latency,
              "control_period_ms": 1e3 * cfg.sim.control_dt, "suites": {}, "table": {}}
   for name, sl in tasks_lib.suite_slices(suites).items():

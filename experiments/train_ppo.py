@@ -11,7 +11,8 @@ through the same episode outputs and metrics as the MPC strategies. Writes
 throughput, the RL row of Table I beside the paper's, the extended suite with 95%
 intervals) and ``DIR/ppo_curve.png``. If ``DIR/shape_control.json`` exists, its table
 gains the RL row (and ``experiments.shape_control`` adds it from ``DIR/ppo.json`` when that
-runs later). Needs the ``rl`` extra (brax).
+runs later). A training run cut off part way goes on from its newest checkpoint when the
+same command runs again, training only the steps still to do. Needs the ``rl`` extra (brax).
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.strategies import run_policy_episode, to_numpy
 from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import (enable_compilation_cache, mjx_xla_flags, provenance, save_figure,
-                            write_json)
+from dlom_jax.utils import (display_path, enable_compilation_cache, mjx_xla_flags, provenance,
+                            save_figure, write_json)
 from experiments.shape_control import PAPER_TABLE, merge_rl_row
 
 
@@ -81,12 +82,13 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   sim = DLOEnv(cfg.sim)
-  if train:
+  if train:  # goes on from an earlier, cut-off run's newest checkpoint
     summary = ppo.train(cfg, workdir / "ppo", ppo.make_env(cfg, sim),
                         log=lambda m: print(m, flush=True))
-    plot_curve(summary["curve"], workdir / "ppo_curve.png")
   else:  # evaluating only: the training an earlier run reported
     summary = ppo.training_summary(workdir / "ppo")
+  if summary.get("curve"):
+    plot_curve(summary["curve"], workdir / "ppo_curve.png")
   suites = tasks_lib.open_or_make_suites(sim, cfg, tasks_path or workdir / "tasks.npz")
   policy = ppo.load_policy(workdir / "ppo", cfg)
   evaluation = evaluate_policy(cfg, sim, policy, suites)
@@ -96,7 +98,8 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
                   "rmse_mm": paper.get("all", {}).get("final_rmse_mm_mean")},
          "paper": PAPER_TABLE["rl"]}
   results = {"provenance": provenance(), "preset": cfg.name, "training": summary,
-             "checkpoint": str(ppo.latest_checkpoint(workdir / "ppo")), "table": {"rl": row},
+             "checkpoint": display_path(ppo.latest_checkpoint(workdir / "ppo")),
+             "table": {"rl": row},
              "suites": evaluation}
   write_json(workdir / "ppo.json", results)
   table = workdir / "shape_control.json"

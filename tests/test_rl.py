@@ -1,5 +1,6 @@
 """The PPO baseline's pipeline on the test preset: brax trains, checkpoints and plays."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -30,12 +31,24 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   assert float(stepped.reward) < 0 and np.isfinite(np.asarray(stepped.obs)).all()
 
   summary = ppo.train(test_cfg, tmp_path, rl_env)
-  assert summary["env_steps"] >= test_cfg.ppo.num_timesteps
+  steps = summary["env_steps"]
+  assert steps >= test_cfg.ppo.num_timesteps
   last = summary["curve"][-1]
   losses = [v for k, v in last.items() if k.startswith("training/") and "loss" in k]
   assert losses and np.isfinite(losses).all(), last
-  assert ppo.latest_checkpoint(tmp_path) is not None
+  first = ppo.latest_checkpoint(tmp_path)
+  assert first is not None and int(first.name) == summary["env_steps"]
   assert ppo.training_summary(tmp_path) == json.loads(json.dumps(summary))  # for --eval-only
+  # Run again, it has nothing left to do; asked for more, it goes on from its checkpoint
+  # and trains only the steps still to do, counting them on from the first run's.
+  assert ppo.train(test_cfg, tmp_path, rl_env)["curve"] == summary["curve"]
+  longer = dataclasses.replace(test_cfg.ppo, num_timesteps=2 * steps)
+  more = dataclasses.replace(test_cfg, ppo=longer)
+  resumed = ppo.train(more, tmp_path, rl_env)
+  assert resumed["restored_from"].endswith(first.name) and resumed["legs"] == 2
+  assert resumed["curve"][:len(summary["curve"])] == summary["curve"]
+  assert 2 * steps <= resumed["env_steps"] < 3 * steps
+  assert int(ppo.latest_checkpoint(tmp_path).name) == resumed["env_steps"]
 
   policy = ppo.load_policy(tmp_path, test_cfg)
   act = jax.jit(policy)

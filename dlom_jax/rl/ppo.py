@@ -2,10 +2,10 @@
 
 :func:`train` builds the environment from a held-out task pool and runs brax's PPO
 with the paper's networks (actor and critic each an MLP of three hidden layers of
-512). brax saves the policy (observation normaliser, actor and critic) with orbax
-under ``WORKDIR/checkpoints/<env steps>/`` at every evaluation; a new run in the same
-directory starts from the newest parameters (brax restores parameters only, not the
-optimizer state). :func:`load_policy` rebuilds the deterministic policy from there.
+512). The policy (observation normaliser, actor and critic) is saved with brax's orbax
+checkpointing under ``WORKDIR/checkpoints/<env steps>/`` at every evaluation; a run cut
+off part way goes on from the newest one when started again. :func:`load_policy`
+rebuilds the deterministic policy from there.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dlom_jax.config import Config
 from dlom_jax.control.tasks import draw_equilibria, feasible
 from dlom_jax.rl.env import ShapeControlEnv, observation_size
 from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import atomic_write_text
+from dlom_jax.utils import atomic_write_text, display_path
 
 
 def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
@@ -42,68 +42,113 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
 
 
 def latest_checkpoint(workdir: str | Path) -> Path | None:
+  """The newest checkpoint under ``WORKDIR/checkpoints/``, named by its environment steps."""
   ckpts = sorted((Path(workdir) / "checkpoints").glob("[0-9]" * 12))
   return ckpts[-1] if ckpts else None
 
 
+def _read_curve(workdir: Path) -> list[dict]:
+  path = workdir / "metrics.jsonl"
+  return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
 def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
           log: Callable[[str], None] | None = None) -> dict:
-  """Trains PPO; returns a summary with the training curve and throughput.
+  """Trains PPO to ``ppo.num_timesteps`` environment steps in all; returns a summary with
+  the training curve and throughput.
 
-  Writes ``WORKDIR/metrics.jsonl`` (one line per evaluation), the brax checkpoints and,
-  once done, the summary as ``WORKDIR/summary.json``.
+  Writes ``WORKDIR/metrics.jsonl`` (one line per evaluation), a checkpoint per
+  evaluation under ``WORKDIR/checkpoints/<env steps in all>/`` and, once done, the
+  summary as ``WORKDIR/summary.json``. A run cut off part way goes on when called again
+  in the same directory: it starts from the newest checkpoint and trains only the steps
+  still to do, as one more leg. brax restores the observation normaliser, actor and
+  critic, not the optimizer state, so each leg starts Adam afresh.
   """
+  from brax.training.agents.ppo import checkpoint
   from brax.training.agents.ppo import train as ppo_train
 
   pc = cfg.ppo
   workdir = Path(workdir).absolute()
   workdir.mkdir(parents=True, exist_ok=True)
-  env = env or make_env(cfg)
-  factory = network_factory(cfg)
-  curve: list[dict] = []
-  t0 = time.perf_counter()
-
-  def progress(step: int, metrics: dict) -> None:
-    row = {"env_steps": int(step), "wall_s": time.perf_counter() - t0,
-           **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}}
-    curve.append(row)
-    atomic_write_text(workdir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in curve))
-    if log:
-      log(f"PPO {step} env steps: eval reward {row.get('eval/episode_reward', float('nan')):.3f}")
-
   restore = latest_checkpoint(workdir)
-  _, params, _ = ppo_train.train(
-      environment=env, num_timesteps=pc.num_timesteps, episode_length=pc.episode_length,
-      num_envs=pc.num_envs, unroll_length=pc.unroll_length, batch_size=pc.batch_size,
-      num_minibatches=pc.num_minibatches, num_updates_per_batch=pc.num_updates_per_batch,
-      learning_rate=pc.learning_rate, entropy_cost=pc.entropy_cost, discounting=pc.discounting,
-      reward_scaling=pc.reward_scaling, max_grad_norm=pc.max_grad_norm or None,
-      normalize_observations=True, network_factory=factory,
-      num_evals=pc.num_evals, num_eval_envs=pc.num_eval_envs, seed=pc.seed,
-      progress_fn=progress, save_checkpoint_path=str(workdir / "checkpoints"),
-      restore_checkpoint_path=str(restore) if restore else None)
-  train_s = time.perf_counter() - t0
-  # Throughput between the first and the last evaluation: compile and the first
-  # evaluation's episodes are outside it.
-  steps = [r["env_steps"] for r in curve]
-  walls = [r["wall_s"] for r in curve]
-  sps = ((steps[-1] - steps[0]) / (walls[-1] - walls[0])
-         if len(curve) > 1 and walls[-1] > walls[0] else None)
-  n_params = int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params[1])))
-  summary = {"train_s": train_s, "env_steps": steps[-1] if steps else 0,
-             "env_steps_per_s": sps, "sps_note": "env steps between the first and last "
-             "evaluation over the wall time between them (evaluation episodes included)",
-             "restored_from": str(restore) if restore else None, "actor_params": n_params,
-             "curve": curve}
+  done = int(restore.name) if restore else 0
+  # Evaluations after the newest checkpoint belong to no saved policy.
+  curve = [r for r in _read_curve(workdir) if r["env_steps"] <= done]
+  leg = 1 + max((r.get("leg", 1) for r in curve), default=0)
+  remaining = pc.num_timesteps - done
+  t0 = time.perf_counter()
+  params = None
+  if remaining > 0:
+    env = env or make_env(cfg)
+    factory = network_factory(cfg)
+    ckpt_config = checkpoint.network_config(
+        observation_size=env.observation_size, action_size=env.action_size,
+        normalize_observations=True, network_factory=factory)
+
+    def save(step: int, make_policy, leg_params) -> None:
+      # brax names its checkpoints by the leg's own steps; these are named by all steps.
+      if step > 0:
+        checkpoint.save(workdir / "checkpoints", done + step, leg_params, ckpt_config)
+
+    def progress(step: int, metrics: dict) -> None:
+      row = {"env_steps": done + int(step), "leg": leg, "wall_s": time.perf_counter() - t0,
+             **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}}
+      if row["env_steps"] in {r["env_steps"] for r in curve}:
+        return  # the restored policy, evaluated at the end of the last leg
+      curve.append(row)
+      atomic_write_text(workdir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in curve))
+      if log:
+        log(f"PPO {row['env_steps']} env steps: eval reward "
+            f"{row.get('eval/episode_reward', float('nan')):.3f}")
+
+    # The evaluations keep their spacing: a leg with half the steps to do gets half.
+    num_evals = max(2, 1 + round((pc.num_evals - 1) * remaining / pc.num_timesteps))
+    _, params, _ = ppo_train.train(
+        environment=env, num_timesteps=remaining, episode_length=pc.episode_length,
+        num_envs=pc.num_envs, unroll_length=pc.unroll_length, batch_size=pc.batch_size,
+        num_minibatches=pc.num_minibatches, num_updates_per_batch=pc.num_updates_per_batch,
+        learning_rate=pc.learning_rate, entropy_cost=pc.entropy_cost,
+        discounting=pc.discounting, reward_scaling=pc.reward_scaling,
+        max_grad_norm=pc.max_grad_norm or None, normalize_observations=True,
+        network_factory=factory, num_evals=num_evals, num_eval_envs=pc.num_eval_envs,
+        seed=pc.seed + leg - 1,  # a new leg does not replay the last one's episodes
+        progress_fn=progress, policy_params_fn=save,
+        restore_checkpoint_path=str(restore) if restore else None)
+  summary = _summary(curve, time.perf_counter() - t0, restore, params)
   # Kept beside the checkpoints, so an evaluation-only run still reports the training.
   atomic_write_text(workdir / "summary.json", json.dumps(summary, indent=1) + "\n")
   return summary
 
 
+def _summary(curve: list[dict], train_s: float, restore: Path | None, params) -> dict:
+  # Throughput between each leg's first and last evaluation: compiles and the first
+  # evaluation's episodes are outside it.
+  steps = walls = 0.0
+  for leg in sorted({r.get("leg", 1) for r in curve}):
+    rows = [r for r in curve if r.get("leg", 1) == leg]
+    if len(rows) > 1:
+      steps += rows[-1]["env_steps"] - rows[0]["env_steps"]
+      walls += rows[-1]["wall_s"] - rows[0]["wall_s"]
+  summary = {"train_s": train_s, "env_steps": curve[-1]["env_steps"] if curve else 0,
+             "legs": len({r.get("leg", 1) for r in curve}),
+             "env_steps_per_s": steps / walls if walls > 0 else None,
+             "sps_note": "env steps between each leg's first and last evaluation over the wall "
+             "time between them (evaluation episodes included), over all legs",
+             "restored_from": display_path(restore) if restore else None, "curve": curve}
+  if params is not None:
+    summary["actor_params"] = int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params[1])))
+  return summary
+
+
 def training_summary(workdir: str | Path) -> dict:
-  """What the last finished :func:`train` in ``workdir`` returned ({} if none finished)."""
-  path = Path(workdir) / "summary.json"
-  return json.loads(path.read_text()) if path.exists() else {}
+  """What the last finished :func:`train` in ``workdir`` returned; for a run cut off
+  part way, its curve so far (``finished`` false); {} if it never evaluated."""
+  workdir = Path(workdir)
+  path = workdir / "summary.json"
+  if path.exists():
+    return json.loads(path.read_text())
+  curve = _read_curve(workdir)
+  return {**_summary(curve, float("nan"), None, None), "finished": False} if curve else {}
 
 
 def network_factory(cfg: Config):
