@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -169,17 +170,20 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
       lines.append(f"| {key} | {_fmt(r['ours'])} | {r['paper']} |")
     lines += ["", f"![rmse]({d}dynamics_rmse.png) ![time]({d}dynamics_time.png)", ""]
   sc, d = _load(workdir, "control", "shape_control.json")
+  pp, d_pp = _load(workdir, "control", "ppo.json")
   if sc:
     lines += ["## Shape control (paper: Table I, Figs. 9 and 10)", "", _prov(sc), "",
               "| strategy | success large | success small | RMSE (mm) | paper large | "
               "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, row in sc["table"].items():
       ours, paper = row.get("ours") or {}, row.get("paper") or {}
-      lines.append(f"| {name} | {_fmt(ours.get('large'), '.0%')} | "
+      lines.append(f"| {name} | {_fmt(ours.get('large'), '.1%')} | "
                    f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
                    f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
                    f"{_fmt(paper.get('rmse_mm'))} |")
-    ext = sc["suites"].get("extended", {}).get("strategies", {})
+    ext = dict(sc["suites"].get("extended", {}).get("strategies", {}))
+    if pp and "extended" in pp["suites"]:
+      ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)
     if ext:
       lines += ["", "Extended suite (95% intervals):", "",
                 "| strategy | tasks | success | interval | mean RMSE (mm) | interval |",
@@ -189,8 +193,34 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
         lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
                      f"{_fmt(a['success_ci95'], '.2f')} | {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
                      f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+    failed = {name: s["all"] for name, s in ext.items()
+              if "failed_plan_rmse_mm_median" in s.get("all", {})}
+    if failed:
+      lines += ["", "Failed episodes of the extended suite: measured final RMSE against the "
+                "RMSE the MPC's own plans predict (medians, mm; both high: the plans fall "
+                "short; predicted low: the model is wrong):", "",
+                "| strategy | failed | measured | plans' own |", "| --- | --- | --- | --- |"]
+      for name, a in failed.items():
+        n_failed = a["n"] - round(a["success_rate"] * a["n"])
+        lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
+                     f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
+    gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
+            if (workdir / d / f"shape_control_{name}.gif").exists()]
     lines += ["", f"![errors]({d}shape_control_errors.png)",
               f"![snapshots]({d}shape_control_snapshots.png)", ""]
+    if gifs:
+      lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
+  lat, d_lat = _load(workdir, "control", "shape_control_latency.json")
+  if lat:
+    period = lat["control_period_ms"]
+    lines += ["## MPC latency per control step", "", _prov(lat), "",
+              f"| solve | ms | against the {period:.0f} ms control period | ms per task |",
+              "| --- | --- | --- | --- |"]
+    for key, ms in lat["mpc_step_ms"].items():
+      tasks = re.search(r"_b(\d+)", key)
+      per_task = ms / int(tasks.group(1)) if tasks else None
+      lines.append(f"| {key} | {ms:.1f} | {ms / period:.2f}× | {_fmt(per_task, '.2f')} |")
+    lines.append("")
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",
@@ -198,12 +228,18 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               f"{sw['timing']['wall_s']:.1f} s; the table is in "
               f"[`{d}sweep_mpc.md`]({d}sweep_mpc.md).", "",
               f"![sweep]({d}sweep_mpc.png)", ""]
-  pp, d = _load(workdir, "control", "ppo.json")
   if pp:
-    sps = pp["training"].get("env_steps_per_s")
+    tr = pp["training"]
+    steps = tr.get("checkpoint_env_steps") or tr.get("env_steps")
     lines += ["## PPO baseline", "", _prov(pp), "",
-              f"Training throughput: {_fmt(sps, '.0f')} environment steps/s.", "",
-              f"![curve]({d}ppo_curve.png)", ""]
+              f"Policy trained for {_fmt(steps, ',')} environment steps"
+              f"{' in ' + str(tr['legs']) + ' legs' if tr.get('legs', 1) > 1 else ''}; "
+              f"training throughput {_fmt(tr.get('env_steps_per_s'), '.0f')} environment "
+              f"steps/s (evaluations included), brax's training-only rate "
+              f"{_fmt(tr.get('training_sps_median'), '.0f')}.", ""]
+    if tr.get("training_note") or pp.get("training_note"):
+      lines += [f"Note: {pp.get('training_note') or tr.get('training_note')}.", ""]
+    lines += [f"![curve]({d_pp}ppo_curve.png)", ""]
   missing = [what for what, r in (("data (collect)", col), ("transformers", tr),
                                    ("dynamics models (prediction)", dy),
                                    ("shape control (Table I)", sc), ("MPC sweep", sw),

@@ -63,6 +63,11 @@ DEFINITIONS = {
                     "the target's at u_max (a lower bound for any strategy); every task has at "
                     "most tasks.max_travel_steps",
     "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
+    "plan_rmse_mm": "the RMSE that the MPC's optimised plans predict for themselves (the "
+                    "learned model's final shape against the waypoint in use) over the "
+                    "episode's last tenth; failed_*_median: medians over the failed episodes, "
+                    "where a plan RMSE near the measured one means the plans themselves fall "
+                    "short (dlom_jax.control.metrics.plan_rmse_mm)",
     "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
                    "steps through a rollout of the horizon) for the given number of tasks "
                    "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
@@ -335,7 +340,8 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
     latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
   out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
+                              joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
+                              out["predicted"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": display_path(transformers_dir or t_dir),

@@ -120,5 +120,15 @@ def test_metrics_on_hand_made_episodes():
   np.testing.assert_array_equal(m["success"], [False, False])
   summary = metrics.summarise(m, np.array([True, True]))
   assert summary["all"]["unstable_episodes"] == 1 and summary["all"]["final_rmse_mm_mean"] == 30.0
+  # The plans' own predicted error: K keypoints each 3 mm off the goal is an RMSE of 3 mm,
+  # averaged over the episode's last tenth (here its last step).
+  predicted = np.full((2, t), k * 0.003 ** 2)
+  predicted[1, -1] = k * 0.03 ** 2  # the second's last plan falls 30 mm short
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, predicted=predicted)
+  np.testing.assert_allclose(m["plan_rmse_mm"], [3.0, 30.0])
+  summary = metrics.summarise(m, np.array([True, False]))
+  assert summary["small"]["failed_plan_rmse_mm_median"] == pytest.approx(30.0)
+  assert summary["small"]["failed_final_rmse_mm_median"] == pytest.approx(30.0)
+  assert "failed_plan_rmse_mm_median" not in summary["large"]  # nothing failed there
   lo, hi = metrics.wilson_interval(8, 10)
   assert abs(lo - 0.490) < 2e-3 and abs(hi - 0.943) < 2e-3  # the textbook values

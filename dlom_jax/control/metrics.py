@@ -28,13 +28,15 @@ from dlom_jax.config import ControlConfig, SimConfig
 
 def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray,
                     start_keypoints: np.ndarray, sim: SimConfig, cc: ControlConfig,
-                    unstable: np.ndarray | None = None) -> dict:
+                    unstable: np.ndarray | None = None,
+                    predicted: np.ndarray | None = None) -> dict:
   """Per-episode metrics for arrays with any leading axes (...).
 
   rmse (..., T) m, keypoints (..., T, K, 2), actions (..., T, 3) as applied,
-  start_keypoints (..., K, 2) (broadcastable), unstable (...) the simulator's flag.
-  An unstable episode counts as a failure; its final RMSE is NaN (left out of means).
-  Returns arrays of shape (...).
+  start_keypoints (..., K, 2) (broadcastable), unstable (...) the simulator's flag,
+  predicted (..., T) the MPC's own final shape error (m², summed over keypoints) for
+  its optimised plan, if it has one. An unstable episode counts as a failure; its final
+  RMSE is NaN (left out of means). Returns arrays of shape (...).
   """
   rmse = np.asarray(rmse, np.float64)
   bad = np.zeros(rmse.shape[:-1], bool) if unstable is None else np.asarray(unstable, bool)
@@ -50,10 +52,27 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
   ratio = moved / (bound + 1e-3)
   with np.errstate(invalid="ignore"):
     success = (rmse[..., -1] < cc.success_tol) & ~bad
-  return {"success": success, "final_rmse_mm": 1e3 * rmse[..., -1],
-          "steps_to_success": steps, "abrupt_steps": np.where(bad, 0, (ratio > cc.abrupt_factor)
-                                                             .sum(axis=-1)),
-          "max_move_ratio": np.where(bad, np.nan, ratio.max(axis=-1)), "unstable": bad}
+  out = {"success": success, "final_rmse_mm": 1e3 * rmse[..., -1],
+         "steps_to_success": steps, "abrupt_steps": np.where(bad, 0, (ratio > cc.abrupt_factor)
+                                                            .sum(axis=-1)),
+         "max_move_ratio": np.where(bad, np.nan, ratio.max(axis=-1)), "unstable": bad}
+  if predicted is not None:
+    out["plan_rmse_mm"] = np.where(bad, np.nan, plan_rmse_mm(predicted, keypoints.shape[-2]))
+  return out
+
+
+def plan_rmse_mm(predicted: np.ndarray, n_keypoints: int) -> np.ndarray:
+  """The RMSE (mm) that the MPC's optimised plans predict for themselves over an episode's
+  last tenth: the learned model's final shape against the waypoint in use (the target
+  once on the last one). predicted (..., T) in m², summed over keypoints -> (...).
+
+  Beside the measured final RMSE it tells the two ways an episode can stall: a plan
+  that does not reach the goal even in the model (both high, the optimiser's fault)
+  from a model that is wrong (predicted low, measured high).
+  """
+  predicted = np.asarray(predicted, np.float64)
+  tail = max(1, predicted.shape[-1] // 10)
+  return 1e3 * np.sqrt(np.mean(predicted[..., -tail:], axis=-1) / n_keypoints)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -100,4 +119,8 @@ def summarise(m: dict, large: np.ndarray) -> dict:
         "steps_to_success_median": float(np.median(reached)) if reached.size else None,
         "abrupt_episodes": int((m["abrupt_steps"][sel] > 0).sum()),
     }
+    failed = sel & ~m["success"] & np.isfinite(m["final_rmse_mm"])
+    if "plan_rmse_mm" in m and failed.any():
+      out[name]["failed_final_rmse_mm_median"] = float(np.median(m["final_rmse_mm"][failed]))
+      out[name]["failed_plan_rmse_mm_median"] = float(np.median(m["plan_rmse_mm"][failed]))
   return out

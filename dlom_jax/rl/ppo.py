@@ -120,7 +120,7 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   return summary
 
 
-def _summary(curve: list[dict], train_s: float, restore: Path | None, params) -> dict:
+def _summary(curve: list[dict], train_s: float | None, restore: Path | None, params) -> dict:
   # Throughput between each leg's first and last evaluation: compiles and the first
   # evaluation's episodes are outside it.
   steps = walls = 0.0
@@ -129,9 +129,12 @@ def _summary(curve: list[dict], train_s: float, restore: Path | None, params) ->
     if len(rows) > 1:
       steps += rows[-1]["env_steps"] - rows[0]["env_steps"]
       walls += rows[-1]["wall_s"] - rows[0]["wall_s"]
+  epoch_sps = [r["training/sps"] for r in curve if "training/sps" in r]
   summary = {"train_s": train_s, "env_steps": curve[-1]["env_steps"] if curve else 0,
              "legs": len({r.get("leg", 1) for r in curve}),
              "env_steps_per_s": steps / walls if walls > 0 else None,
+             # brax's own rate over each training epoch, compiles and evaluations excluded
+             "training_sps_median": float(np.median(epoch_sps)) if epoch_sps else None,
              "sps_note": "env steps between each leg's first and last evaluation over the wall "
              "time between them (evaluation episodes included), over all legs",
              "restored_from": display_path(restore) if restore else None, "curve": curve}
@@ -148,7 +151,11 @@ def training_summary(workdir: str | Path) -> dict:
   if path.exists():
     return json.loads(path.read_text())
   curve = _read_curve(workdir)
-  return {**_summary(curve, float("nan"), None, None), "finished": False} if curve else {}
+  if not curve:
+    return {}
+  latest = latest_checkpoint(workdir)  # may be past the last evaluation
+  return {**_summary(curve, None, None, None), "finished": False,
+          "checkpoint_env_steps": int(latest.name) if latest else None}
 
 
 def network_factory(cfg: Config):
