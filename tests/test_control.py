@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dlom_jax.config import get_preset
-from dlom_jax.control import (force_waypoints, optimise_actions, plan_waypoints, run_task,
-                              shape_error)
+from dlom_jax.control import (force_waypoints, optimise_actions, plan_errors, plan_waypoints,
+                              run_task, shape_error)
 from dlom_jax.models import dynamics, load_model
 from dlom_jax.sim import DLOEnv
 
@@ -115,6 +115,30 @@ def test_mpc_vmaps_over_hyperparameters(problem):
   with pytest.raises(ValueError, match="optimizer 'lbfgs'"):
     optimise_actions(model, params, history, past, pose, actions, target, jnp.asarray(8),
                      0.1, 1, u_max, max_steps=1, optimizer="lbfgs")
+
+
+def test_plan_errors_follow_the_mpc_solve_step_by_step(problem):
+  from experiments.plan_headroom import parse_solvers
+  model, params, history, past, pose, target, u_max = problem
+  actions, horizon = jnp.zeros((12, 3)), jnp.asarray(8)
+  for optimizer in ("sgd", "adam"):
+    errors = np.asarray(jax.jit(lambda: plan_errors(
+        model, params, history, past, pose, actions, target, horizon, 0.5, 4, u_max,
+        optimizer))())
+    assert errors.shape == (5,) and np.isfinite(errors).all()
+    # Its first entry is the plan as given; its last is where the MPC's own solve ends.
+    assert errors[0] == pytest.approx(float(shape_error(model, params, history, past, pose,
+                                                        actions, target, horizon)), rel=1e-5)
+    solved, before_last = optimise_actions(model, params, history, past, pose, actions, target,
+                                           horizon, 0.5, 4, u_max, max_steps=4,
+                                           optimizer=optimizer)
+    assert errors[3] == pytest.approx(float(before_last), rel=1e-4)
+    assert errors[4] == pytest.approx(float(shape_error(model, params, history, past, pose,
+                                                        solved, target, horizon)), rel=1e-4)
+  assert errors[-1] < errors[0]
+  assert parse_solvers("sgd:0.1,adam:1e-2") == [("sgd", 0.1), ("adam", 0.01)]
+  with pytest.raises(ValueError, match="'lbfgs:1'"):
+    parse_solvers("lbfgs:1")
 
 
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,

@@ -35,6 +35,27 @@ def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   return jnp.sum(jnp.square(final - target))
 
 
+def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
+                      past_actions: jax.Array, ee_pose: jax.Array, target: jax.Array,
+                      horizon: jax.Array, learning_rate: jax.Array, u_max: jax.Array,
+                      optimizer: str, remat: bool):
+  """(optax optimizer, update) where update(u, state) -> (u', state', loss at u) is one
+  gradient step on the shape error followed by the projection onto |u| <= u_max."""
+  if optimizer not in OPTIMIZERS:
+    raise ValueError(f"optimizer {optimizer!r}: choose one of {sorted(OPTIMIZERS)}")
+  opt = OPTIMIZERS[optimizer](learning_rate)
+  loss_and_grad = jax.value_and_grad(
+      lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon,
+                            remat))
+
+  def update(u, state):
+    loss, grad = loss_and_grad(u)
+    updates, state = opt.update(grad, state, u)
+    return jnp.clip(optax.apply_updates(u, updates), -u_max, u_max), state, loss
+
+  return opt, update
+
+
 def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
                      past_actions: jax.Array, ee_pose: jax.Array, actions: jax.Array,
                      target: jax.Array, horizon: jax.Array, learning_rate: jax.Array,
@@ -46,18 +67,12 @@ def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
   optax optimizer in OPTIMIZERS; the paper uses SGD. ``remat``: see
   :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
   """
-  if optimizer not in OPTIMIZERS:
-    raise ValueError(f"optimizer {optimizer!r}: choose one of {sorted(OPTIMIZERS)}")
-  opt = OPTIMIZERS[optimizer](learning_rate)
-  loss_and_grad = jax.value_and_grad(
-      lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon,
-                            remat))
+  opt, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                  horizon, learning_rate, u_max, optimizer, remat)
 
   def body(i, carry):
     u, state, _ = carry
-    loss, grad = loss_and_grad(u)
-    updates, new_state = opt.update(grad, state, u)
-    new_u = jnp.clip(optax.apply_updates(u, updates), -u_max, u_max)
+    new_u, new_state, loss = update(u, state)
     live = i < n_steps  # steps past n_steps leave everything as it is
     u = jnp.where(live, new_u, u)
     state = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new_state, state)
@@ -67,6 +82,27 @@ def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
   init = (actions, opt.init(actions), jnp.asarray(jnp.inf, actions.dtype))
   actions, _, loss = jax.lax.fori_loop(0, max_steps, body, init)
   return actions, loss
+
+
+def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
+                ee_pose: jax.Array, actions: jax.Array, target: jax.Array, horizon: jax.Array,
+                learning_rate: jax.Array, n_steps: int, u_max: jax.Array,
+                optimizer: str = "sgd", remat: bool = True) -> jax.Array:
+  """The shape error (m²) of the plan before each of ``n_steps`` steps of
+  :func:`optimise_actions`'s solve and after the last: (n_steps + 1,). Shows how far
+  more gradient steps, or another optimizer, would take one control step's plan."""
+  opt, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                  horizon, learning_rate, u_max, optimizer, remat)
+
+  def body(carry, _):
+    u, state, loss = update(*carry)
+    return (u, state), loss
+
+  actions = jnp.clip(actions, -u_max, u_max)
+  (actions, _), losses = jax.lax.scan(body, (actions, opt.init(actions)), None, length=n_steps)
+  final = shape_error(model, params, history, past_actions, ee_pose, actions, target, horizon,
+                      remat)
+  return jnp.concatenate([losses, final[None]])
 
 
 def warm_start(actions: jax.Array) -> jax.Array:

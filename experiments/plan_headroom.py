@@ -1,0 +1,223 @@
+"""How far the MPC's plans could get from where a Table I run's closed loop stalled.
+
+    python -m experiments.plan_headroom extract --resume RUN/episodes_h50.resume.npz \\
+        --tasks results/tasks_paper.npz [--setting 0] [--suite paper] --states FILE
+    python -m experiments.plan_headroom --preset paper --states FILE [--workdir DIR]
+        [--solvers sgd:0.1,sgd:1,adam:0.01] [--steps 100]
+
+``extract`` reads the saved closed-loop state of a finished ``experiments.shape_control``
+program (its resume file) and keeps, for every failed episode of one setting and suite,
+what the MPC had at the end: the keypoint history, the past actions, the end-effector
+pose, the warm-started action sequence and the goal. The second form solves the next
+control step again from each of those, through the same learned model and a full
+horizon of ``control.steps_per_waypoint``, with each solver (optax optimizer and
+learning rate) for ``--steps`` gradient steps, and records the RMSE that the plan
+predicts after every step (``dlom_jax.control.mpc.plan_errors``). If more or better
+gradient steps bring the plans below the success threshold, the stall was the
+optimisation's; if no solver does, it is the model's or the task's. It writes
+``DIR/plan_headroom.json`` and ``DIR/plan_headroom.png``. It runs on a CPU in minutes
+for a few episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
+from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import (atomic_file, display_path, enable_compilation_cache, provenance,
+                            save_figure, write_json)
+from experiments.shape_control import default_model_dirs, load_models
+
+STATE_KEYS = ("history", "past_actions", "ee_pose", "actions", "goal", "final_rmse_mm",
+              "plan_rmse_mm", "task")
+RECORD_STEPS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500)
+
+
+def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,
+                    setting: int = 0, suite: str = "paper") -> dict[str, np.ndarray]:
+  """The MPC's last state in each failed episode of ``setting`` on ``suite``.
+
+  ``resume`` is a finished program's resume file and ``tasks_path`` the task file of
+  its run. Returns arrays with a leading episode axis: history (E, H, K, 2),
+  past_actions (E, H-1, 3), ee_pose (E, 3), actions (E, T, 3), goal (E, K, 2),
+  final_rmse_mm (E,), plan_rmse_mm (E,) and task (E,), the index in the suite.
+  """
+  from dlom_jax.control import metrics
+  from dlom_jax.models import dynamics
+
+  env = DLOEnv(cfg.sim)
+  suites = tasks_lib.load_suites(tasks_path, cfg)
+  if suite not in suites:
+    raise ValueError(f"--suite {suite!r}: the task file holds {sorted(suites)}")
+  z = dict(np.load(resume))
+  if int(z["done"]) < cfg.control.n_steps:
+    raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
+                     f"{cfg.control.n_steps} control steps; extract from a finished one")
+  # The carry's structure, traced and never run: (state, history, past, actions, way, on).
+  _, d_dir = default_model_dirs(cfg.name)
+  model = dynamics.load_model(Path(d_dir) / "ea_pe_gat")[0]
+  template = jax.eval_shape(lambda: closed_loop.episode_init(model, env.reset(),
+                                                             z["carry_93"].shape[-2]))
+  leaves, treedef = jax.tree_util.tree_flatten(template)
+  if len(leaves) != sum(k.startswith("carry_") for k in z):
+    raise ValueError(f"{resume}: its carry does not match this code's closed loop")
+  sim, history, past, actions, way, _ = jax.tree_util.tree_unflatten(
+      treedef, [z[f"carry_{i}"][setting] for i in range(len(leaves))])
+  sl = tasks_lib.suite_slices(suites)[suite]
+  target = suites[suite].target_keypoints
+  rmse = 1e3 * np.asarray(z["out/rmse"][setting, sl, -1], np.float64)
+  # The file must be this task file's run: its last shapes are these distances away.
+  check = 1e3 * np.sqrt(np.mean(np.sum((np.asarray(sim.keypoints[sl]) - target) ** 2, -1), -1))
+  if not np.allclose(check, rmse, atol=1e-2):
+    raise ValueError(f"{resume} and {tasks_path}: the saved final shapes are not the recorded "
+                     f"distances from these targets (largest gap {np.abs(check - rmse).max():.3g}"
+                     " mm); pass the task file of the run")
+  plan = metrics.plan_rmse_mm(z["out/predicted"][setting, sl], cfg.sim.n_keypoints)
+  last_way = int(np.asarray(way).max())
+  failed = np.nonzero((rmse >= 1e3 * cfg.control.success_tol)
+                      & (np.asarray(way[sl]) == last_way))[0]
+  pick = lambda x: np.asarray(x[sl][failed])  # noqa: E731
+  return {"history": pick(history), "past_actions": pick(past), "ee_pose": pick(sim.ee_pose),
+          "actions": pick(actions), "goal": target[failed], "final_rmse_mm": rmse[failed],
+          "plan_rmse_mm": plan[failed], "task": failed}
+
+
+def save_states(path: str | Path, states: dict, meta: dict) -> None:
+  with atomic_file(path, "wb") as f:
+    np.savez(f, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **states)
+
+
+def load_states(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+  try:
+    with np.load(path) as z:
+      meta = json.loads(bytes(z["meta"]).decode())
+      states = {k: z[k] for k in STATE_KEYS}
+  except (OSError, KeyError, ValueError) as e:
+    raise ValueError(f"{path}: not a states file written by `plan_headroom extract` ({e})") from e
+  return states, meta
+
+
+def parse_solvers(text: str) -> list[tuple[str, float]]:
+  """``"sgd:0.1,adam:0.01"`` -> [("sgd", 0.1), ("adam", 0.01)]."""
+  out = []
+  for item in text.split(","):
+    name, _, lr = item.partition(":")
+    if name not in mpc.OPTIMIZERS or not lr:
+      raise ValueError(f"--solvers: {item!r}; write optimizer:learning_rate with an optimizer "
+                       f"of {sorted(mpc.OPTIMIZERS)}")
+    out.append((name, float(lr)))
+  return out
+
+
+def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
+             n_steps: int, dynamics_dir: str | Path | None = None) -> dict:
+  """Per solver: the plans' predicted RMSE (mm) after each gradient step, per episode."""
+  _, d_dir = default_model_dirs(cfg.name)
+  models = load_models(default_model_dirs(cfg.name)[0], dynamics_dir or d_dir)
+  k = cfg.sim.n_keypoints
+  horizon = jnp.asarray(min(cfg.control.steps_per_waypoint, states["actions"].shape[-2]))
+  args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
+                                               "goal")]
+  out = {}
+  for name, lr in solvers:
+    solve = jax.jit(jax.vmap(lambda h, p, e, u, g, name=name, lr=lr: mpc.plan_errors(
+        models.dynamics, models.dynamics_params, h, p, e, u, g, horizon, lr, n_steps,
+        jnp.asarray(cfg.sim.u_max), name)))
+    errors = np.asarray(solve(*args))  # (E, n_steps + 1) m²
+    rmse = 1e3 * np.sqrt(errors / k)
+    out[f"{name}:{lr:g}"] = rmse
+  return out
+
+
+def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config) -> dict:
+  tol = 1e3 * cfg.control.success_tol
+  rows = {}
+  for key, rmse in curves.items():
+    steps = sorted({s for s in RECORD_STEPS if s < rmse.shape[1]} | {rmse.shape[1] - 1})
+    rows[key] = {
+        "median_plan_rmse_mm": {str(s): float(np.median(rmse[:, s])) for s in steps},
+        "episodes_below_success_tol": {str(s): int((rmse[:, s] < tol).sum()) for s in steps},
+        "best_plan_rmse_mm": np.min(rmse, axis=1).round(2).tolist()}
+  return {"episodes": len(states["task"]), "tasks": states["task"].tolist(),
+          "closed_loop_final_rmse_mm": states["final_rmse_mm"].round(2).tolist(),
+          "closed_loop_plan_rmse_mm": states["plan_rmse_mm"].round(2).tolist(),
+          "horizon": cfg.control.steps_per_waypoint, "success_tol_mm": tol, "solvers": rows}
+
+
+def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(5.5, 3.5))
+  for key, rmse in curves.items():
+    steps = np.arange(rmse.shape[1])
+    ax.plot(steps, np.median(rmse, axis=0), label=key)
+    ax.fill_between(steps, *np.percentile(rmse, [25, 75], axis=0), alpha=0.2)
+  ax.axhline(tol_mm, color="k", ls=":", lw=0.8)
+  ax.set(xscale="symlog", yscale="log", xlabel="gradient steps from the stalled plan",
+         ylabel="plan's predicted RMSE (mm)", title="Plan headroom (median, quartiles)")
+  ax.legend(fontsize=7)
+  fig.tight_layout()
+  save_figure(fig, path)
+
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--states", required=True, help="states file (written by extract)")
+  parser.add_argument("--solvers", default="sgd:0.1,sgd:1,adam:0.01",
+                      help="optimizer:learning_rate, comma-separated")
+  parser.add_argument("--steps", type=int, default=100, help="gradient steps per solver")
+  parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
+
+
+def _extract_flags(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--resume", required=True, help="a finished program's resume file")
+  parser.add_argument("--tasks", required=True, help="the task file of its run")
+  parser.add_argument("--setting", type=int, default=0, help="row of the program (0: hybrid)")
+  parser.add_argument("--suite", default="paper")
+  parser.add_argument("--states", required=True, help="where to write the states file")
+
+
+def main(argv=None) -> None:
+  argv = list(sys.argv[1:] if argv is None else argv)
+  enable_compilation_cache()
+  if argv[:1] == ["extract"]:
+    cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper",
+                          add_arguments=_extract_flags)
+    states = extract_stalled(args.resume, args.tasks, cfg, args.setting, args.suite)
+    meta = {"provenance": provenance(), "resume": display_path(args.resume),
+            "tasks": display_path(args.tasks), "setting": args.setting, "suite": args.suite}
+    save_states(args.states, states, meta)
+    print(f"wrote {args.states}: {len(states['task'])} failed episodes")
+    return
+  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.steps < 1:
+    raise SystemExit(f"--steps={args.steps}: must be positive")
+  states, meta = load_states(args.states)
+  workdir = Path(args.workdir or f"runs/plan_headroom_{cfg.name}")
+  cli.write_config(cfg, workdir)
+  curves = headroom(cfg, states, parse_solvers(args.solvers), args.steps, args.dynamics)
+  result = {"provenance": provenance(), "preset": cfg.name, "states": display_path(args.states),
+            "states_meta": meta, **summarise(curves, states, cfg)}
+  write_json(workdir / "plan_headroom.json", result)
+  plot(curves, 1e3 * cfg.control.success_tol, workdir / "plan_headroom.png")
+  for key, row in result["solvers"].items():
+    med = row["median_plan_rmse_mm"]
+    print(f"{key}: median plan RMSE {med['0']:.1f} mm at the start, "
+          f"{med[str(max(int(s) for s in med))]:.1f} mm after {max(int(s) for s in med)} steps; "
+          f"{max(row['episodes_below_success_tol'].values())} of {result['episodes']} "
+          "episodes below the success threshold")
+  print(f"wrote {workdir / 'plan_headroom.json'}")
+
+
+if __name__ == "__main__":
+  main()
