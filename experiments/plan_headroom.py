@@ -164,7 +164,8 @@ def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path) -> None:
     ax.plot(steps, np.median(rmse, axis=0), label=key)
     ax.fill_between(steps, *np.percentile(rmse, [25, 75], axis=0), alpha=0.2)
   ax.axhline(tol_mm, color="k", ls=":", lw=0.8)
-  ax.set(xscale="symlog", yscale="log", xlabel="gradient steps from the stalled plan",
+  ax.set_xscale("symlog", linthresh=1)
+  ax.set(xlim=(0, rmse.shape[1] - 1), yscale="log", xlabel="gradient steps from the stalled plan",
          ylabel="plan's predicted RMSE (mm)", title="Plan headroom (median, quartiles)")
   ax.legend(fontsize=7)
   fig.tight_layout()
