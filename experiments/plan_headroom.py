@@ -35,11 +35,18 @@ from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import (atomic_file, display_path, enable_compilation_cache, provenance,
                             save_figure, write_json)
-from experiments.shape_control import default_model_dirs, load_models
+from experiments.shape_control import default_model_dirs
 
 STATE_KEYS = ("history", "past_actions", "ee_pose", "actions", "goal", "final_rmse_mm",
               "plan_rmse_mm", "task")
 RECORD_STEPS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500)
+
+
+def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None):
+  """(model, params) of the EA-PE-GAT that the MPC of ``cfg``'s Table I run used."""
+  from dlom_jax.models import dynamics
+
+  return dynamics.load_model(Path(dynamics_dir or default_model_dirs(cfg.name)[1]) / "ea_pe_gat")
 
 
 def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,
@@ -52,7 +59,6 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   final_rmse_mm (E,), plan_rmse_mm (E,) and task (E,), the index in the suite.
   """
   from dlom_jax.control import metrics
-  from dlom_jax.models import dynamics
 
   env = DLOEnv(cfg.sim)
   suites = tasks_lib.load_suites(tasks_path, cfg)
@@ -63,8 +69,7 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
     raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
                      f"{cfg.control.n_steps} control steps; extract from a finished one")
   # The carry's structure, traced and never run: (state, history, past, actions, way, on).
-  _, d_dir = default_model_dirs(cfg.name)
-  model = dynamics.load_model(Path(d_dir) / "ea_pe_gat")[0]
+  model, _ = load_dynamics(cfg)
   template = jax.eval_shape(lambda: closed_loop.episode_init(model, env.reset(),
                                                              z["carry_93"].shape[-2]))
   leaves, treedef = jax.tree_util.tree_flatten(template)
@@ -76,7 +81,7 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   target = suites[suite].target_keypoints
   rmse = 1e3 * np.asarray(z["out/rmse"][setting, sl, -1], np.float64)
   # The file must be this task file's run: its last shapes are these distances away.
-  check = 1e3 * np.sqrt(np.mean(np.sum((np.asarray(sim.keypoints[sl]) - target) ** 2, -1), -1))
+  check = 1e3 * np.asarray(jax.vmap(closed_loop.shape_rmse)(sim.keypoints[sl], target))
   if not np.allclose(check, rmse, atol=1e-2):
     raise ValueError(f"{resume} and {tasks_path}: the saved final shapes are not the recorded "
                      f"distances from these targets (largest gap {np.abs(check - rmse).max():.3g}"
@@ -121,8 +126,7 @@ def parse_solvers(text: str) -> list[tuple[str, float]]:
 def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
              n_steps: int, dynamics_dir: str | Path | None = None) -> dict:
   """Per solver: the plans' predicted RMSE (mm) after each gradient step, per episode."""
-  _, d_dir = default_model_dirs(cfg.name)
-  models = load_models(default_model_dirs(cfg.name)[0], dynamics_dir or d_dir)
+  model, params = load_dynamics(cfg, dynamics_dir)
   k = cfg.sim.n_keypoints
   horizon = jnp.asarray(min(cfg.control.steps_per_waypoint, states["actions"].shape[-2]))
   args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
@@ -130,7 +134,7 @@ def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, floa
   out = {}
   for name, lr in solvers:
     solve = jax.jit(jax.vmap(lambda h, p, e, u, g, name=name, lr=lr: mpc.plan_errors(
-        models.dynamics, models.dynamics_params, h, p, e, u, g, horizon, lr, n_steps,
+        model, params, h, p, e, u, g, horizon, lr, n_steps,
         jnp.asarray(cfg.sim.u_max), name)))
     errors = np.asarray(solve(*args))  # (E, n_steps + 1) m²
     rmse = 1e3 * np.sqrt(errors / k)
@@ -214,7 +218,7 @@ def main(argv=None) -> None:
   for key, row in result["solvers"].items():
     med = row["median_plan_rmse_mm"]
     print(f"{key}: median plan RMSE {med['0']:.1f} mm at the start, "
-          f"{med[str(max(int(s) for s in med))]:.1f} mm after {max(int(s) for s in med)} steps; "
+          f"{med[str(args.steps)]:.1f} mm after {args.steps} steps; "
           f"{max(row['episodes_below_success_tol'].values())} of {result['episodes']} "
           "episodes below the success threshold")
   print(f"wrote {workdir / 'plan_headroom.json'}")

@@ -210,7 +210,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               f"![snapshots]({d}shape_control_snapshots.png)", ""]
     if gifs:
       lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
-  lat, d_lat = _load(workdir, "control", "shape_control_latency.json")
+  lat, _ = _load(workdir, "control", "shape_control_latency.json")
   if lat:
     period = lat["control_period_ms"]
     lines += ["## MPC latency per control step", "", _prov(lat), "",
@@ -237,8 +237,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               f"training throughput {_fmt(tr.get('env_steps_per_s'), '.0f')} environment "
               f"steps/s (evaluations included), brax's training-only rate "
               f"{_fmt(tr.get('training_sps_median'), '.0f')}.", ""]
-    if tr.get("training_note") or pp.get("training_note"):
-      lines += [f"Note: {pp.get('training_note') or tr.get('training_note')}.", ""]
+    if pp.get("training_note"):
+      lines += [f"Note: {pp['training_note']}.", ""]
     lines += [f"![curve]({d_pp}ppo_curve.png)", ""]
   missing = [what for what, r in (("data (collect)", col), ("transformers", tr),
                                    ("dynamics models (prediction)", dy),

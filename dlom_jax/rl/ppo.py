@@ -123,15 +123,16 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
 def _summary(curve: list[dict], train_s: float | None, restore: Path | None, params) -> dict:
   # Throughput between each leg's first and last evaluation: compiles and the first
   # evaluation's episodes are outside it.
+  legs = sorted({r.get("leg", 1) for r in curve})
   steps = walls = 0.0
-  for leg in sorted({r.get("leg", 1) for r in curve}):
+  for leg in legs:
     rows = [r for r in curve if r.get("leg", 1) == leg]
     if len(rows) > 1:
       steps += rows[-1]["env_steps"] - rows[0]["env_steps"]
       walls += rows[-1]["wall_s"] - rows[0]["wall_s"]
   epoch_sps = [r["training/sps"] for r in curve if "training/sps" in r]
   summary = {"train_s": train_s, "env_steps": curve[-1]["env_steps"] if curve else 0,
-             "legs": len({r.get("leg", 1) for r in curve}),
+             "legs": len(legs),
              "env_steps_per_s": steps / walls if walls > 0 else None,
              # brax's own rate over each training epoch, compiles and evaluations excluded
              "training_sps_median": float(np.median(epoch_sps)) if epoch_sps else None,
