@@ -64,6 +64,17 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
                   "## MPC sweep", "| hybrid |", "| hybrid_anchored |", "commit `"):
     assert section in report, section
   assert "No result file was found for: dynamics models (prediction), PPO baseline." in report
+  # The latency alone, on a saved suite: no simulator, no equilibrium search.
+  from experiments import shape_control
+
+  def no_sim(*args, **kwargs):
+    raise AssertionError("the bench read the task file, so it needs no simulator")
+  monkeypatch.setattr(shape_control, "_arc_inputs", no_sim)
+  lat = shape_control.evaluate(cfg, tmp_path / "bench", tmp_path / "transformers",
+                               tmp_path / "dynamics", tmp_path / "control" / "tasks.npz",
+                               episodes=False)
+  assert lat["mpc_step_ms"]["hybrid_h3_b1"] > 0
+  assert (tmp_path / "bench" / "shape_control_latency.json").exists()
   # results/ keeps each run's files side by side; the report reads that layout too.
   flat = tmp_path / "flat"
   flat.mkdir()
