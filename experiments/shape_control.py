@@ -345,7 +345,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
                               out["predicted"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
-             "settings": {s.label: vars(s) for s in settings},
+             "optimizer": cfg.control.optimizer, "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": display_path(transformers_dir or t_dir),
                         "dynamics": display_path(dynamics_dir or d_dir)},
              "timing": timing, "mpc_step_ms": latency,
