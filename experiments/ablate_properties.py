@@ -15,6 +15,7 @@ over EA-GAT grows on the varied data.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from dlom_jax import cli, config as config_lib
@@ -22,12 +23,32 @@ from dlom_jax.utils import enable_compilation_cache, provenance, write_json
 from experiments import eval_prediction, train_dynamics
 
 
+DATASETS = ("nominal", "varied")
+
+
 def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, float],
-           models: tuple[str, ...], progress: bool = True) -> dict:
+           models: tuple[str, ...], progress: bool = True,
+           datasets: tuple[str, ...] = DATASETS) -> dict:
+  """Trains and evaluates ``models`` on each of ``datasets`` (in that order), writing
+  ``property_ablation.json`` after each; a dataset already in it is not run again."""
   workdir = Path(workdir)
+  unknown = set(datasets) - set(DATASETS)
+  if unknown:
+    raise ValueError(f"datasets {sorted(unknown)}: choose from {DATASETS}")
+  path = workdir / "property_ablation.json"
+  done = {}
+  if path.exists():  # a cut-off run of the same ablation keeps its finished rods
+    prev = json.loads(path.read_text())
+    if prev.get("scale") == list(scale) and prev.get("models") == list(models):
+      done = prev["datasets"]
   results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
              "models": list(models), "datasets": {}}
-  for name, lo_hi in (("nominal", (1.0, 1.0)), ("varied", tuple(scale))):
+  ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
+  for name in datasets:
+    if name in done:
+      results["datasets"][name] = done[name]
+      continue
+    lo_hi = ranges[name]
     c = config_lib.apply_overrides(cfg, [
         f"--data.stiffness_scale={lo_hi[0]},{lo_hi[1]}",
         f"--data.damping_scale={lo_hi[0]},{lo_hi[1]}",
@@ -36,17 +57,19 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
     train_dynamics.train_all(c, run, run / "dataset", progress=progress)
     ev = eval_prediction.evaluate(c, run, run / "dataset", progress=progress)
     mean = {m: sum(r["rmse_mm"]) / len(r["rmse_mm"]) for m, r in ev["models"].items()}
-    entry = {"mean_rmse_mm": mean, "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
+    entry = {"provenance": provenance(), "mean_rmse_mm": mean, "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
     if len(models) >= 2:
       entry[f"{models[0]}_over_{models[1]}"] = mean[models[0]] / mean[models[1]]
     results["datasets"][name] = entry
-    write_json(workdir / "property_ablation.json", results)
+    write_json(path, results)
   return results
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--scale", default="0.5,2", help="lo,hi multipliers of the varied rod")
   parser.add_argument("--models", default="ea_pe_gat,ea_gat")
+  parser.add_argument("--datasets", default=",".join(DATASETS),
+                      help="which rods, in this order (a cut-off run keeps the finished ones)")
   parser.add_argument("--no-progress", action="store_true")
 
 
@@ -56,7 +79,7 @@ def main(argv=None) -> None:
   workdir = Path(args.workdir or f"runs/property_ablation_{cfg.name}")
   scale = tuple(float(x) for x in args.scale.split(","))
   results = ablate(cfg, workdir, scale, tuple(args.models.split(",")),
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, datasets=tuple(args.datasets.split(",")))
   for name, entry in results["datasets"].items():
     print(name, {k: round(v, 4) for k, v in entry["mean_rmse_mm"].items()},
           {k: round(v, 3) for k, v in entry.items() if k.endswith("_over_" + args.models.split(",")[1])})

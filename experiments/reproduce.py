@@ -129,6 +129,17 @@ def _prov(r: dict) -> str:
           f"{', '.join(p['device']['devices'])} · {p['date']}")
 
 
+def _sweep_time(t: dict) -> str:
+  """How long a sweep took, from run_settings' timing (which a resumed run splits)."""
+  runs = t.get("segment_s") or []
+  step = t.get("ms_per_control_step")
+  per_step = f"; {step:.0f} ms per control step of all its episodes" if step else ""
+  if len(runs) > 1:
+    return (f"{sum(map(sum, runs)):.1f} s of segments over {len(runs)} invocations, each "
+            f"first segment with its compile{per_step}")
+  return f"{t['wall_s']:.1f} s, compile included{per_step}"
+
+
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
@@ -173,6 +184,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   pp, d_pp = _load(workdir, "control", "ppo.json")
   if sc:
     lines += ["## Shape control (paper: Table I, Figs. 9 and 10)", "", _prov(sc), "",
+              f"MPC optimizer: {sc.get('optimizer', 'sgd')}.", "",
               "| strategy | success large | success small | RMSE (mm) | paper large | "
               "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, row in sc["table"].items():
@@ -224,10 +236,13 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",
-              f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite) in "
-              f"{sw['timing']['wall_s']:.1f} s; the table is in "
-              f"[`{d}sweep_mpc.md`]({d}sweep_mpc.md).", "",
-              f"![sweep]({d}sweep_mpc.png)", ""]
+              f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite), "
+              f"optimizer {sw.get('optimizer', 'sgd')}, in one program: {_sweep_time(sw['timing'])} "
+              f"([`{d}sweep_mpc.md`]({d}sweep_mpc.md)).", ""]
+    table = workdir / d / "sweep_mpc.md"
+    if table.exists():
+      lines += [table.read_text().rstrip(), ""]
+    lines += [f"![sweep]({d}sweep_mpc.png)", ""]
   if pp:
     tr = pp["training"]
     steps = tr.get("checkpoint_env_steps") or tr.get("env_steps")
