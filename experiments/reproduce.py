@@ -213,7 +213,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
                 "short; predicted low: the model is wrong):", "",
                 "| strategy | failed | measured | plans' own |", "| --- | --- | --- | --- |"]
       for name, a in failed.items():
-        n_failed = a["n"] - round(a["success_rate"] * a["n"])
+        # Older results lack the count: there the failures are the unsuccessful episodes.
+        n_failed = a.get("failed_episodes", a["n"] - round(a["success_rate"] * a["n"]))
         lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
                      f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
     gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]

@@ -129,6 +129,7 @@ def test_metrics_on_hand_made_episodes():
   summary = metrics.summarise(m, np.array([True, False]))
   assert summary["small"]["failed_plan_rmse_mm_median"] == pytest.approx(30.0)
   assert summary["small"]["failed_final_rmse_mm_median"] == pytest.approx(30.0)
+  assert summary["small"]["failed_episodes"] == 1
   assert "failed_plan_rmse_mm_median" not in summary["large"]  # nothing failed there
   lo, hi = metrics.wilson_interval(8, 10)
   assert abs(lo - 0.490) < 2e-3 and abs(hi - 0.943) < 2e-3  # the textbook values

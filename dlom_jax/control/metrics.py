@@ -121,6 +121,7 @@ def summarise(m: dict, large: np.ndarray) -> dict:
     }
     failed = sel & ~m["success"] & np.isfinite(m["final_rmse_mm"])
     if "plan_rmse_mm" in m and failed.any():
+      out[name]["failed_episodes"] = int(failed.sum())
       out[name]["failed_final_rmse_mm_median"] = float(np.median(m["final_rmse_mm"][failed]))
       out[name]["failed_plan_rmse_mm_median"] = float(np.median(m["plan_rmse_mm"][failed]))
   return out
