@@ -3,7 +3,7 @@
     python -m experiments.plan_headroom extract --resume RUN/episodes_h50.resume.npz \\
         --tasks results/tasks_paper.npz [--setting 0] [--suite paper] --states FILE
     python -m experiments.plan_headroom --preset paper --states FILE [--workdir DIR]
-        [--solvers sgd:0.1,sgd:1,adam:0.01] [--steps 100]
+        [--solvers sgd:0.1,sgd:1,adam:0.01] [--steps 100 | --loop 50]
 
 ``extract`` reads the saved closed-loop state of a finished ``experiments.shape_control``
 program (its resume file) and keeps, for every failed episode of one setting and suite,
@@ -17,6 +17,12 @@ gradient steps bring the plans below the success threshold, the stall was the
 optimisation's; if no solver does, it is the model's or the task's. It writes
 ``DIR/plan_headroom.json`` and ``DIR/plan_headroom.png``. It runs on a CPU in minutes
 for a few episodes.
+
+With ``--loop K`` it runs, from the same states, K control steps of the MPC itself
+(``control.grad_steps`` gradient steps each, warm-started, the horizon shrinking) with
+the learned model standing in for the simulator (``dlom_jax.control.mpc.model_loop``),
+and writes ``DIR/model_loop.json`` and ``.png``. That is the closed loop without model
+error: a solver that stalls there stalls from the optimisation alone.
 """
 
 from __future__ import annotations
@@ -142,22 +148,46 @@ def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, floa
   return out
 
 
-def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config) -> dict:
+def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
+                n_control: int, dynamics_dir: str | Path | None = None) -> dict:
+  """Per solver: the RMSE (mm) after each of ``n_control`` control steps of the MPC with
+  the learned model as the plant (``mpc.model_loop``), at ``control.grad_steps``, per episode."""
+  model, params = load_dynamics(cfg, dynamics_dir)
+  k = cfg.sim.n_keypoints
+  horizon = min(cfg.control.steps_per_waypoint, states["actions"].shape[-2])
+  args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
+                                               "goal")]
+  out = {}
+  for name, lr in solvers:
+    loop = jax.jit(jax.vmap(lambda h, p, e, u, g, name=name, lr=lr: mpc.model_loop(
+        model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
+        jnp.asarray(cfg.sim.u_max), n_control, name)))
+    errors = np.asarray(loop(*args))  # (E, n_control) m²
+    out[f"{name}:{lr:g}"] = 1e3 * np.sqrt(errors / k)
+  return out
+
+
+def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config,
+              what: str = "plan_rmse_mm") -> dict:
+  """Medians and counts below the success threshold at a few steps of each (E, S) curve;
+  ``what`` names the curves' quantity in the keys."""
   tol = 1e3 * cfg.control.success_tol
   rows = {}
   for key, rmse in curves.items():
     steps = sorted({s for s in RECORD_STEPS if s < rmse.shape[1]} | {rmse.shape[1] - 1})
     rows[key] = {
-        "median_plan_rmse_mm": {str(s): float(np.median(rmse[:, s])) for s in steps},
+        f"median_{what}": {str(s): float(np.median(rmse[:, s])) for s in steps},
         "episodes_below_success_tol": {str(s): int((rmse[:, s] < tol).sum()) for s in steps},
-        "best_plan_rmse_mm": np.min(rmse, axis=1).round(2).tolist()}
+        f"best_{what}": np.min(rmse, axis=1).round(2).tolist()}
   return {"episodes": len(states["task"]), "tasks": states["task"].tolist(),
           "closed_loop_final_rmse_mm": states["final_rmse_mm"].round(2).tolist(),
           "closed_loop_plan_rmse_mm": states["plan_rmse_mm"].round(2).tolist(),
           "horizon": cfg.control.steps_per_waypoint, "success_tol_mm": tol, "solvers": rows}
 
 
-def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path) -> None:
+def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path,
+         xlabel: str = "gradient steps from the stalled plan",
+         ylabel: str = "plan's predicted RMSE (mm)", title: str = "Plan headroom") -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -169,8 +199,8 @@ def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path) -> None:
     ax.fill_between(steps, *np.percentile(rmse, [25, 75], axis=0), alpha=0.2)
   ax.axhline(tol_mm, color="k", ls=":", lw=0.8)
   ax.set_xscale("symlog", linthresh=1)
-  ax.set(xlim=(0, rmse.shape[1] - 1), yscale="log", xlabel="gradient steps from the stalled plan",
-         ylabel="plan's predicted RMSE (mm)", title="Plan headroom (median, quartiles)")
+  ax.set(xlim=(0, rmse.shape[1] - 1), yscale="log", xlabel=xlabel, ylabel=ylabel,
+         title=f"{title} (median, quartiles)")
   ax.legend(fontsize=7)
   fig.tight_layout()
   save_figure(fig, path)
@@ -181,6 +211,9 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--solvers", default="sgd:0.1,sgd:1,adam:0.01",
                       help="optimizer:learning_rate, comma-separated")
   parser.add_argument("--steps", type=int, default=100, help="gradient steps per solver")
+  parser.add_argument("--loop", type=int, default=0,
+                      help="instead: this many control steps of the MPC (control.grad_steps "
+                      "per step) with the learned model as the plant; writes model_loop.*")
   parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
 
 
@@ -205,11 +238,33 @@ def main(argv=None) -> None:
     print(f"wrote {args.states}: {len(states['task'])} failed episodes")
     return
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
-  if args.steps < 1:
-    raise SystemExit(f"--steps={args.steps}: must be positive")
+  if args.steps < 1 or args.loop < 0:
+    raise SystemExit(f"--steps={args.steps}, --loop={args.loop}: need steps >= 1, loop >= 0")
   states, meta = load_states(args.states)
   workdir = Path(args.workdir or f"runs/plan_headroom_{cfg.name}")
   cli.write_config(cfg, workdir)
+  if args.loop:
+    curves = model_loops(cfg, states, parse_solvers(args.solvers), args.loop, args.dynamics)
+    # Column s of a curve is the state after control step s + 1; prepend the start.
+    start = states["final_rmse_mm"][:, None]
+    curves = {key: np.concatenate([start, c], axis=1) for key, c in curves.items()}
+    result = {"provenance": provenance(), "preset": cfg.name,
+              "states": display_path(args.states), "states_meta": meta,
+              "control_steps": args.loop, "grad_steps": cfg.control.grad_steps,
+              "note": "rmse columns: the measured RMSE where the closed loop stalled, then "
+                      "the model plant's after each control step",
+              **summarise(curves, states, cfg, "rmse_mm")}
+    write_json(workdir / "model_loop.json", result)
+    plot(curves, 1e3 * cfg.control.success_tol, workdir / "model_loop.png",
+         xlabel="control steps, the learned model as the plant", ylabel="RMSE to the goal (mm)",
+         title=f"MPC loop from the stalled states, N = {cfg.control.grad_steps}")
+    for key, row in result["solvers"].items():
+      med = row["median_rmse_mm"]
+      print(f"{key}: median RMSE {med['0']:.1f} mm at the start, {med[str(args.loop)]:.1f} mm "
+            f"after {args.loop} control steps; {row['episodes_below_success_tol'][str(args.loop)]}"
+            f" of {result['episodes']} below the success threshold")
+    print(f"wrote {workdir / 'model_loop.json'}")
+    return
   curves = headroom(cfg, states, parse_solvers(args.solvers), args.steps, args.dynamics)
   result = {"provenance": provenance(), "preset": cfg.name, "states": display_path(args.states),
             "states_meta": meta, **summarise(curves, states, cfg)}

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dlom_jax.config import get_preset
-from dlom_jax.control import (force_waypoints, optimise_actions, plan_errors, plan_waypoints,
-                              run_task, shape_error)
+from dlom_jax.control import (force_waypoints, model_loop, optimise_actions, plan_errors,
+                              plan_waypoints, run_task, shape_error)
 from dlom_jax.models import dynamics, load_model
 from dlom_jax.sim import DLOEnv
 
@@ -139,6 +139,19 @@ def test_plan_errors_follow_the_mpc_solve_step_by_step(problem):
   assert parse_solvers("sgd:0.1,adam:1e-2") == [("sgd", 0.1), ("adam", 0.01)]
   with pytest.raises(ValueError, match="'lbfgs:1'"):
     parse_solvers("lbfgs:1")
+
+
+def test_model_loop_executes_each_solve_in_the_learned_model(problem):
+  model, params, history, past, pose, target, u_max = problem
+  actions = jnp.zeros((8, 3))
+  errors = np.asarray(jax.jit(lambda: model_loop(
+      model, params, history, past, pose, actions, target, 8, 0.5, 2, u_max, 3, "adam"))())
+  assert errors.shape == (3,) and np.isfinite(errors).all()
+  # Its first control step: the MPC's solve, then that plan's first action in the model.
+  solved, _ = optimise_actions(model, params, history, past, pose, actions, target,
+                               jnp.asarray(8), 0.5, 2, u_max, max_steps=2, optimizer="adam")
+  nxt = model.rollout(params, history, past, pose, solved[:1])[0]
+  assert errors[0] == pytest.approx(float(jnp.sum(jnp.square(nxt - target))), rel=1e-4)
 
 
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,

@@ -3,7 +3,8 @@ the task suites, the strategies and their metrics."""
 
 from dlom_jax.control.closed_loop import (Hyper, episode_init, episode_segment, run_episode,
                                           shape_rmse)
-from dlom_jax.control.mpc import OPTIMIZERS, optimise_actions, plan_errors, shape_error, warm_start
+from dlom_jax.control.mpc import (OPTIMIZERS, model_loop, optimise_actions, plan_errors,
+                                  shape_error, warm_start)
 from dlom_jax.control.planner import force_waypoints, plan_waypoints
 from dlom_jax.control.strategies import (EpisodesProgram, Models, Setting, episodes_program,
                                          run_episodes, run_policy_episode, run_task,
@@ -13,7 +14,7 @@ from dlom_jax.control.tasks import (TaskError, TaskSuite, check_target, load_sui
 
 __all__ = ["OPTIMIZERS", "EpisodesProgram", "Hyper", "Models", "Setting", "TaskError",
            "TaskSuite", "check_target", "episode_init", "episode_segment", "episodes_program",
-           "force_waypoints", "load_suites", "make_suites", "open_or_make_suites",
+           "force_waypoints", "load_suites", "make_suites", "model_loop", "open_or_make_suites",
            "optimise_actions", "plan_errors", "plan_waypoints", "run_episode", "run_episodes",
            "run_policy_episode", "run_task", "save_suites", "shape_error", "shape_rmse",
            "stack_settings", "strategy_setting", "warm_start"]

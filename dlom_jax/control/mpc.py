@@ -105,6 +105,35 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   return jnp.concatenate([losses, final[None]])
 
 
+def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
+               ee_pose: jax.Array, actions: jax.Array, target: jax.Array, horizon: int,
+               learning_rate: jax.Array, n_steps: int, u_max: jax.Array, n_control: int,
+               optimizer: str = "sgd", remat: bool = True) -> jax.Array:
+  """The MPC's loop with the learned model as the plant: the shape error (m²) after each
+  of ``n_control`` control steps, (n_control,).
+
+  Each control step solves with :func:`optimise_actions` (``n_steps`` gradient steps,
+  the horizon shrinking from ``horizon`` to 1 and starting again), executes the first
+  action in the model and warm-starts the rest, as the closed loop does in the simulator.
+  With no model error left, whatever stalls here is the optimisation's.
+  """
+  def control_step(carry, t):
+    hist, past, pose, acts = carry
+    h = horizon - t % horizon
+    acts, _ = optimise_actions(model, params, hist, past, pose, acts, target, h, learning_rate,
+                               n_steps, u_max, n_steps, optimizer, remat)
+    u = acts[0]
+    nxt = model.rollout(params, hist, past, pose, u[None], remat=False)[0]
+    carry = (jnp.concatenate([hist[1:], nxt[None]]), jnp.concatenate([past[1:], u[None]]),
+             pose + u * model.dt, warm_start(acts))
+    return carry, jnp.sum(jnp.square(nxt - target))
+
+  actions = jnp.clip(actions, -u_max, u_max)
+  _, errors = jax.lax.scan(control_step, (history, past_actions, ee_pose, actions),
+                           jnp.arange(n_control))
+  return errors
+
+
 def warm_start(actions: jax.Array) -> jax.Array:
   """The rest of the sequence for the next control step: shift by one, pad with zeros."""
   return jnp.concatenate([actions[1:], jnp.zeros_like(actions[:1])])
