@@ -187,7 +187,8 @@ def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Confi
 
 def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path,
          xlabel: str = "gradient steps from the stalled plan",
-         ylabel: str = "plan's predicted RMSE (mm)", title: str = "Plan headroom") -> None:
+         ylabel: str = "plan's predicted RMSE (mm)", title: str = "Plan headroom",
+         xscale: str = "symlog") -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -198,7 +199,8 @@ def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path,
     ax.plot(steps, np.median(rmse, axis=0), label=key)
     ax.fill_between(steps, *np.percentile(rmse, [25, 75], axis=0), alpha=0.2)
   ax.axhline(tol_mm, color="k", ls=":", lw=0.8)
-  ax.set_xscale("symlog", linthresh=1)
+  if xscale == "symlog":
+    ax.set_xscale("symlog", linthresh=1)
   ax.set(xlim=(0, rmse.shape[1] - 1), yscale="log", xlabel=xlabel, ylabel=ylabel,
          title=f"{title} (median, quartiles)")
   ax.legend(fontsize=7)
@@ -254,10 +256,12 @@ def main(argv=None) -> None:
               "note": "rmse columns: the measured RMSE where the closed loop stalled, then "
                       "the model plant's after each control step",
               **summarise(curves, states, cfg, "rmse_mm")}
+    for key, c in curves.items():
+      result["solvers"][key]["median_rmse_mm_every_step"] = np.median(c, axis=0).round(2).tolist()
     write_json(workdir / "model_loop.json", result)
     plot(curves, 1e3 * cfg.control.success_tol, workdir / "model_loop.png",
          xlabel="control steps, the learned model as the plant", ylabel="RMSE to the goal (mm)",
-         title=f"MPC loop from the stalled states, N = {cfg.control.grad_steps}")
+         title=f"Model-plant MPC loop, N = {cfg.control.grad_steps}", xscale="linear")
     for key, row in result["solvers"].items():
       med = row["median_rmse_mm"]
       print(f"{key}: median RMSE {med['0']:.1f} mm at the start, {med[str(args.loop)]:.1f} mm "
