@@ -57,7 +57,8 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
     train_dynamics.train_all(c, run, run / "dataset", progress=progress)
     ev = eval_prediction.evaluate(c, run, run / "dataset", progress=progress)
     mean = {m: sum(r["rmse_mm"]) / len(r["rmse_mm"]) for m, r in ev["models"].items()}
-    entry = {"provenance": provenance(), "mean_rmse_mm": mean, "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
+    entry = {"provenance": provenance(), "mean_rmse_mm": mean,
+             "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
     if len(models) >= 2:
       entry[f"{models[0]}_over_{models[1]}"] = mean[models[0]] / mean[models[1]]
     results["datasets"][name] = entry
@@ -82,7 +83,7 @@ def main(argv=None) -> None:
                    progress=not args.no_progress, datasets=tuple(args.datasets.split(",")))
   for name, entry in results["datasets"].items():
     print(name, {k: round(v, 4) for k, v in entry["mean_rmse_mm"].items()},
-          {k: round(v, 3) for k, v in entry.items() if k.endswith("_over_" + args.models.split(",")[1])})
+          {k: round(v, 3) for k, v in entry.items() if "_over_" in k})
   print(f"wrote {workdir / 'property_ablation.json'}")
 
 

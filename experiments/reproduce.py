@@ -238,7 +238,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",
               f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite), "
-              f"optimizer {sw.get('optimizer', 'sgd')}, in one program: {_sweep_time(sw['timing'])} "
+              f"optimizer {sw.get('optimizer', 'sgd')}, in one program: "
+              f"{_sweep_time(sw['timing'])} "
               f"([`{d}sweep_mpc.md`]({d}sweep_mpc.md)).", ""]
     table = workdir / d / "sweep_mpc.md"
     if table.exists():
