@@ -2,6 +2,8 @@
 
     python -m experiments.plan_headroom extract --resume RUN/episodes_h50.resume.npz \\
         --tasks results/tasks_paper.npz [--setting 0] [--suite paper] --states FILE
+    python -m experiments.plan_headroom starts --tasks results/tasks_paper.npz \\
+        [--suite paper] --states FILE
     python -m experiments.plan_headroom --preset paper --states FILE [--workdir DIR]
         [--solvers sgd:0.1,sgd:1,adam:0.01] [--steps 100 | --loop 50]
 
@@ -22,7 +24,9 @@ With ``--loop K`` it runs, from the same states, K control steps of the MPC itse
 (``control.grad_steps`` gradient steps each, warm-started, the horizon shrinking) with
 the learned model standing in for the simulator (``dlom_jax.control.mpc.model_loop``),
 and writes ``DIR/model_loop.json`` and ``.png``. That is the closed loop without model
-error: a solver that stalls there stalls from the optimisation alone.
+error: a solver that stalls there stalls from the optimisation alone. ``starts`` writes
+a states file of the tasks' starts instead (the rod at rest, the target as the goal), so
+that ``--loop`` can run whole episodes of position-only MPC in the model.
 """
 
 from __future__ import annotations
@@ -100,6 +104,24 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   return {"history": pick(history), "past_actions": pick(past), "ee_pose": pick(sim.ee_pose),
           "actions": pick(actions), "goal": target[failed], "final_rmse_mm": rmse[failed],
           "plan_rmse_mm": plan[failed], "task": failed}
+
+
+def start_states(tasks_path: str | Path, cfg: config_lib.Config,
+                 suite: str = "paper") -> dict[str, np.ndarray]:
+  """The MPC's state at the start of every task of ``suite``, in extract_stalled's layout:
+  the rod at rest (``closed_loop.episode_init``), no actions yet, the target as the goal.
+  ``final_rmse_mm`` holds the start's distance to the target; ``plan_rmse_mm`` is NaN."""
+  suites = tasks_lib.load_suites(tasks_path, cfg)
+  if suite not in suites:
+    raise ValueError(f"--suite {suite!r}: the task file holds {sorted(suites)}")
+  s = suites[suite]
+  h, e = cfg.dynamics.history, len(s)
+  return {"history": np.repeat(s.start_keypoints[:, None], h, axis=1),
+          "past_actions": np.zeros((e, h - 1, 3), np.float32),
+          "ee_pose": s.start_ee_pose,
+          "actions": np.zeros((e, cfg.control.steps_per_waypoint, 3), np.float32),
+          "goal": s.target_keypoints, "final_rmse_mm": 1e3 * s.initial_rmse.astype(np.float64),
+          "plan_rmse_mm": np.full(e, np.nan), "task": np.arange(e)}
 
 
 def save_states(path: str | Path, states: dict, meta: dict) -> None:
@@ -227,9 +249,24 @@ def _extract_flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--states", required=True, help="where to write the states file")
 
 
+def _starts_flags(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--tasks", required=True, help="a task file")
+  parser.add_argument("--suite", default="paper")
+  parser.add_argument("--states", required=True, help="where to write the states file")
+
+
 def main(argv=None) -> None:
   argv = list(sys.argv[1:] if argv is None else argv)
   enable_compilation_cache()
+  if argv[:1] == ["starts"]:
+    cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper",
+                          add_arguments=_starts_flags)
+    states = start_states(args.tasks, cfg, args.suite)
+    meta = {"provenance": provenance(), "tasks": display_path(args.tasks),
+            "suite": args.suite, "from": "task starts"}
+    save_states(args.states, states, meta)
+    print(f"wrote {args.states}: the starts of {len(states['task'])} tasks")
+    return
   if argv[:1] == ["extract"]:
     cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper",
                           add_arguments=_extract_flags)

@@ -154,6 +154,30 @@ def test_model_loop_executes_each_solve_in_the_learned_model(problem):
   assert errors[0] == pytest.approx(float(jnp.sum(jnp.square(nxt - target))), rel=1e-4)
 
 
+def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
+  from dlom_jax.control.tasks import ARRAYS, TaskSuite, save_suites
+  from experiments.plan_headroom import load_states, save_states, start_states
+  k, rng = test_cfg.sim.n_keypoints, np.random.default_rng(0)
+  arrays = {f: rng.normal(size=(2, *shape)).astype(np.float32) for f, shape in (
+      ("start_qpos", (3,)), ("start_qvel", (3,)), ("start_ee_pose", (3,)),
+      ("start_keypoints", (k, 2)), ("start_wrench", (3,)), ("target_keypoints", (k, 2)),
+      ("target_wrench", (3,)), ("target_ee_pose", (3,)), ("initial_rmse", ()))}
+  arrays["large"] = np.array([True, False])
+  assert set(arrays) == set(ARRAYS)
+  save_suites(tmp_path / "tasks.npz", {"paper": TaskSuite(name="paper", **arrays)}, test_cfg)
+  states = start_states(tmp_path / "tasks.npz", test_cfg)
+  h, t = test_cfg.dynamics.history, test_cfg.control.steps_per_waypoint
+  np.testing.assert_array_equal(states["history"][1],
+                                np.repeat(arrays["start_keypoints"][1:2], h, 0))
+  assert states["past_actions"].shape == (2, h - 1, 3) and not states["past_actions"].any()
+  assert states["actions"].shape == (2, t, 3) and not states["actions"].any()
+  np.testing.assert_array_equal(states["goal"], arrays["target_keypoints"])
+  save_states(tmp_path / "starts.npz", states, {"from": "task starts"})
+  assert load_states(tmp_path / "starts.npz")[1] == {"from": "task starts"}
+  with pytest.raises(ValueError, match="'extended'"):
+    start_states(tmp_path / "tasks.npz", test_cfg, "extended")
+
+
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,
                                                                              test_cfg):
   from dlom_jax.control.closed_loop import Hyper, run_episode
