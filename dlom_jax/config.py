@@ -292,6 +292,9 @@ class DynamicsConfig:
 
 # hybrid_anchored is ours: the hybrid strategy with the planner's end-point correction.
 STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
+# Also selectable, not run by default: p_mpc_short, position-only MPC over Hybrid's
+# per-waypoint horizon (started again when it runs out), the sweep's best row with Adam.
+STRATEGY_NAMES = STRATEGIES + ("p_mpc_short",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -365,8 +368,8 @@ class ControlConfig:
 
   def validate(self) -> None:
     for s in self.strategies:
-      _check(s in STRATEGIES, "control.strategies", self.strategies,
-             f"{s!r} is not one of {STRATEGIES}")
+      _check(s in STRATEGY_NAMES, "control.strategies", self.strategies,
+             f"{s!r} is not one of {STRATEGY_NAMES}")
     _check(self.n_steps >= 1, "control.n_steps", self.n_steps, "must be positive")
     _check(self.n_waypoints >= 1, "control.n_waypoints", self.n_waypoints, "must be positive")
     for name in ("steps_per_waypoint", "p_mpc_horizon", "grad_steps"):

@@ -244,6 +244,10 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     table = workdir / d / "sweep_mpc.md"
     if table.exists():
       lines += [table.read_text().rstrip(), ""]
+    from experiments.shape_control import PAPER_TABLE
+    paper = PAPER_TABLE["hybrid"]
+    lines += [f"The paper's Hybrid (Table I), for comparison: {paper['large']:.0%} large, "
+              f"{paper['small']:.0%} small, {paper['rmse_mm']} mm.", ""]
     lines += [f"![sweep]({d}sweep_mpc.png)", ""]
   if pp:
     tr = pp["training"]

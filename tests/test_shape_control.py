@@ -134,3 +134,18 @@ def test_rl_row_joins_the_table_whichever_experiment_writes_last():
   assert merged["table"]["rl"]["source"] == "ppo.json"
   assert set(merged["suites"]["paper"]["strategies"]) == {"hybrid", "rl"}
   assert merged["suites"]["extended"]["strategies"]["rl"] == {"all": {"n": 100}}
+
+
+def test_named_strategies_are_rows_of_one_loop():
+  from dlom_jax.config import ConfigError
+  from dlom_jax.control import Setting, strategy_setting
+  cc = apply_overrides(get_preset("paper"), [
+      "--control.strategies=hybrid,p_mpc_short", "--control.learning_rate=0.03"]).validate().control
+  assert strategy_setting("hybrid", cc) == Setting("hybrid", 0.03, 2, 4, 50, 0.03)
+  assert strategy_setting("p_mpc", cc) == Setting("p_mpc", 0.03, 2, 1, 200, 0.0)
+  # Position-only over Hybrid's 50-step horizon: the sweep's W = 1, H = 50 row.
+  assert strategy_setting("p_mpc_short", cc) == Setting("p_mpc_short", 0.03, 2, 1, 50, 0.0)
+  with pytest.raises(ConfigError, match="'ppo' is not one of"):
+    apply_overrides(get_preset("paper"), ["--control.strategies=ppo"]).validate()
+  with pytest.raises(ValueError, match="strategy 'ppo'"):
+    strategy_setting("ppo", cc)

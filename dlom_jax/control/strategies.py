@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dlom_jax.config import ControlConfig
+from dlom_jax.config import STRATEGY_NAMES, ControlConfig
 from dlom_jax.control.closed_loop import Hyper, episode_init, episode_segment, shape_rmse
 from dlom_jax.control.planner import plan_waypoints
 from dlom_jax.models.dynamics import DynamicsModel
@@ -52,13 +52,19 @@ class Setting:
 
 
 def strategy_setting(name: str, cc: ControlConfig) -> Setting:
-  """The named strategy's setting under ``cc`` (hybrid or p_mpc)."""
+  """The named strategy's setting under ``cc`` (one of config.STRATEGY_NAMES).
+
+  ``p_mpc_short`` is position-only MPC over Hybrid's horizon ``steps_per_waypoint``,
+  which starts again when it runs out, where ``p_mpc`` plans over ``p_mpc_horizon``.
+  """
   if name in ("hybrid", "hybrid_anchored"):
     return Setting(name, cc.learning_rate, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
                    cc.switch_tol, anchor=float(name == "hybrid_anchored"))
   if name == "p_mpc":
     return Setting(name, cc.learning_rate, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0)
-  raise ValueError(f"strategy {name!r}: choose one of ('hybrid', 'hybrid_anchored', 'p_mpc'); "
+  if name == "p_mpc_short":
+    return Setting(name, cc.learning_rate, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0)
+  raise ValueError(f"strategy {name!r}: choose one of {STRATEGY_NAMES}; "
                    "learned policies run through run_policy_episode")
 
 
