@@ -36,17 +36,15 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
   if unknown:
     raise ValueError(f"datasets {sorted(unknown)}: choose from {DATASETS}")
   path = workdir / "property_ablation.json"
-  done = {}
-  if path.exists():  # a cut-off run of the same ablation keeps its finished rods
-    prev = json.loads(path.read_text())
-    if prev.get("scale") == list(scale) and prev.get("models") == list(models):
-      done = prev["datasets"]
   results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
              "models": list(models), "datasets": {}}
+  if path.exists():  # a cut-off run of the same ablation keeps all its finished rods
+    prev = json.loads(path.read_text())
+    if all(prev.get(k) == results[k] for k in ("preset", "scale", "models")):
+      results["datasets"] = dict(prev["datasets"])
   ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
-  for name in datasets:
-    if name in done:
-      results["datasets"][name] = done[name]
+  for name in dict.fromkeys(datasets):  # in order, each once
+    if name in results["datasets"]:
       continue
     lo_hi = ranges[name]
     c = config_lib.apply_overrides(cfg, [

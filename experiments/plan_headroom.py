@@ -121,7 +121,7 @@ def start_states(tasks_path: str | Path, cfg: config_lib.Config,
           "ee_pose": s.start_ee_pose,
           "actions": np.zeros((e, cfg.control.steps_per_waypoint, 3), np.float32),
           "goal": s.target_keypoints, "final_rmse_mm": 1e3 * s.initial_rmse.astype(np.float64),
-          "plan_rmse_mm": np.full(e, np.nan), "task": np.arange(e)}
+          "plan_rmse_mm": np.full(e, np.nan), "task": np.arange(e)}  # no plan yet
 
 
 def save_states(path: str | Path, states: dict, meta: dict) -> None:
@@ -287,12 +287,18 @@ def main(argv=None) -> None:
     # Column s of a curve is the state after control step s + 1; prepend the start.
     start = states["final_rmse_mm"][:, None]
     curves = {key: np.concatenate([start, c], axis=1) for key, c in curves.items()}
+    origin = ("the task's start" if meta.get("from") == "task starts"
+              else "the measured RMSE where the closed loop stalled")
+    summary = summarise(curves, states, cfg, "rmse_mm")
+    if meta.get("from") == "task starts":  # no closed loop ran: name the start distances
+      summary["start_rmse_mm"] = summary.pop("closed_loop_final_rmse_mm")
+      summary.pop("closed_loop_plan_rmse_mm")
     result = {"provenance": provenance(), "preset": cfg.name,
               "states": display_path(args.states), "states_meta": meta,
               "control_steps": args.loop, "grad_steps": cfg.control.grad_steps,
-              "note": "rmse columns: the measured RMSE where the closed loop stalled, then "
-                      "the model plant's after each control step",
-              **summarise(curves, states, cfg, "rmse_mm")}
+              "horizon_note": "the horizon starts at its full length at the first control step",
+              "note": f"rmse columns: {origin}, then the model plant's RMSE after each "
+                      "control step", **summary}
     for key, c in curves.items():
       result["solvers"][key]["median_rmse_mm_every_step"] = np.median(c, axis=0).round(2).tolist()
     write_json(workdir / "model_loop.json", result)

@@ -7,21 +7,44 @@ import pytest
 from dlom_jax.config import get_preset
 
 
-def test_ablation_skips_finished_rods_and_refuses_unknown_ones(tmp_path, monkeypatch):
+def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, monkeypatch):
   from experiments import ablate_properties as ab
+  trained = []
 
-  def no_training(*args, **kwargs):
-    raise AssertionError("a finished rod was trained again")
-  monkeypatch.setattr(ab.train_dynamics, "train_all", no_training)
-  cfg = get_preset("test")
+  def fake_train(cfg, run, *args, **kwargs):
+    trained.append(run.name)
+    raise RuntimeError("stop after the first rod to train")  # cut off mid-run
+  monkeypatch.setattr(ab.train_dynamics, "train_all", fake_train)
+  cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   done = {"varied": {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 2.0}}}
   (tmp_path / "property_ablation.json").write_text(json.dumps(
-      {"scale": [0.5, 2.0], "models": ["ea_pe_gat", "ea_gat"], "datasets": done}))
-  out = ab.ablate(cfg, tmp_path, (0.5, 2.0), ("ea_pe_gat", "ea_gat"), progress=False,
-                  datasets=("varied",))
-  assert out["datasets"] == done
-  with pytest.raises(AssertionError, match="trained again"):  # another scale: not the same run
-    ab.ablate(cfg, tmp_path, (0.25, 4.0), ("ea_pe_gat", "ea_gat"), progress=False,
-              datasets=("varied",))
+      {"preset": "test", "scale": [0.5, 2.0], "models": list(models), "datasets": done}))
+  out = ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False, datasets=("varied",))
+  assert out["datasets"] == done and trained == []
+  # Asking for both, repeated: the finished rod is kept and only the other one trains.
+  with pytest.raises(RuntimeError, match="stop after"):
+    ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False,
+              datasets=("varied", "nominal", "nominal"))
+  assert trained == ["nominal"]
+  # Another scale is another ablation: nothing is kept, and the first rod asked for trains.
+  with pytest.raises(RuntimeError, match="stop after"):
+    ab.ablate(cfg, tmp_path, (0.25, 4.0), models, progress=False, datasets=("varied",))
+  assert trained == ["nominal", "varied"]
   with pytest.raises(ValueError, match="stiff"):
     ab.ablate(cfg, tmp_path, (0.5, 2.0), ("ea_pe_gat",), datasets=("stiff",))
+
+
+def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):
+  from experiments import ablate_properties as ab
+  monkeypatch.setattr(ab.train_dynamics, "train_all", lambda *a, **k: None)
+  monkeypatch.setattr(ab.eval_prediction, "evaluate", lambda *a, **k: {
+      "models": {"ea_pe_gat": {"rmse_mm": [1.0, 3.0]}, "ea_gat": {"rmse_mm": [2.0, 2.0]}}})
+  cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
+  nominal = {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 1.0}}
+  (tmp_path / "property_ablation.json").write_text(json.dumps(
+      {"preset": "test", "scale": [0.5, 2.0], "models": list(models),
+       "datasets": {"nominal": nominal}}))
+  out = ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False, datasets=("varied",))
+  saved = json.loads((tmp_path / "property_ablation.json").read_text())
+  assert saved["datasets"]["nominal"] == nominal  # not dropped by the run for the other rod
+  assert out["datasets"]["varied"]["ea_pe_gat_over_ea_gat"] == pytest.approx(1.0)

@@ -152,6 +152,15 @@ def test_model_loop_executes_each_solve_in_the_learned_model(problem):
                                jnp.asarray(8), 0.5, 2, u_max, max_steps=2, optimizer="adam")
   nxt = model.rollout(params, history, past, pose, solved[:1])[0]
   assert errors[0] == pytest.approx(float(jnp.sum(jnp.square(nxt - target))), rel=1e-4)
+  # Its second: the model's new state, the warm-started rest, a horizon one step shorter.
+  history2 = jnp.concatenate([history[1:], nxt[None]])
+  past2 = jnp.concatenate([past[1:], solved[:1]])
+  pose2 = pose + solved[0] * model.dt
+  solved2, _ = optimise_actions(model, params, history2, past2, pose2,
+                                jnp.concatenate([solved[1:], jnp.zeros((1, 3))]), target,
+                                jnp.asarray(7), 0.5, 2, u_max, max_steps=2, optimizer="adam")
+  nxt2 = model.rollout(params, history2, past2, pose2, solved2[:1])[0]
+  assert errors[1] == pytest.approx(float(jnp.sum(jnp.square(nxt2 - target))), rel=1e-4)
 
 
 def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
@@ -167,11 +176,16 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
   save_suites(tmp_path / "tasks.npz", {"paper": TaskSuite(name="paper", **arrays)}, test_cfg)
   states = start_states(tmp_path / "tasks.npz", test_cfg)
   h, t = test_cfg.dynamics.history, test_cfg.control.steps_per_waypoint
-  np.testing.assert_array_equal(states["history"][1],
-                                np.repeat(arrays["start_keypoints"][1:2], h, 0))
-  assert states["past_actions"].shape == (2, h - 1, 3) and not states["past_actions"].any()
-  assert states["actions"].shape == (2, t, 3) and not states["actions"].any()
+  from types import SimpleNamespace
+  from dlom_jax.control import episode_init
+  _, history, past, actions, _, _ = episode_init(
+      SimpleNamespace(history=h), SimpleNamespace(keypoints=arrays["start_keypoints"][1]), t)
+  np.testing.assert_array_equal(states["history"][1], history)
+  np.testing.assert_array_equal(states["past_actions"][1], past)
+  np.testing.assert_array_equal(states["actions"][1], actions)
   np.testing.assert_array_equal(states["goal"], arrays["target_keypoints"])
+  np.testing.assert_array_equal(states["ee_pose"], arrays["start_ee_pose"])
+  np.testing.assert_allclose(states["final_rmse_mm"], 1e3 * arrays["initial_rmse"], rtol=1e-6)
   save_states(tmp_path / "starts.npz", states, {"from": "task starts"})
   assert load_states(tmp_path / "starts.npz")[1] == {"from": "task starts"}
   with pytest.raises(ValueError, match="'extended'"):

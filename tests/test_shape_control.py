@@ -136,7 +136,7 @@ def test_rl_row_joins_the_table_whichever_experiment_writes_last():
   assert merged["suites"]["extended"]["strategies"]["rl"] == {"all": {"n": 100}}
 
 
-def test_named_strategies_are_rows_of_one_loop():
+def test_named_strategies_map_to_settings_of_the_loop():
   from dlom_jax.config import ConfigError
   from dlom_jax.control import Setting, strategy_setting
   cc = apply_overrides(get_preset("paper"), [

@@ -131,5 +131,10 @@ def test_metrics_on_hand_made_episodes():
   assert summary["small"]["failed_final_rmse_mm_median"] == pytest.approx(30.0)
   assert summary["small"]["failed_episodes"] == 1
   assert "failed_plan_rmse_mm_median" not in summary["large"]  # nothing failed there
+  # An unstable episode has no final RMSE: it fails but is not among the diagnosed ones.
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, np.array([True, False]),
+                              predicted=predicted)
+  summary = metrics.summarise(m, np.array([True, True]))
+  assert summary["all"]["success_rate"] == 0.0 and summary["all"]["failed_episodes"] == 1
   lo, hi = metrics.wilson_interval(8, 10)
   assert abs(lo - 0.490) < 2e-3 and abs(hi - 0.943) < 2e-3  # the textbook values

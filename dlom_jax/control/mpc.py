@@ -115,7 +115,8 @@ def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actio
   Each control step solves with :func:`optimise_actions` (``n_steps`` gradient steps,
   the horizon shrinking from ``horizon`` to 1 and starting again), executes the first
   action in the model and warm-starts the rest, as the closed loop does in the simulator.
-  With no model error left, whatever stalls here is the optimisation's.
+  The first control step has the full ``horizon``, wherever the given state was in its
+  own. With no model error left, whatever stalls here is the optimisation's.
   """
   def control_step(carry, t):
     hist, past, pose, acts = carry
