@@ -316,7 +316,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
     suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
     # Both suites in one batch: one compile, and the GPU sees all episodes at once.
     joined = tasks_lib.join_suites(suites)
-  elif tasks_path:  # a saved suite needs no simulator at all
+  elif tasks_path:  # a saved suite needs no simulation at all
     joined = tasks_lib.join_suites(tasks_lib.load_suites(tasks_path, cfg))
   else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
     joined = _arc_inputs(env)

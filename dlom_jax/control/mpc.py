@@ -119,18 +119,15 @@ def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actio
   own. With no model error left, whatever stalls here is the optimisation's.
   """
   def control_step(carry, t):
-    hist, past, pose, acts = carry
+    plant, acts = carry
     h = horizon - t % horizon
-    acts, _ = optimise_actions(model, params, hist, past, pose, acts, target, h, learning_rate,
+    acts, _ = optimise_actions(model, params, *plant, acts, target, h, learning_rate,
                                n_steps, u_max, n_steps, optimizer, remat)
-    u = acts[0]
-    nxt = model.rollout(params, hist, past, pose, u[None], remat=False)[0]
-    carry = (jnp.concatenate([hist[1:], nxt[None]]), jnp.concatenate([past[1:], u[None]]),
-             pose + u * model.dt, warm_start(acts))
-    return carry, jnp.sum(jnp.square(nxt - target))
+    plant, nxt = model.advance(params, plant, acts[0])
+    return (plant, warm_start(acts)), jnp.sum(jnp.square(nxt - target))
 
   actions = jnp.clip(actions, -u_max, u_max)
-  _, errors = jax.lax.scan(control_step, (history, past_actions, ee_pose, actions),
+  _, errors = jax.lax.scan(control_step, ((history, past_actions, ee_pose), actions),
                            jnp.arange(n_control))
   return errors
 

@@ -28,6 +28,7 @@ applied and actions[j] moved state j to j + 1, and the end-effector pose (3,) no
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -229,6 +230,14 @@ class DynamicsModel:
     pred = self.predict(params, kp, batch["actions"], batch["ee_pose"][:, self.history - 1])
     return jnp.mean(jnp.square((pred - target)[:, 1:] / self.stats.step_std))
 
+  def advance(self, params: Any, state: tuple, u: jax.Array) -> tuple[tuple, jax.Array]:
+    """One predicted control step: ``state`` (history (H, K, 2), past actions (H - 1, 3),
+    ee pose (3,)) under action ``u`` (3,) -> (the next state, its keypoints (K, 2))."""
+    kp, past, pose = state
+    acts = jnp.concatenate([past, u[None]])
+    nxt = self._apply_one(params, kp, acts, pose)
+    return (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], pose + u * self.dt), nxt
+
   def rollout(self, params: Any, keypoints: jax.Array, past_actions: jax.Array,
               ee_pose: jax.Array, actions: jax.Array, remat: bool = True) -> jax.Array:
     """Open-loop prediction (T, K, 2) under ``actions`` (T, 3), in ``lax.scan``.
@@ -240,13 +249,7 @@ class DynamicsModel:
     otherwise take about 1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step
     horizon. A single task can afford them and save the recomputed forward pass.
     """
-    def step(carry, u):
-      kp, past, pose = carry
-      acts = jnp.concatenate([past, u[None]])
-      nxt = self._apply_one(params, kp, acts, pose)
-      carry = (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], pose + u * self.dt)
-      return carry, nxt
-
+    step = functools.partial(self.advance, params)
     step = jax.checkpoint(step) if remat else step
     _, traj = jax.lax.scan(step, (keypoints, past_actions, ee_pose), actions)
     return traj
