@@ -364,6 +364,7 @@ class ControlConfig:
   bench_batch_sizes: tuple[int, ...] = (1, 1000)  # MPC control-step latency
   bench_strategies: tuple[str, ...] = ("hybrid",)  # whose solve is timed
   bench_calls: int = 20
+  bench_unrolls: tuple[int, ...] = (1,)  # lax.scan unrolls of the rollout timed at batch 1
   tasks: TasksConfig = TasksConfig()
 
   def validate(self) -> None:
@@ -376,6 +377,8 @@ class ControlConfig:
       _check(getattr(self, name) >= 1, f"control.{name}", getattr(self, name), "must be positive")
     _check(self.segment_steps >= 1 and self.n_steps % self.segment_steps == 0,
            "control.segment_steps", self.segment_steps, f"must divide n_steps={self.n_steps}")
+    _check(all(k >= 1 for k in self.bench_unrolls), "control.bench_unrolls", self.bench_unrolls,
+           "must be positive")
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.optimizer in ("sgd", "adam", "momentum"), "control.optimizer", self.optimizer,
            "choose sgd, adam or momentum")

@@ -18,6 +18,7 @@ intervals, per-task rows, wall times and the MPC's per-step latency),
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -71,7 +72,7 @@ DEFINITIONS = {
     "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
                    "steps through a rollout of the horizon) for the given number of tasks "
                    "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
-                   "in the backward pass",
+                   "in the backward pass; _unroll<k>: the rollout's lax.scan unrolled k steps",
 }
 
 
@@ -206,13 +207,15 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
 
 
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
-                horizon: int, batch: int, remat: bool = True) -> float:
+                horizon: int, batch: int, remat: bool = True, unroll: int = 1) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks.
 
   ``remat=False`` keeps the rollout's activations for the backward pass instead of
-  recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``).
+  recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``);
+  ``unroll`` is the rollout's ``lax.scan`` unroll.
   """
   cc = cfg.control
+  model = dataclasses.replace(models.dynamics, unroll=unroll)
   idx = np.arange(batch) % len(suite.start_keypoints)
   h = models.dynamics.history
   history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
@@ -222,7 +225,7 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
   u_max = jnp.asarray(cfg.sim.u_max)
 
   def solve(hist, pa, po, tgt, actions):
-    return optimise_actions(models.dynamics, models.dynamics_params, hist, pa, po, actions, tgt,
+    return optimise_actions(model, models.dynamics_params, hist, pa, po, actions, tgt,
                             jnp.asarray(horizon), jnp.asarray(cc.learning_rate),
                             jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer,
                             remat=remat)[0]
@@ -327,9 +330,13 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
         continue
       for b in cfg.control.bench_batch_sizes:
         # One task's activations fit; batches need the rematerialised backward pass.
-        for remat in (True, False) if b == 1 else (True,):
-          key = f"{label}_h{setting.steps_per_waypoint}_b{b}" + ("" if remat else "_no_remat")
-          latency[key] = mpc_latency(models, cfg, joined, setting.steps_per_waypoint, b, remat)
+        variants = ([(remat, k) for k in cfg.control.bench_unrolls for remat in (True, False)]
+                    if b == 1 else [(True, 1)])
+        for remat, unroll in variants:
+          key = (f"{label}_h{setting.steps_per_waypoint}_b{b}" + ("" if remat else "_no_remat")
+                 + ("" if unroll == 1 else f"_unroll{unroll}"))
+          latency[key] = mpc_latency(models, cfg, joined, setting.steps_per_waypoint, b, remat,
+                                     unroll)
           print(f"MPC solve, {key}: {latency[key]:.1f} ms", flush=True)
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,

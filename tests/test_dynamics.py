@@ -1,5 +1,6 @@
 """EA-PE-GAT and its baselines: the encoder's equation, graphs, shapes, training, gradients."""
 
+import dataclasses
 import functools
 import math
 
@@ -100,11 +101,14 @@ def test_shapes_training_and_gradients(name, windows, test_cfg, tmp_path):
   assert grad.shape == (200, 3)
   assert np.isfinite(float(value)) and np.isfinite(np.asarray(grad)).all()
   assert np.abs(np.asarray(grad)).max() > 0
-  if name == "ea_pe_gat":  # keeping the activations (the MPC's remat=False) changes no gradient
-    def grad_of(remat):
-      return jax.jit(jax.grad(lambda u: jnp.sum(jnp.square(model.rollout(
+  if name == "ea_pe_gat":  # keeping the activations (the MPC's remat=False), or unrolling
+    # the scan, changes no gradient
+    def grad_of(remat, unroll=1):
+      m = dataclasses.replace(model, unroll=unroll)
+      return jax.jit(jax.grad(lambda u: jnp.sum(jnp.square(m.rollout(
           result.params, kp[0], act[0, :h - 1], pose[0], u, remat=remat)[-1]))))(actions[:20])
     np.testing.assert_allclose(grad_of(False), grad_of(True), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(grad_of(False, unroll=4), grad_of(True), rtol=1e-5, atol=1e-9)
 
 
 def test_model_restores_from_its_directory(windows, test_cfg, tmp_path):

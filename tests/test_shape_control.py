@@ -70,10 +70,15 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   def no_sim(*args, **kwargs):
     raise AssertionError("the bench read the task file, so it needs no simulator")
   monkeypatch.setattr(shape_control, "_arc_inputs", no_sim)
-  lat = shape_control.evaluate(cfg, tmp_path / "bench", tmp_path / "transformers",
+  unrolled = apply_overrides(cfg, ["--control.bench_unrolls=1,2"]).validate()
+  lat = shape_control.evaluate(unrolled, tmp_path / "bench", tmp_path / "transformers",
                                tmp_path / "dynamics", tmp_path / "control" / "tasks.npz",
                                episodes=False)
-  assert lat["mpc_step_ms"]["hybrid_h3_b1"] > 0
+  b = cfg.control.bench_batch_sizes
+  assert set(lat["mpc_step_ms"]) == {"hybrid_h3_b1", "hybrid_h3_b1_no_remat",
+                                     "hybrid_h3_b1_unroll2", "hybrid_h3_b1_no_remat_unroll2",
+                                     *(f"hybrid_h3_b{n}" for n in b if n != 1)}
+  assert min(lat["mpc_step_ms"].values()) > 0
   assert (tmp_path / "bench" / "shape_control_latency.json").exists()
   # results/ keeps each run's files side by side; the report reads that layout too.
   flat = tmp_path / "flat"

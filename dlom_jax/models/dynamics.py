@@ -156,6 +156,9 @@ class DynamicsModel:
   stats: DynamicsStats
   n_keypoints: int
   dt: float
+  # lax.scan unroll of ``rollout``: fewer loop iterations per solve, at more compile time.
+  # How the rollout runs, not what it computes, so it is not part of the card.
+  unroll: int = 1
 
   @property
   def history(self) -> int:
@@ -251,7 +254,8 @@ class DynamicsModel:
     """
     step = functools.partial(self.advance, params)
     step = jax.checkpoint(step) if remat else step
-    _, traj = jax.lax.scan(step, (keypoints, past_actions, ee_pose), actions)
+    _, traj = jax.lax.scan(step, (keypoints, past_actions, ee_pose), actions,
+                           unroll=self.unroll)
     return traj
 
   def card(self) -> dict:
