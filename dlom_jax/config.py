@@ -335,6 +335,7 @@ class ControlConfig:
   strategies: tuple[str, ...] = STRATEGIES
   n_steps: int = 200  # control steps per episode (the paper's RL step limit)
   success_tol: float = 0.01  # m, final keypoint RMSE of a success
+  success_hold_steps: int = 25  # a held success stays below success_tol this many last steps
   # Hybrid: waypoints planned in force space, each with a time limit that is also the
   # MPC's (shrinking) horizon; it moves on once within switch_tol of the waypoint.
   n_waypoints: int = 4
@@ -372,6 +373,8 @@ class ControlConfig:
       _check(s in STRATEGY_NAMES, "control.strategies", self.strategies,
              f"{s!r} is not one of {STRATEGY_NAMES}")
     _check(self.n_steps >= 1, "control.n_steps", self.n_steps, "must be positive")
+    _check(1 <= self.success_hold_steps <= self.n_steps, "control.success_hold_steps",
+           self.success_hold_steps, f"need 1 <= success_hold_steps <= n_steps={self.n_steps}")
     _check(self.n_waypoints >= 1, "control.n_waypoints", self.n_waypoints, "must be positive")
     for name in ("steps_per_waypoint", "p_mpc_horizon", "grad_steps"):
       _check(getattr(self, name) >= 1, f"control.{name}", getattr(self, name), "must be positive")
@@ -519,7 +522,8 @@ def _quick() -> Config:
           transformer_mlp_dim=128, eval_horizon=20, bench_calls=50,
           train=TrainConfig(steps=1_000, batch_size=64, eval_every=500, val_samples=2_048)),
       control=ControlConfig(
-          n_steps=40, steps_per_waypoint=10, p_mpc_horizon=40, grad_steps=2, segment_steps=20,
+          n_steps=40, success_hold_steps=10, steps_per_waypoint=10, p_mpc_horizon=40,
+          grad_steps=2, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
           bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10, max_travel_steps=0)),
@@ -547,7 +551,8 @@ def _test() -> Config:
           bench_calls=3, train=TrainConfig(steps=100, batch_size=16, eval_every=50,
                                            val_samples=64)),
       control=ControlConfig(
-          n_steps=6, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6, grad_steps=2,
+          n_steps=6, success_hold_steps=2, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6,
+          grad_steps=2,
           segment_steps=3,
           sweep_learning_rates=(0.5,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 2),
           sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),

@@ -198,13 +198,17 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
       ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)
     if ext:
       lines += ["", "Extended suite (95% intervals):", "",
-                "| strategy | tasks | success | interval | mean RMSE (mm) | interval |",
-                "| --- | --- | --- | --- | --- | --- |"]
+                "| strategy | tasks | success | interval | held success | mean RMSE (mm) | "
+                "interval |", "| --- | --- | --- | --- | --- | --- | --- |"]
       for name, s in ext.items():
         a = s["all"]
+        held = _fmt(a.get("held_success_rate"), ".0%")
         lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
-                     f"{_fmt(a['success_ci95'], '.2f')} | {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
+                     f"{_fmt(a['success_ci95'], '.2f')} | {held} "
+                     f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
                      f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+      lines += ["", "Held success: below the threshold at each of the last "
+                f"{cfg.control.success_hold_steps} control steps (– where the run predates it)."]
     failed = {name: s["all"] for name, s in ext.items()
               if "failed_plan_rmse_mm_median" in s.get("all", {})}
     if failed:

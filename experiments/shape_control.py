@@ -51,6 +51,8 @@ PAPER_TABLE = {
 }
 DEFINITIONS = {
     "success": "final keypoint RMSE to the target below control.success_tol (0.01 m)",
+    "held_success": "RMSE below control.success_tol at each of the last "
+                    "control.success_hold_steps control steps (ours; see dlom_jax.control.metrics)",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
     "steps_to_success": "first control step after which the RMSE is below the success "

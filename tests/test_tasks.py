@@ -1,5 +1,7 @@
 """The shape-control task suites, target validation and the metrics."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -115,6 +117,19 @@ def test_metrics_on_hand_made_episodes():
   summary = metrics.summarise(m, np.array([True, False]))
   assert summary["large"]["success_rate"] == 1.0 and summary["small"]["success_rate"] == 0.0
   assert summary["all"]["abrupt_episodes"] == 1
+  # Held: below the threshold at each of the last success_hold_steps steps. Episode 0 is
+  # below for its last 3; one that ends below after leaving the band is not held.
+  ends_back = np.array([[0.3, 0.1, 0.02, 0.008, 0.005, 0.004],
+                        [0.3, 0.009, 0.008, 0.02, 0.03, 0.009]])
+  for hold, held in ((3, [True, False]), (4, [False, False]), (1, [True, True])):
+    c = dataclasses.replace(cc, success_hold_steps=hold)
+    m2 = metrics.episode_metrics(ends_back, kp, actions, start, sim, c)
+    np.testing.assert_array_equal(m2["held_success"], held)
+    np.testing.assert_array_equal(m2["success"], [True, True])
+  assert metrics.summarise(m2, np.array([True, True]))["all"]["held_success_rate"] == 1.0
+  m3 = metrics.episode_metrics(rmse, kp, actions, start, sim,
+                               dataclasses.replace(cc, success_hold_steps=3))
+  assert metrics.summarise(m3, np.array([True, True]))["all"]["held_success_rate"] == 0.5
   # An unstable episode is a failure whatever its RMSE says, and stays out of the means.
   m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, np.array([True, False]))
   np.testing.assert_array_equal(m["success"], [False, False])

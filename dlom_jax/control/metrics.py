@@ -2,6 +2,10 @@
 
 * **success**: the final keypoint RMSE to the target is below ``control.success_tol``
   (0.01 m, the paper's threshold).
+* **held success** (ours): the RMSE is below the threshold at every one of the last
+  ``control.success_hold_steps`` control steps. An MPC with the paper's terminal cost
+  meets its goal at the ends of its horizons and can drift between them, so a success
+  read at one step can depend on where that step falls in the horizon.
 * **final RMSE** (mm) and **RMSE over time**.
 * **steps to success**: the first control step after which the RMSE is below the
   threshold (NaN for an episode that never gets there).
@@ -52,7 +56,8 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
   ratio = moved / (bound + 1e-3)
   with np.errstate(invalid="ignore"):
     success = (rmse[..., -1] < cc.success_tol) & ~bad
-  out = {"success": success, "final_rmse_mm": 1e3 * rmse[..., -1],
+    held = below[..., -cc.success_hold_steps:].all(axis=-1) & ~bad
+  out = {"success": success, "held_success": held, "final_rmse_mm": 1e3 * rmse[..., -1],
          "steps_to_success": steps, "abrupt_steps": np.where(bad, 0, (ratio > cc.abrupt_factor)
                                                             .sum(axis=-1)),
          "max_move_ratio": np.where(bad, np.nan, ratio.max(axis=-1)), "unstable": bad}
@@ -119,6 +124,10 @@ def summarise(m: dict, large: np.ndarray) -> dict:
         "steps_to_success_median": float(np.median(reached)) if reached.size else None,
         "abrupt_episodes": int((m["abrupt_steps"][sel] > 0).sum()),
     }
+    if "held_success" in m:
+      held = int(m["held_success"][sel].sum())
+      out[name]["held_success_rate"] = held / n
+      out[name]["held_success_ci95"] = wilson_interval(held, n)
     failed = sel & ~m["success"] & np.isfinite(m["final_rmse_mm"])
     if "plan_rmse_mm" in m and failed.any():
       out[name]["failed_episodes"] = int(failed.sum())
