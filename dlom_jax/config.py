@@ -507,12 +507,15 @@ def _quick() -> Config:
   # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
   # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
   # here it has only to show that the RL stage runs. The 40-step episodes are too short
-  # for any large task (its drawn ones need 41 to 310 gripper steps), so none is filtered.
-  # PPO's task pool is small (16 equilibria): on 2 cores the equilibrium search itself,
-  # not its compile, takes about 3 minutes for the suites' 48 and 1.5 for these 16.
+  # for the large tasks (the gripper's travel alone takes longer), so none is filtered.
+  # The equilibrium search was the longest part of the shape-control and PPO stages on 2
+  # cores (its run, not its compile: about 3 minutes for 48 equilibria, 1.5 for 16), so
+  # the pools are small (24 equilibria for the suites, 8 for PPO) and the helper settles
+  # for 60 control steps, not 100: 16 of the suites' 24 settle either way, and 7 of PPO's
+  # 8 against all 8 (the unsettled ones are dropped).
   return Config(
       name="quick",
-      sim=SimConfig(n_capsules=6, n_keypoints=7),
+      sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
       data=DataConfig(n_trajectories=256, n_steps=60, chunk_trajectories=128),
       transformers=TransformersConfig(
           vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
@@ -526,10 +529,10 @@ def _quick() -> Config:
           grad_steps=2, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
-          bench_calls=5, tasks=TasksConfig(pool=24, n_extended=10, max_travel_steps=0)),
+          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0)),
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
-                    num_eval_envs=8, task_pool=8),
+                    num_eval_envs=8, task_pool=4),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
