@@ -34,8 +34,8 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
-from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
-                                         stack_settings, strategy_setting)
+from dlom_jax.control.strategies import (Models, Setting, episodes_program, resume_devices,
+                                         run_episodes, stack_settings, strategy_setting)
 from dlom_jax.models import dynamics, representation
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import (call_times_ms, display_path, enable_compilation_cache, mjx_xla_flags,
@@ -133,6 +133,9 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   steady = [x for inv in invocations for x in inv[1:]]
   timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
             "devices": [str(d) for d in devices],
+            # Where each invocation of segment_s ran: a run resumed elsewhere has several.
+            "segment_devices": (resume_devices(resume) if resume is not None and resume.exists()
+                                else None),
             "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
             "segment_s": invocations, "resumed": resumed,
             "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps

@@ -287,6 +287,9 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   assert whole.segment._cache_size() == 1  # the resumed carry did not compile it again
   segments = cc.n_steps // 3
   assert [len(s) for s in seconds] == [1, segments - 1]  # the cut-off run's, then this one's
+  # Each invocation's devices are kept beside its times (here both ran on this CPU).
+  from dlom_jax.control.strategies import resume_devices
+  assert resume_devices(resume) == [f"1 x {jax.local_devices()[0].device_kind}"] * 2
   # A finished run is read back, with its times, rather than run again.
   def no_segment(msg):
     assert not msg.startswith("control steps"), msg

@@ -52,6 +52,8 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   programs = results["timing"]["programs"]
   assert programs["h3"]["settings"] == ["hybrid", "hybrid_anchored"]
   assert programs["h6"]["settings"] == ["p_mpc"]
+  for p in programs.values():  # each invocation's times with the devices that ran it
+    assert len(p["segment_devices"]) == len(p["segment_s"]) and "cpu" in p["segment_devices"][0]
 
   sweep = json.loads((tmp_path / "control" / "sweep_mpc.json").read_text())
   assert sweep["n_settings"] == len(sweep_mpc.grid(cfg.control)) == len(sweep["rows"])

@@ -163,8 +163,9 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   invocation that ran any: each list's first includes that invocation's compile).
   ``devices`` (e.g. ``jax.local_devices()``) shards the tasks over them (:func:`shard_tasks`).
 
-  With ``resume`` (a file path) the carry, the outputs so far and the segment times are
-  saved there (atomically) after every segment, the last one included, and a later call
+  With ``resume`` (a file path) the carry, the outputs so far, the segment times and the
+  devices each invocation ran on (:func:`resume_devices`) are saved there (atomically)
+  after every segment, the last one included, and a later call
   with the same ``fingerprint`` continues from the last saved segment instead of starting
   again; once all segments are saved it runs none and returns what the file holds. A
   file with another fingerprint is refused. The caller deletes the file once it has
@@ -181,6 +182,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       treedef, [jax.device_put(x, s) for x, s in zip(leaves, shardings)])
   outs: list[dict] = []
   invocations: list[list[float]] = []
+  ran_on: list[str] = []
+  here = _device_kind(shardings[0].device_set)
   done = 0
   resume = Path(resume) if resume is not None else None
   if resume is not None and resume.exists():
@@ -195,6 +198,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
       invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
+      ran_on = (json.loads(str(z["segment_devices"])) if "segment_devices" in z.files
+                else ["unknown"] * len(invocations))  # a file from before they were kept
     if log:
       log(f"resuming at control step {done} of {program.n_steps} from {resume}")
   seconds: list[float] = []
@@ -213,7 +218,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       arrays.update({f"out/{k}": v for k, v in joined.items()})
       with atomic_file(resume, "wb") as f:
         np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done),
-                 segment_s=np.asarray(json.dumps(invocations + [seconds])), **arrays)
+                 segment_s=np.asarray(json.dumps(invocations + [seconds])),
+                 segment_devices=np.asarray(json.dumps(ran_on + [here])), **arrays)
     if log:
       log(f"control steps {done}/{program.n_steps} in {seconds[-1]:.1f} s")
   if seconds:
@@ -222,6 +228,19 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   result["unstable"] = np.asarray(carry[0].unstable)
   result["waypoints"] = np.asarray(way)
   return result, invocations
+
+
+def _device_kind(devices) -> str:
+  """'<count> x <kind>' of the devices that hold a run's tasks, e.g. '1 x cpu'."""
+  devices = sorted(devices, key=lambda d: d.id)
+  return f"{len(devices)} x {devices[0].device_kind}"
+
+
+def resume_devices(resume: str | Path) -> list[str]:
+  """The devices that ran each invocation saved in a :func:`run_episodes` resume file, in
+  the order of its segment times: a run resumed on another machine records both."""
+  with np.load(resume) as z:
+    return json.loads(str(z["segment_devices"])) if "segment_devices" in z.files else []
 
 
 def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, target: Any,
