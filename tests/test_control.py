@@ -290,6 +290,9 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   # Each invocation's devices are kept beside its times (here both ran on this CPU).
   from dlom_jax.control.strategies import resume_devices
   assert resume_devices(resume) == [f"1 x {jax.local_devices()[0].device_kind}"] * 2
+  with np.load(resume) as z:  # a file from before the devices were kept
+    np.savez(tmp_path / "old.npz", **{k: z[k] for k in z.files if k != "segment_devices"})
+  assert resume_devices(tmp_path / "old.npz") == ["unknown"] * 2
   # A finished run is read back, with its times, rather than run again.
   def no_segment(msg):
     assert not msg.startswith("control steps"), msg

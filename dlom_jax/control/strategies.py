@@ -198,8 +198,7 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
       invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
-      ran_on = (json.loads(str(z["segment_devices"])) if "segment_devices" in z.files
-                else ["unknown"] * len(invocations))  # a file from before they were kept
+      ran_on = _saved_devices(z)
     if log:
       log(f"resuming at control step {done} of {program.n_steps} from {resume}")
   seconds: list[float] = []
@@ -240,7 +239,13 @@ def resume_devices(resume: str | Path) -> list[str]:
   """The devices that ran each invocation saved in a :func:`run_episodes` resume file, in
   the order of its segment times: a run resumed on another machine records both."""
   with np.load(resume) as z:
-    return json.loads(str(z["segment_devices"])) if "segment_devices" in z.files else []
+    return _saved_devices(z)
+
+
+def _saved_devices(z) -> list[str]:
+  n = len(json.loads(str(z["segment_s"]))) if "segment_s" in z.files else 0
+  # A file from before the devices were kept: as many unknowns as segment-time lists.
+  return json.loads(str(z["segment_devices"])) if "segment_devices" in z.files else ["unknown"] * n
 
 
 def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, target: Any,
