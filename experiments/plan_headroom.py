@@ -154,37 +154,36 @@ def parse_solvers(text: str) -> list[tuple[str, float]]:
 def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
              n_steps: int, dynamics_dir: str | Path | None = None) -> dict:
   """Per solver: the plans' predicted RMSE (mm) after each gradient step, per episode."""
-  model, params, horizon, args = _solver_inputs(cfg, states, dynamics_dir)
-  out = {}
-  for name, lr in solvers:
-    solve = jax.jit(jax.vmap(lambda h, p, e, u, g, name=name, lr=lr: mpc.plan_errors(
+  def plan(model, params, horizon, name, lr):  # (E, n_steps + 1) m²
+    return lambda h, p, e, u, g: mpc.plan_errors(
         model, params, h, p, e, u, g, jnp.asarray(horizon), lr, n_steps,
-        jnp.asarray(cfg.sim.u_max), name)))
-    errors = np.asarray(solve(*args))  # (E, n_steps + 1) m²
-    out[f"{name}:{lr:g}"] = 1e3 * np.sqrt(errors / cfg.sim.n_keypoints)
-  return out
-
-
-def _solver_inputs(cfg: config_lib.Config, states: dict, dynamics_dir=None) -> tuple:
-  """(model, params, horizon, the states' arrays in the solvers' argument order)."""
-  model, params = load_dynamics(cfg, dynamics_dir)
-  horizon = min(cfg.control.steps_per_waypoint, states["actions"].shape[-2])
-  args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
-                                               "goal")]
-  return model, params, horizon, args
+        jnp.asarray(cfg.sim.u_max), name)
+  return _rmse_per_solver(cfg, states, solvers, dynamics_dir, plan)
 
 
 def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
                 n_control: int, dynamics_dir: str | Path | None = None) -> dict:
   """Per solver: the RMSE (mm) after each of ``n_control`` control steps of the MPC with
   the learned model as the plant (``mpc.model_loop``), at ``control.grad_steps``, per episode."""
-  model, params, horizon, args = _solver_inputs(cfg, states, dynamics_dir)
+  def loop(model, params, horizon, name, lr):  # (E, n_control) m²
+    return lambda h, p, e, u, g: mpc.model_loop(
+        model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
+        jnp.asarray(cfg.sim.u_max), n_control, name)
+  return _rmse_per_solver(cfg, states, solvers, dynamics_dir, loop)
+
+
+def _rmse_per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
+                     dynamics_dir, make) -> dict:
+  """{"name:lr": RMSE (mm) per episode} of the shape errors (m²) that
+  ``make(model, params, horizon, name, lr)``, a function of one episode's (history,
+  past actions, ee pose, actions, goal), computes, vmapped over the states' episodes."""
+  model, params = load_dynamics(cfg, dynamics_dir)
+  horizon = min(cfg.control.steps_per_waypoint, states["actions"].shape[-2])
+  args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
+                                               "goal")]
   out = {}
   for name, lr in solvers:
-    loop = jax.jit(jax.vmap(lambda h, p, e, u, g, name=name, lr=lr: mpc.model_loop(
-        model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
-        jnp.asarray(cfg.sim.u_max), n_control, name)))
-    errors = np.asarray(loop(*args))  # (E, n_control) m²
+    errors = np.asarray(jax.jit(jax.vmap(make(model, params, horizon, name, lr)))(*args))
     out[f"{name}:{lr:g}"] = 1e3 * np.sqrt(errors / cfg.sim.n_keypoints)
   return out
 
