@@ -208,7 +208,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
                      f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
                      f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
       lines += ["", "Held success: below the threshold at each of the last "
-                f"{cfg.control.success_hold_steps} control steps (– where the run predates it)."]
+                f"{sc.get('success_hold_steps', cfg.control.success_hold_steps)} control steps "
+                "(– where the run predates it)."]
     failed = {name: s["all"] for name, s in ext.items()
               if "failed_plan_rmse_mm_median" in s.get("all", {})}
     if failed:

@@ -44,6 +44,7 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
     assert results["suites"]["extended"]["strategies"][name]["all"]["n"] == tc.n_extended
     assert (results["table"][name]["paper"] is not None) == (name != "hybrid_anchored")
   assert results["mpc_step_ms"]["hybrid_h3_b1"] > 0
+  assert results["success_hold_steps"] == cfg.control.success_hold_steps
   for f in ("shape_control.json", "shape_control_errors.png", "shape_control_snapshots.png",
             "shape_control_hybrid.gif", "shape_control_p_mpc.gif", "tasks.npz", "config.json"):
     assert (tmp_path / "control" / f).exists(), f
@@ -86,8 +87,10 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   flat = tmp_path / "flat"
   flat.mkdir()
   shutil.copy(tmp_path / "control" / "shape_control.json", flat)
-  text = reproduce.report(cfg, flat)
+  # The held-success note names the run's hold, not the hold of the config drawing the report.
+  text = reproduce.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(), flat)
   assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
+  assert f"each of the last {cfg.control.success_hold_steps} control steps" in text
   assert "## Data" not in text and "data (collect), transformers" in text
 
 
