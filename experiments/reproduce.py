@@ -140,6 +140,71 @@ def _sweep_time(t: dict) -> str:
   return f"{t['wall_s']:.1f} s, compile included{per_step}"
 
 
+def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold: int,
+                         heading: str) -> list[str]:
+  """The report's Table I section for one shape_control.json (its files in ``d``)."""
+  lines = [heading, "", _prov(sc), "",
+           f"MPC optimizer: {sc.get('optimizer', 'sgd')}.", "",
+           "| strategy | success large | success small | RMSE (mm) | paper large | "
+           "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+  for name, row in sc["table"].items():
+    ours, paper = row.get("ours") or {}, row.get("paper") or {}
+    lines.append(f"| {name} | {_fmt(ours.get('large'), '.1%')} | "
+                 f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
+                 f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
+                 f"{_fmt(paper.get('rmse_mm'))} |")
+  ext = dict(sc["suites"].get("extended", {}).get("strategies", {}))
+  if pp and "extended" in pp["suites"]:
+    ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)
+  if ext:
+    lines += ["", "Extended suite (95% intervals):", "",
+              "| strategy | tasks | success | interval | held success | mean RMSE (mm) | "
+              "interval |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, s in ext.items():
+      a = s["all"]
+      held = _fmt(a.get("held_success_rate"), ".0%")
+      lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
+                   f"{_fmt(a['success_ci95'], '.2f')} | {held} "
+                   f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
+                   f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+    lines += ["", "Held success: below the threshold at each of the last "
+              f"{sc.get('success_hold_steps', hold)} control steps "
+              "(– where the run predates it)."]
+  failed = {name: s["all"] for name, s in ext.items()
+            if "failed_plan_rmse_mm_median" in s.get("all", {})}
+  if failed:
+    lines += ["", "Failed episodes of the extended suite: measured final RMSE against the "
+              "RMSE the MPC's own plans predict (medians, mm; both high: the plans fall "
+              "short; predicted low: the model is wrong):", "",
+              "| strategy | failed | measured | plans' own |", "| --- | --- | --- | --- |"]
+    for name, a in failed.items():
+      # Older results lack the count: there the failures are the unsuccessful episodes.
+      n_failed = a.get("failed_episodes", a["n"] - round(a["success_rate"] * a["n"]))
+      lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
+                   f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
+  gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
+          if (workdir / d / f"shape_control_{name}.gif").exists()]
+  lines += ["", f"![errors]({d}shape_control_errors.png)",
+            f"![snapshots]({d}shape_control_snapshots.png)", ""]
+  if gifs:
+    lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
+  return lines
+
+
+def _latency_lines(lat: dict, heading: str) -> list[str]:
+  """The report's section for one shape_control_latency.json."""
+  period = lat["control_period_ms"]
+  lines = [heading, "", _prov(lat), "",
+           f"| solve | ms | against the {period:.0f} ms control period | ms per task |",
+           "| --- | --- | --- | --- |"]
+  for key, ms in lat["mpc_step_ms"].items():
+    tasks = re.search(r"_b(\d+)", key)
+    per_task = ms / int(tasks.group(1)) if tasks else None
+    lines.append(f"| {key} | {ms:.1f} | {ms / period:.2f}× | {_fmt(per_task, '.2f')} |")
+  lines.append("")
+  return lines
+
+
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
@@ -182,63 +247,22 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     lines += ["", f"![rmse]({d}dynamics_rmse.png) ![time]({d}dynamics_time.png)", ""]
   sc, d = _load(workdir, "control", "shape_control.json")
   pp, d_pp = _load(workdir, "control", "ppo.json")
+  hold = cfg.control.success_hold_steps
   if sc:
-    lines += ["## Shape control (paper: Table I, Figs. 9 and 10)", "", _prov(sc), "",
-              f"MPC optimizer: {sc.get('optimizer', 'sgd')}.", "",
-              "| strategy | success large | success small | RMSE (mm) | paper large | "
-              "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    for name, row in sc["table"].items():
-      ours, paper = row.get("ours") or {}, row.get("paper") or {}
-      lines.append(f"| {name} | {_fmt(ours.get('large'), '.1%')} | "
-                   f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
-                   f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
-                   f"{_fmt(paper.get('rmse_mm'))} |")
-    ext = dict(sc["suites"].get("extended", {}).get("strategies", {}))
-    if pp and "extended" in pp["suites"]:
-      ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)
-    if ext:
-      lines += ["", "Extended suite (95% intervals):", "",
-                "| strategy | tasks | success | interval | held success | mean RMSE (mm) | "
-                "interval |", "| --- | --- | --- | --- | --- | --- | --- |"]
-      for name, s in ext.items():
-        a = s["all"]
-        held = _fmt(a.get("held_success_rate"), ".0%")
-        lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
-                     f"{_fmt(a['success_ci95'], '.2f')} | {held} "
-                     f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
-                     f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
-      lines += ["", "Held success: below the threshold at each of the last "
-                f"{sc.get('success_hold_steps', cfg.control.success_hold_steps)} control steps "
-                "(– where the run predates it)."]
-    failed = {name: s["all"] for name, s in ext.items()
-              if "failed_plan_rmse_mm_median" in s.get("all", {})}
-    if failed:
-      lines += ["", "Failed episodes of the extended suite: measured final RMSE against the "
-                "RMSE the MPC's own plans predict (medians, mm; both high: the plans fall "
-                "short; predicted low: the model is wrong):", "",
-                "| strategy | failed | measured | plans' own |", "| --- | --- | --- | --- |"]
-      for name, a in failed.items():
-        # Older results lack the count: there the failures are the unsuccessful episodes.
-        n_failed = a.get("failed_episodes", a["n"] - round(a["success_rate"] * a["n"]))
-        lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
-                     f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
-    gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
-            if (workdir / d / f"shape_control_{name}.gif").exists()]
-    lines += ["", f"![errors]({d}shape_control_errors.png)",
-              f"![snapshots]({d}shape_control_snapshots.png)", ""]
-    if gifs:
-      lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
+    lines += _shape_control_lines(sc, pp, d, workdir, hold,
+                                  "## Shape control (paper: Table I, Figs. 9 and 10)")
+  # results/ also keeps other runs of the experiment (another optimizer, another card), each
+  # in its own folder, and other latency benches beside the first.
+  for path in sorted(workdir.glob("shape_control_*/shape_control.json")):
+    rel = f"{path.parent.name}/"
+    lines += _shape_control_lines(json.loads(path.read_text()), None, rel, workdir, hold,
+                                  f"### Shape control, another run: `{rel}`")
   lat, _ = _load(workdir, "control", "shape_control_latency.json")
   if lat:
-    period = lat["control_period_ms"]
-    lines += ["## MPC latency per control step", "", _prov(lat), "",
-              f"| solve | ms | against the {period:.0f} ms control period | ms per task |",
-              "| --- | --- | --- | --- |"]
-    for key, ms in lat["mpc_step_ms"].items():
-      tasks = re.search(r"_b(\d+)", key)
-      per_task = ms / int(tasks.group(1)) if tasks else None
-      lines.append(f"| {key} | {ms:.1f} | {ms / period:.2f}× | {_fmt(per_task, '.2f')} |")
-    lines.append("")
+    lines += _latency_lines(lat, "## MPC latency per control step")
+  for path in sorted(workdir.glob("shape_control_latency_*.json")):
+    lines += _latency_lines(json.loads(path.read_text()),
+                            f"### MPC latency, another run: `{path.name}`")
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",

@@ -87,10 +87,18 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   flat = tmp_path / "flat"
   flat.mkdir()
   shutil.copy(tmp_path / "control" / "shape_control.json", flat)
+  (flat / "shape_control_other").mkdir()  # another run of the experiment, in its own folder
+  shutil.copy(tmp_path / "control" / "shape_control.json", flat / "shape_control_other")
+  shutil.copy(tmp_path / "bench" / "shape_control_latency.json",
+              flat / "shape_control_latency_other.json")
   # The held-success note names the run's hold, not the hold of the config drawing the report.
   text = reproduce.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(), flat)
   assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
   assert f"each of the last {cfg.control.success_hold_steps} control steps" in text
+  assert "### Shape control, another run: `shape_control_other/`" in text
+  assert "![errors](shape_control_other/shape_control_errors.png)" in text
+  assert "### MPC latency, another run: `shape_control_latency_other.json`" in text
+  assert "| hybrid_h3_b1_unroll2 |" in text
   assert "## Data" not in text and "data (collect), transformers" in text
 
 
