@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import Config, SimConfig, TasksConfig, to_dict
-from dlom_jax.sim import DLOEnv, State, workspace_radius
+from dlom_jax.sim import DLOEnv, State, travel_steps, workspace_radius
 from dlom_jax.utils import atomic_file
 
 SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
@@ -119,17 +119,6 @@ def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
     raise TaskError(f"target polyline is {chords.sum():.3f} m long; the rod is {cfg.length} m, "
                     "so this shape would need it to shrink")
   return arr.astype(np.float32)
-
-
-def travel_steps(start_pose: Any, target_pose: Any, cfg: SimConfig) -> np.ndarray:
-  """(...,) control steps the gripper needs from ``start_pose`` to ``target_pose`` (..., 3)
-  at u_max, each axis at its own limit: a lower bound on any strategy's episode.
-
-  The angle is not wrapped: turning the gripper through a full turn winds the rod.
-  """
-  move = np.abs(np.asarray(target_pose, np.float64) - np.asarray(start_pose, np.float64))
-  per_step = np.asarray(cfg.u_max, np.float64) * cfg.control_dt
-  return np.ceil(np.max(move / per_step, axis=-1) - 1e-9).astype(np.int64)
 
 
 def feasible(start_pose: Any, target_pose: Any, cfg: Config) -> np.ndarray:

@@ -2,11 +2,11 @@
 
 from dlom_jax.sim.env import (DLOEnv, SimulationError, State, WorkspaceError, arc_qpos,
                               arc_tip_pose, check_pose, raise_if_unstable,
-                              workspace_radius)
+                              travel_steps, workspace_radius)
 from dlom_jax.sim.scene import build_model, keypoint_weights, scene_xml
 
 __all__ = [
     "DLOEnv", "SimulationError", "State", "WorkspaceError", "arc_qpos", "arc_tip_pose",
     "build_model", "check_pose", "keypoint_weights", "raise_if_unstable",
-    "scene_xml", "workspace_radius",
+    "scene_xml", "travel_steps", "workspace_radius",
 ]

@@ -84,6 +84,18 @@ def workspace_radius(cfg: SimConfig) -> float:
   return (1.0 - cfg.workspace_margin) * cfg.length
 
 
+def travel_steps(start_pose: Any, target_pose: Any, cfg: SimConfig) -> np.ndarray:
+  """(...,) control steps the gripper needs from ``start_pose`` to ``target_pose`` (..., 3)
+  at u_max, each axis at its own limit: what :meth:`DLOEnv.move_command`'s straight line
+  takes, and a lower bound on any strategy's episode.
+
+  The angle is not wrapped: turning the gripper through a full turn winds the rod.
+  """
+  move = np.abs(np.asarray(target_pose, np.float64) - np.asarray(start_pose, np.float64))
+  per_step = np.asarray(cfg.u_max, np.float64) * cfg.control_dt
+  return np.ceil(np.max(move / per_step, axis=-1) - 1e-9).astype(np.int64)
+
+
 def check_pose(cfg: SimConfig, pose: Any) -> np.ndarray:
   """Validates concrete end-effector pose(s) (..., 3); raises WorkspaceError naming the pose."""
   pose = np.asarray(pose, dtype=np.float64)
@@ -313,12 +325,6 @@ class DLOEnv:
     scale = jnp.minimum(1.0, jnp.min(u_max * dt / jnp.maximum(jnp.abs(delta), 1e-12)))
     return delta * scale / dt
 
-  def path_steps(self, ee_pose: Any, start_pose: Any) -> int:
-    """Control steps :meth:`move_command` needs between two concrete poses."""
-    delta = np.abs(np.asarray(ee_pose, np.float64) - np.asarray(start_pose, np.float64))
-    steps = delta / (np.asarray(self.cfg.u_max) * self.cfg.control_dt)
-    return int(np.ceil(np.max(steps))) + 1
-
   def equilibrium(self, ee_pose: Any, *, settle_steps: Optional[int] = None) -> State:
     """Settled state of this env's rod with the end-effector at ``ee_pose`` (3,) or (B, 3).
 
@@ -354,7 +360,7 @@ class DLOEnv:
     """
     flat = check_pose(self.cfg, ee_poses).reshape(-1, 3)
     start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
-    n_move = max(self.path_steps(p, start) for p in flat)
+    n_move = int(travel_steps(start, flat, self.cfg).max()) + 1  # one more: arrive, then hold
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
     state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
     return state, np.asarray(settled) & ~np.asarray(state.unstable)
