@@ -349,6 +349,10 @@ class ControlConfig:
   learning_rate: float = 0.1
   grad_steps: int = 2
   optimizer: str = "sgd"
+  # Tension guard (N; 0: off): while the clamp's force exceeds it, the closed loop drops the
+  # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
+  # pulls the rod taut cannot tear its weld. Off by default: the committed runs predate it.
+  max_tension: float = 0.0
   # Control steps per call of the compiled closed loop; the run saves its state after
   # each, so a long benchmark can stop (a time limit) and resume. Must divide n_steps.
   segment_steps: int = 25
@@ -383,6 +387,8 @@ class ControlConfig:
     _check(all(k >= 1 for k in self.bench_unrolls), "control.bench_unrolls", self.bench_unrolls,
            "must be positive")
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
+    _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
+           "must be >= 0 (0 turns the tension guard off)")
     _check(self.optimizer in ("sgd", "adam", "momentum"), "control.optimizer", self.optimizer,
            "choose sgd, adam or momentum")
     _check(self.sweep_suite in ("paper", "extended"), "control.sweep_suite", self.sweep_suite,

@@ -115,7 +115,8 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   cc = cfg.control
   devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, optimizer=cc.optimizer)
+                             segment_steps=cc.segment_steps, optimizer=cc.optimizer,
+                             max_tension=cc.max_tension)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
@@ -193,7 +194,9 @@ def _fingerprint(settings, suite, cfg, models) -> str:
   # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
   cc = cfg.control
   h.update(config_lib.to_json(cfg.sim).encode())
-  h.update(json.dumps([cc.n_steps, cc.segment_steps, cc.optimizer]).encode())
+  # The guard joins only when on, so files from before it still resume.
+  h.update(json.dumps([cc.n_steps, cc.segment_steps, cc.optimizer]
+                      + ([cc.max_tension] if cc.max_tension else [])).encode())
   for f in tasks_lib.ARRAYS:
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
@@ -359,6 +362,7 @@ def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "optimizer": cfg.control.optimizer,
              "success_hold_steps": cfg.control.success_hold_steps,
+             "max_tension": cfg.control.max_tension,
              "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": display_path(transformers_dir or t_dir),
                         "dynamics": display_path(dynamics_dir or d_dir)},

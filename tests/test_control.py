@@ -22,6 +22,22 @@ def test_force_waypoints_interpolate_linearly():
   np.testing.assert_allclose(way, [[1, 0, -1], [2, -1, 0], [3, -2, 1], [4, -3, 2]], atol=1e-6)
 
 
+def test_tension_guard_stops_only_the_outward_pull_of_a_taut_rod():
+  from dlom_jax.control.closed_loop import tension_guard
+  guard = jax.jit(tension_guard, static_argnums=3)
+  pose = jnp.array([0.6, 0.8, 1.0])  # the clamp-to-gripper direction is (0.6, 0.8)
+  slack, taut = jnp.array([0.01, -0.01, 0.0]), jnp.array([-3.0, 4.0, 0.0])
+  outward = jnp.array([0.03, 0.04, 0.1])  # 0.05 m/s away from the clamp, and a turn
+  np.testing.assert_allclose(guard(outward, pose, slack, 1.0), outward)  # slack: untouched
+  np.testing.assert_allclose(guard(outward, pose, taut, 1.0), [0, 0, 0.1], atol=1e-7)
+  sideways_out = jnp.array([0.05, 0.0, -0.1])  # 0.03 out, 0.04 along the tangent (0.8, -0.6)
+  np.testing.assert_allclose(guard(sideways_out, pose, taut, 1.0), [0.032, -0.024, -0.1],
+                             atol=1e-7)
+  inward = -outward
+  np.testing.assert_allclose(guard(inward, pose, taut, 1.0), inward)  # may always come back
+  np.testing.assert_allclose(guard(outward, pose, taut, 10.0), outward)  # 5 N is below 10 N
+
+
 def test_planner_ends_on_the_target():
   env = DLOEnv(get_preset("paper").sim)
   start, goal = env.reset(bend=1.5, forward=False), env.reset(bend=-2.5, forward=False)

@@ -46,21 +46,38 @@ def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
   return jnp.sqrt(jnp.mean(jnp.sum(jnp.square(keypoints - target), axis=-1)))
 
 
+def tension_guard(u: jax.Array, ee_pose: jax.Array, wrench: jax.Array,
+                  max_tension: float) -> jax.Array:
+  """The command ``u`` (3,) without its translation away from the clamp while the rod is taut.
+
+  The rod cannot stretch. Pulled past its reach, which depends on the end angle as well as
+  on the distance (so the workspace radius does not bound it), it tears its weld to the
+  gripper and the simulation fails. The clamp's force rises by orders of magnitude first
+  (0.02 N is the 99th percentile of the paper preset's data), so above ``max_tension`` (N)
+  the gripper may still move sideways and inward and turn, but not outward.
+  """
+  radial = ee_pose[:2] / jnp.maximum(jnp.linalg.norm(ee_pose[:2]), 1e-12)
+  outward = jnp.dot(u[:2], radial)
+  taut = jnp.linalg.norm(wrench[:2]) > max_tension
+  xy = jnp.where(taut & (outward > 0), u[:2] - outward * radial, u[:2])
+  return jnp.concatenate([xy, u[2:]])
+
+
 def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
                 waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
-                max_grad_steps: int, optimizer: str = "sgd") -> dict:
+                max_grad_steps: int, optimizer: str = "sgd", max_tension: float = 0.0) -> dict:
   """Runs ``n_steps`` control steps from ``start`` through ``waypoints`` (W, K, 2).
 
   Waypoint ``hyper.n_waypoints - 1`` is the target (and so are any after it). Returns
   per-step arrays: ``rmse`` (T,) to the target, ``keypoints`` (T, K, 2), ``actions``
   (T, 3) as applied, ``waypoint`` (T,) in use during the step, ``predicted`` (T,) the
   model's final shape error (m²) for the optimised sequence, and ``unstable``, the
-  simulator's flag at the end.
+  simulator's flag at the end. ``max_tension`` > 0 turns on :func:`tension_guard`.
   """
   carry = episode_init(model, start, max_horizon)
   carry, out = episode_segment(env, model, params, carry, waypoints, hyper, n_steps=n_steps,
                                max_horizon=max_horizon, max_grad_steps=max_grad_steps,
-                               optimizer=optimizer)
+                               optimizer=optimizer, max_tension=max_tension)
   out["unstable"] = carry[0].unstable
   return out
 
@@ -76,7 +93,8 @@ def episode_init(model: DynamicsModel, start: State, max_horizon: int) -> tuple:
 
 def episode_segment(env: DLOEnv, model: DynamicsModel, params: Any, carry: tuple,
                     waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
-                    max_grad_steps: int, optimizer: str = "sgd") -> tuple[tuple, dict]:
+                    max_grad_steps: int, optimizer: str = "sgd",
+                    max_tension: float = 0.0) -> tuple[tuple, dict]:
   """``n_steps`` more control steps from ``carry``; returns (carry, per-step arrays).
 
   Splitting an episode into segments changes nothing in it; it lets a long run
@@ -93,7 +111,9 @@ def episode_segment(env: DLOEnv, model: DynamicsModel, params: Any, carry: tuple
     actions, predicted = optimise_actions(
         model, params, history, past, sim.ee_pose, actions, goal, horizon, hyper.learning_rate,
         hyper.grad_steps, u_max, max_grad_steps, optimizer)
-    sim = env.step(sim, actions[0])
+    u = actions[0] if not max_tension else tension_guard(actions[0], sim.ee_pose, sim.wrench,
+                                                           max_tension)
+    sim = env.step(sim, u)
     history = jnp.concatenate([history[1:], sim.keypoints[None]])
     past = jnp.concatenate([past[1:], sim.applied_u[None]])
     timed_out = on_way + 1 >= hyper.steps_per_waypoint

@@ -109,9 +109,11 @@ class EpisodesProgram:
 
 
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
-                     segment_steps: int | None = None, optimizer: str = "sgd") -> EpisodesProgram:
+                     segment_steps: int | None = None, optimizer: str = "sgd",
+                     max_tension: float = 0.0) -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
-  waypoints) are the maxima over ``settings``. ``segment_steps`` must divide ``n_steps``."""
+  waypoints) are the maxima over ``settings``. ``segment_steps`` must divide ``n_steps``;
+  ``max_tension`` > 0 turns on the closed loop's tension guard."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
@@ -128,7 +130,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   def segment(carry, way: jax.Array, hyper: Hyper):
     return episode_segment(env, models.dynamics, models.dynamics_params, carry, way, hyper,
                            n_steps=seg, max_horizon=max_horizon, max_grad_steps=max_steps,
-                           optimizer=optimizer)
+                           optimizer=optimizer, max_tension=max_tension)
 
   init_b = jax.vmap(jax.vmap(init, in_axes=(0, 0, None)), in_axes=(None, None, 0))
   seg_b = jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
@@ -260,7 +262,8 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
 
   target = jnp.asarray(check_target(env.cfg, target))
   setting = strategy_setting(strategy, cc)
-  program = episodes_program(env, models, [setting], n_steps=cc.n_steps, optimizer=cc.optimizer)
+  program = episodes_program(env, models, [setting], n_steps=cc.n_steps, optimizer=cc.optimizer,
+                             max_tension=cc.max_tension)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
   out = {k: v[0, 0] for k, v in out.items()}
