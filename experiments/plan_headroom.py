@@ -189,9 +189,11 @@ def _rmse_per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[s
 
 
 def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config,
-              what: str = "plan_rmse_mm") -> dict:
+              what: str = "plan_rmse_mm", from_starts: bool = False) -> dict:
   """Medians and counts below the success threshold at a few steps of each (E, S) curve;
-  ``what`` names the curves' quantity in the keys."""
+  ``what`` names the curves' quantity in the keys. ``from_starts``: the states are task
+  starts, where no closed loop ran, so their RMSE is the start distance and there is no
+  plan."""
   tol = 1e3 * cfg.control.success_tol
   rows = {}
   for key, rmse in curves.items():
@@ -200,9 +202,10 @@ def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Confi
         f"median_{what}": {str(s): float(np.median(rmse[:, s])) for s in steps},
         "episodes_below_success_tol": {str(s): int((rmse[:, s] < tol).sum()) for s in steps},
         f"best_{what}": np.min(rmse, axis=1).round(2).tolist()}
-  return {"episodes": len(states["task"]), "tasks": states["task"].tolist(),
-          "closed_loop_final_rmse_mm": states["final_rmse_mm"].round(2).tolist(),
-          "closed_loop_plan_rmse_mm": states["plan_rmse_mm"].round(2).tolist(),
+  measured = ({"start_rmse_mm": states["final_rmse_mm"].round(2).tolist()} if from_starts else
+              {"closed_loop_final_rmse_mm": states["final_rmse_mm"].round(2).tolist(),
+               "closed_loop_plan_rmse_mm": states["plan_rmse_mm"].round(2).tolist()})
+  return {"episodes": len(states["task"]), "tasks": states["task"].tolist(), **measured,
           "horizon": cfg.control.steps_per_waypoint, "success_tol_mm": tol, "solvers": rows}
 
 
@@ -288,10 +291,7 @@ def main(argv=None) -> None:
     curves = {key: np.concatenate([start, c], axis=1) for key, c in curves.items()}
     origin = ("the task's start" if meta.get("from") == "task starts"
               else "the measured RMSE where the closed loop stalled")
-    summary = summarise(curves, states, cfg, "rmse_mm")
-    if meta.get("from") == "task starts":  # no closed loop ran: name the start distances
-      summary["start_rmse_mm"] = summary.pop("closed_loop_final_rmse_mm")
-      summary.pop("closed_loop_plan_rmse_mm")
+    summary = summarise(curves, states, cfg, "rmse_mm", meta.get("from") == "task starts")
     result = {"provenance": provenance(), "preset": cfg.name,
               "states": display_path(args.states), "states_meta": meta,
               "control_steps": args.loop, "grad_steps": cfg.control.grad_steps,

@@ -53,6 +53,9 @@ DEFINITIONS = {
     "success": "final keypoint RMSE to the target below control.success_tol (0.01 m)",
     "held_success": "RMSE below control.success_tol at each of the last "
                     "control.success_hold_steps control steps (ours; see dlom_jax.control.metrics)",
+    "max_tension": "the closed loop's tension guard (N; 0: off): above it the clamp's force "
+                   "stops the command's translation away from the clamp "
+                   "(dlom_jax.control.closed_loop.tension_guard)",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
     "steps_to_success": "first control step after which the RMSE is below the success "
