@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+import typing
 from typing import Callable
 from pathlib import Path
 
@@ -29,6 +31,15 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   if add_arguments is not None:
     add_arguments(parser)
   args, rest = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+  hints = typing.get_type_hints(config_lib.Config)
+  top = {name for name, hint in hints.items() if not dataclasses.is_dataclass(hint)}
+  for arg in rest:
+    key = arg[2:].partition("=")[0] if arg.startswith("--") else None
+    if key is not None and "." not in key and key not in top:
+      # Not an override (those name a section's field): a mistyped flag of this command.
+      flags = sorted(o for a in parser._actions for o in a.option_strings if o != "-h")
+      parser.error(f"unrecognized flag {arg!r}; this command's flags are {', '.join(flags)}, "
+                   "and config overrides look like --section.field=value")
   try:
     cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), rest).validate()
   except config_lib.ConfigError as e:
@@ -47,3 +58,21 @@ def dataset_flags(parser: argparse.ArgumentParser) -> None:
   """``--dataset PATH`` and ``--no-progress``, shared by the experiments that read data."""
   parser.add_argument("--dataset", default=None, help="dataset directory (default WORKDIR/dataset)")
   parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def model_flags(parser: argparse.ArgumentParser, static: bool = True) -> None:
+  """``--transformers DIR`` and ``--dynamics DIR`` (and ``--static-transformers DIR``)."""
+  parser.add_argument("--transformers", default=None,
+                      help="directory with p2ft/ and f2pt/ (the planner's moving-data models)")
+  parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
+  if static:
+    parser.add_argument("--static-transformers", default=None,
+                        help="directory with the equilibrium-trained p2ft/ and f2pt/ "
+                        "(the hybrid_static strategy's planner)")
+
+
+def tasks_flag(parser: argparse.ArgumentParser) -> None:
+  """``--tasks FILE``: a saved task suite; left out, the suites are drawn into WORKDIR."""
+  parser.add_argument("--tasks", default=None,
+                      help="task file (default WORKDIR/tasks.npz, drawn and saved there if "
+                      "missing); a named file must exist")

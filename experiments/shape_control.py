@@ -1,428 +1,30 @@
 """The shape-control benchmark: Hybrid against position-only MPC (the paper's Table I).
 
     python -m experiments.shape_control --preset paper|quick|test [--workdir DIR]
-        [--transformers DIR] [--dynamics DIR] [--tasks FILE] [--control.grad_steps=...]
+        [--transformers DIR] [--dynamics DIR] [--tasks FILE] [--no-bench | --bench-only]
+        [--control.strategies=hybrid,p_mpc] [--control.optimizer=adam] ...
 
-Draws (or loads) the task suites (``dlom_jax.control.tasks``), loads P2FT and F2PT
-from ``--transformers`` and the dynamics model from ``--dynamics`` (defaults: the
-committed ``pretrained/`` models for the paper preset, ``runs/<preset>/...`` for the
-others), and runs every strategy of ``control.strategies`` on every task of both
-suites in the MJX simulator, as one jitted program per MPC horizon. Writes
-``DIR/shape_control.json`` (Table I beside the paper's, the extended suite with 95%
-intervals, per-task rows, wall times and the MPC's per-step latency),
-``DIR/shape_control_errors.png`` (RMSE over time, as Fig. 9),
-``DIR/shape_control_snapshots.png`` (as Fig. 10) and an animation
-``DIR/shape_control_<strategy>.gif`` of the snapshot task for each strategy.
+Runs every strategy of ``control.strategies`` on both task suites in the MJX simulator
+and writes ``DIR/shape_control.json`` with its figures
+(:func:`dlom_jax.control.benchmark.shape_control`). The models default to the committed
+``pretrained/`` ones for the paper preset and ``runs/<preset>/...`` for the others; the
+task file defaults to ``DIR/tasks.npz``, drawn there if missing. A ``--tasks`` path
+that does not exist is an error, not a new draw.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
-import json
-import os
-import statistics
-import time
 from pathlib import Path
-from types import SimpleNamespace
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from dlom_jax import cli, config as config_lib
-from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.mpc import optimise_actions
-from dlom_jax.control.strategies import (Models, Setting, episodes_program, resume_devices,
-                                         run_episodes, stack_settings, strategy_setting)
-from dlom_jax.models import dynamics, representation
-from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import (call_times_ms, display_path, enable_compilation_cache, mjx_xla_flags,
-                            provenance, save_figure, write_json)
-from dlom_jax.viz import animate_episode
-
-ROOT = Path(__file__).resolve().parent.parent
-# The paper's Table I: success rates on its 8 large and 2 small tasks, and the RMSE.
-PAPER_TABLE = {
-    "hybrid": {"large": 1.0, "small": 1.0, "rmse_mm": 8.44},
-    "p_mpc": {"large": 0.125, "small": 1.0, "rmse_mm": 189.0},
-    "rl": {"large": 0.25, "small": 1.0, "rmse_mm": 94.6},
-}
-DEFINITIONS = {
-    "success": "final keypoint RMSE to the target below control.success_tol (0.01 m)",
-    "held_success": "RMSE below control.success_tol at each of the last "
-                    "control.success_hold_steps control steps (ours; see dlom_jax.control.metrics)",
-    "max_tension": "the closed loop's tension guard (N; 0: off): above it the clamp's force "
-                   "stops the command's translation away from the clamp "
-                   "(dlom_jax.control.closed_loop.tension_guard)",
-    "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
-               "keypoint RMSE, in mm",
-    "steps_to_success": "first control step after which the RMSE is below the success "
-                        "threshold; medians over the episodes that get there",
-    "abrupt_episodes": "episodes with a step in which a keypoint moved more than "
-                       "control.abrupt_factor times dt*(|u_xy| + |u_theta|*L) + 1 mm "
-                       "(see dlom_jax.control.metrics)",
-    "large/small": "keypoint RMSE from start to target >= tasks.large_min_rmse, or within "
-                   "[tasks.small_min_rmse, tasks.small_max_rmse] (see dlom_jax.control.tasks)",
-    "travel_steps": "control steps the gripper needs to move straight from the start pose to "
-                    "the target's at u_max (a lower bound for any strategy); every task has at "
-                    "most tasks.max_travel_steps",
-    "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
-    "plan_rmse_mm": "the RMSE that the MPC's optimised plans predict for themselves (the "
-                    "learned model's final shape against the waypoint in use) over the "
-                    "episode's last tenth; failed_*_median: medians over the failed episodes, "
-                    "where a plan RMSE near the measured one means the plans themselves fall "
-                    "short (dlom_jax.control.metrics.plan_rmse_mm)",
-    "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
-                   "steps through a rollout of the horizon) for the given number of tasks "
-                   "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
-                   "in the backward pass; _unroll<k>: the rollout's lax.scan unrolled k steps",
-}
-
-
-def default_model_dirs(preset: str) -> tuple[Path, Path]:
-  if preset == "paper":
-    return ROOT / "pretrained" / "transformers", ROOT / "pretrained" / "dynamics"
-  return Path(f"runs/{preset}/transformers"), Path(f"runs/{preset}/dynamics")
-
-
-def load_models(transformers_dir: str | Path, dynamics_dir: str | Path,
-                dynamics_name: str = "ea_pe_gat") -> Models:
-  """P2FT, F2PT and a dynamics model, each from its own checkpoint directory."""
-  p2ft, p_params = representation.load_model(Path(transformers_dir) / "p2ft")
-  f2pt, f_params = representation.load_model(Path(transformers_dir) / "f2pt")
-  dyn, d_params = dynamics.load_model(Path(dynamics_dir) / dynamics_name)
-  return Models(dyn, d_params, p2ft, p_params, f2pt, f_params)
-
-
-def check_models(models: Models, cfg: config_lib.Config) -> None:
-  k = cfg.sim.n_keypoints
-  if models.dynamics.n_keypoints != k:
-    raise ValueError(f"the dynamics model has {models.dynamics.n_keypoints} keypoints; "
-                     f"sim.n_keypoints={k}: train it on this preset's data")
-
-
-def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
-                 suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
-                 resume: Path | None = None, devices: list | None = None) -> tuple[dict, dict]:
-  """Runs every setting on every task of ``suite`` in one program; returns (out, timing).
-
-  The episodes advance ``control.segment_steps`` control steps per call of one compiled
-  segment; with ``resume`` the run saves its state after each segment and picks up
-  from there when started again (a run may be cut short by a time limit), and a run
-  that finished is read back rather than run again; the caller deletes the file once the
-  results are written. The tasks are sharded over ``devices`` (default: all local
-  devices) when their count divides by it.
-  """
-  cc = cfg.control
-  devices = jax.local_devices() if devices is None else list(devices)
-  program = episodes_program(env, models, settings, n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, optimizer=cc.optimizer,
-                             max_tension=cc.max_tension)
-  starts = suite.start_states(env)
-  targets = jnp.asarray(suite.target_keypoints)
-  hyper = stack_settings(settings)
-  fingerprint = _fingerprint(settings, suite, cfg, models)
-  resumed = resume is not None and resume.exists()
-  t0 = time.perf_counter()
-  out, invocations = run_episodes(program, starts, targets, hyper, resume=resume,
-                                  fingerprint=fingerprint,
-                                  log=lambda msg: print(msg, flush=True), devices=devices)
-  t1 = time.perf_counter()
-  if out["unstable"].any():  # failures of that episode, not of the benchmark
-    bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
-    print(f"warning: the simulator became unstable in {len(bad)} episode(s) (setting, task): "
-          f"{bad[:10]}; they count as failures", flush=True)
-  steady = [x for inv in invocations for x in inv[1:]]
-  timing = {"wall_s": t1 - t0, "episodes": len(settings) * len(suite),
-            "devices": [str(d) for d in devices],
-            # Where each invocation of segment_s ran: a run resumed elsewhere has several.
-            "segment_devices": (resume_devices(resume) if resume is not None and resume.exists()
-                                else None),
-            "control_steps": cc.n_steps, "segment_steps": program.segment_steps,
-            "segment_s": invocations, "resumed": resumed,
-            "ms_per_control_step": (1e3 * statistics.median(steady) / program.segment_steps
-                                    if steady else None),
-            "note": "wall_s: this invocation, compile included; segment_s: the segments' wall "
-                    "times, one list per invocation that ran any (each list's first includes "
-                    "its compile); ms_per_control_step: median of the other segments, all "
-                    "episodes at once"}
-  return out, timing
-
-
-def resume_file(stem: Path, horizon: int) -> Path:
-  """Where :func:`run_by_horizon` keeps the state of the program for one horizon."""
-  return stem.with_name(f"{stem.name}_h{horizon}.resume.npz")
-
-
-def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
-                   suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
-                   resume_stem: Path | None = None) -> tuple[dict, dict]:
-  """:func:`run_settings` once per horizon (``steps_per_waypoint``), merged in the order of
-  ``settings``; returns (out, timing).
-
-  One program rolls every setting's model out over the longest horizon among them, so
-  the 50-step Hybrid batched with the 200-step P-MPC would pay for 200 steps; a program
-  per horizon costs one more compile instead. Each group resumes from its own file,
-  ``<resume_stem>_h<horizon>.resume.npz`` (:func:`resume_file`), which also keeps a
-  finished group's outputs while the next runs, so a rerun after a cut-off skips it.
-  Waypoint arrays are padded to the most waypoints with the last one (the target).
-  """
-  groups: dict[int, list[int]] = {}
-  for i, setting in enumerate(settings):
-    groups.setdefault(setting.steps_per_waypoint, []).append(i)
-  outs, run_order, timing = [], [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
-  for h, idx in sorted(groups.items()):
-    run_order += idx
-    resume = None if resume_stem is None else resume_file(resume_stem, h)
-    out, t = run_settings(env, models, [settings[i] for i in idx], suite, cfg, resume)
-    outs.append(out)
-    timing["programs"][f"h{h}"] = {"settings": [settings[i].label for i in idx], **t}
-    timing["wall_s"] += t["wall_s"]
-    timing["episodes"] += t["episodes"]
-  n_way = max(o["waypoints"].shape[2] for o in outs)
-  for o in outs:
-    pad = n_way - o["waypoints"].shape[2]
-    if pad:
-      o["waypoints"] = np.concatenate([o["waypoints"]] + [o["waypoints"][:, :, -1:]] * pad, 2)
-  order = np.argsort(run_order)  # from the run order back to the settings' order
-  merged = {k: np.concatenate([o[k] for o in outs], axis=0)[order] for k in outs[0]}
-  return merged, timing
-
-
-def _fingerprint(settings, suite, cfg, models) -> str:
-  h = hashlib.sha256()
-  h.update(json.dumps([vars(s) for s in settings], sort_keys=True).encode())
-  # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
-  cc = cfg.control
-  h.update(config_lib.to_json(cfg.sim).encode())
-  # The guard joins only when on, so files from before it still resume.
-  h.update(json.dumps([cc.n_steps, cc.segment_steps, cc.optimizer]
-                      + ([cc.max_tension] if cc.max_tension else [])).encode())
-  for f in tasks_lib.ARRAYS:
-    h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
-  for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
-    h.update(np.asarray(leaf).tobytes())
-  return h.hexdigest()
-
-
-def merge_rl_row(table: dict, ppo_results: dict) -> dict:
-  """Puts the RL row and per-suite summaries of ``ppo.json`` into a ``shape_control.json``
-  dict, in place (whichever of the two experiments finishes last writes the full table)."""
-  table["table"]["rl"] = {**ppo_results["table"]["rl"], "source": "ppo.json"}
-  table.setdefault("suites", {})
-  for name, entry in ppo_results["suites"].items():
-    table["suites"].setdefault(name, {"strategies": {}})["strategies"]["rl"] = entry
-  return table
-
-
-def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
-                horizon: int, batch: int, remat: bool = True, unroll: int = 1) -> float:
-  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks.
-
-  ``remat=False`` keeps the rollout's activations for the backward pass instead of
-  recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``);
-  ``unroll`` is the rollout's ``lax.scan`` unroll.
-  """
-  cc = cfg.control
-  model = dataclasses.replace(models.dynamics, unroll=unroll)
-  idx = np.arange(batch) % len(suite.start_keypoints)
-  h = models.dynamics.history
-  history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
-  past = jnp.zeros((batch, h - 1, 3))
-  pose = jnp.asarray(suite.start_ee_pose[idx])
-  targets = jnp.asarray(suite.target_keypoints[idx])
-  u_max = jnp.asarray(cfg.sim.u_max)
-
-  def solve(hist, pa, po, tgt, actions):
-    return optimise_actions(model, models.dynamics_params, hist, pa, po, actions, tgt,
-                            jnp.asarray(horizon), jnp.asarray(cc.learning_rate),
-                            jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer,
-                            remat=remat)[0]
-
-  fn = jax.jit(jax.vmap(solve))
-  actions = jnp.zeros((batch, horizon, 3))
-  return statistics.median(call_times_ms(fn, history, past, pose, targets, actions,
-                                         calls=cc.bench_calls, budget_s=30.0, min_calls=3))
-
-
-def _arc_inputs(env: DLOEnv, n: int = 8) -> SimpleNamespace:
-  """Start and target shapes for timing the solve: settled arcs bent one way and the other."""
-  bends = np.linspace(0.5, 2.5, n)
-  starts = [env.reset(bend=b, forward=False) for b in bends]
-  goals = [env.reset(bend=-b, forward=False) for b in bends]
-  return SimpleNamespace(start_keypoints=np.stack([np.asarray(x.keypoints) for x in starts]),
-                         start_ee_pose=np.stack([np.asarray(x.ee_pose) for x in starts]),
-                         target_keypoints=np.stack([np.asarray(x.keypoints) for x in goals]))
-
-
-def plot_errors(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg, path: Path) -> None:
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  large = np.nonzero(suite.large)[0][:3].tolist()
-  small = np.nonzero(~suite.large)[0][:1].tolist()
-  picks = large + small
-  fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 3.0), squeeze=False)
-  for ax, b in zip(axes[0], picks):
-    for s, label in enumerate(labels):
-      ax.plot(np.arange(1, cfg.control.n_steps + 1), 1e3 * out["rmse"][s, b], label=label)
-    ax.axhline(1e3 * cfg.control.success_tol, color="k", ls=":", lw=0.8)
-    ax.set(title=f"task {b} ({'large' if suite.large[b] else 'small'})", xlabel="control step",
-           ylabel="RMSE to target (mm)", yscale="log")
-  axes[0][0].legend()
-  fig.tight_layout()
-  save_figure(fig, path)
-
-
-def snapshot_task(suite: tasks_lib.TaskSuite) -> int:
-  """The task shown in snapshots and animations: the third large one, as in the paper."""
-  large = np.nonzero(suite.large)[0]
-  return int(large[min(2, len(large) - 1)]) if len(large) else 0
-
-
-def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg,
-                   path: Path) -> None:
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  b = snapshot_task(suite)
-  t_max = cfg.control.n_steps
-  times = sorted({0, t_max // 4, t_max // 2, 3 * t_max // 4, t_max - 1})
-  fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 4.0), squeeze=False)
-  colours = plt.cm.viridis(np.linspace(0, 1, len(times)))
-  for ax, (s, label) in zip(axes[0], enumerate(labels)):
-    ax.plot(*suite.start_keypoints[b].T, "o-", color="0.6", lw=1, ms=2, label="start")
-    for c, t in zip(colours, times):
-      ax.plot(*out["keypoints"][s, b, t].T, "o-", color=c, lw=1.2, ms=2, label=f"step {t + 1}")
-    n_way = int(cfg.control.n_waypoints) if label.startswith("hybrid") else 1
-    for w in out["waypoints"][s, b, :max(n_way - 1, 0)]:
-      ax.plot(*w.T, ":", color="tab:orange", lw=1)
-    ax.plot(*suite.target_keypoints[b].T, "k--", lw=1.5, label="target")
-    ax.set(title=f"{label}, task {b}: final {1e3 * out['rmse'][s, b, -1]:.1f} mm", aspect="equal",
-           xlabel="x (m)", ylabel="y (m)")
-  axes[0][0].legend(fontsize=7)
-  fig.tight_layout()
-  save_figure(fig, path)
-
-
-def evaluate(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dynamics_dir=None,
-             tasks_path=None, bench: bool = True, episodes: bool = True) -> dict:
-  """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``.
-
-  ``bench=False`` keeps an earlier call's latency; ``episodes=False`` measures only the
-  latency (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
-  """
-  if not (bench or episodes):
-    raise ValueError("bench=False with episodes=False leaves nothing to run")
-  workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
-  env = DLOEnv(cfg.sim)
-  t_dir, d_dir = default_model_dirs(cfg.name)
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
-  check_models(models, cfg)
-  labels = list(cfg.control.strategies)
-  settings = [strategy_setting(s, cfg.control) for s in labels]
-  if episodes:
-    suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
-    # Both suites in one batch: one compile, and the GPU sees all episodes at once.
-    joined = tasks_lib.join_suites(suites)
-  elif tasks_path:  # a saved suite needs no simulation at all
-    joined = tasks_lib.join_suites(tasks_lib.load_suites(tasks_path, cfg))
-  else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
-    joined = _arc_inputs(env)
-  latency = {}
-  if bench:  # first: it needs no simulator, so it is there even if the episodes fail
-    for label, setting in zip(labels, settings):
-      if label not in cfg.control.bench_strategies:
-        continue
-      for b in cfg.control.bench_batch_sizes:
-        # One task's activations fit; batches need the rematerialised backward pass.
-        variants = ([(remat, k) for k in cfg.control.bench_unrolls for remat in (True, False)]
-                    if b == 1 else [(True, 1)])
-        for remat, unroll in variants:
-          key = (f"{label}_h{setting.steps_per_waypoint}_b{b}" + ("" if remat else "_no_remat")
-                 + ("" if unroll == 1 else f"_unroll{unroll}"))
-          latency[key] = mpc_latency(models, cfg, joined, setting.steps_per_waypoint, b, remat,
-                                     unroll)
-          print(f"MPC solve, {key}: {latency[key]:.1f} ms", flush=True)
-    write_json(workdir / "shape_control_latency.json",
-               {"provenance": provenance(), "mpc_step_ms": latency,
-                "grad_steps": cfg.control.grad_steps,
-                "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                "control_period_ms": 1e3 * cfg.sim.control_dt})
-    if not episodes:
-      return {"mpc_step_ms": latency}
-  elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
-    latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
-  out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes")
-  m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
-                              out["predicted"])
-  results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
-             "optimizer": cfg.control.optimizer,
-             "success_hold_steps": cfg.control.success_hold_steps,
-             "max_tension": cfg.control.max_tension,
-             "settings": {s.label: vars(s) for s in settings},
-             "models": {"transformers": display_path(transformers_dir or t_dir),
-                        "dynamics": display_path(dynamics_dir or d_dir)},
-             "timing": timing, "mpc_step_ms": latency,
-             "control_period_ms": 1e3 * cfg.sim.control_dt, "suites": {}, "table": {}}
-  for name, sl in tasks_lib.suite_slices(suites).items():
-    suite = suites[name]
-    n = len(suite)
-    entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
-    travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
-    for s, label in enumerate(labels):
-      ms = {k: v[s, sl] for k, v in m.items()}
-      entry["strategies"][label] = metrics.summarise(ms, suite.large)
-      if name == "paper":
-        entry["strategies"][label]["tasks"] = [
-            {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
-             "travel_steps": int(travel[b]),
-             **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
-                else v[b].item() for k, v in ms.items()},
-             "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}
-            for b in range(n)]
-    results["suites"][name] = entry
-  paper = results["suites"].get("paper", {}).get("strategies", {})
-  for label in labels:
-    if label in paper:
-      row = paper[label]
-      results["table"][label] = {
-          "ours": {"large": row.get("large", {}).get("success_rate"),
-                   "small": row.get("small", {}).get("success_rate"),
-                   "rmse_mm": row["all"]["final_rmse_mm_mean"]},
-          "paper": PAPER_TABLE.get(label)}
-  results["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"],
-                            "note": "no ppo.json here yet: run experiments.train_ppo"}
-  if (workdir / "ppo.json").exists():  # PPO evaluated first (or in parallel): its row joins
-    merge_rl_row(results, json.loads((workdir / "ppo.json").read_text()))
-  write_json(workdir / "shape_control.json", results)
-  paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
-  part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints", "waypoint")}
-  plot_errors(part, labels, joined.take(paper_idx), cfg, workdir / "shape_control_errors.png")
-  paper_suite = joined.take(paper_idx)
-  plot_snapshots(part, labels, paper_suite, cfg, workdir / "shape_control_snapshots.png")
-  b = snapshot_task(paper_suite)
-  for s, label in enumerate(labels):
-    animate_episode(part["keypoints"][s, b], paper_suite.target_keypoints[b],
-                    workdir / f"shape_control_{label}.gif", start=paper_suite.start_keypoints[b],
-                    waypoints=part["waypoints"][s, b], waypoint_index=part["waypoint"][s, b],
-                    rmse=part["rmse"][s, b], title=f"{label}, task {b}")
-  for h in {s.steps_per_waypoint for s in settings}:  # everything is written: not needed
-    resume_file(workdir / "episodes", h).unlink(missing_ok=True)
-  return results
+from dlom_jax import cli
+from dlom_jax.control.benchmark import shape_control
+from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--transformers", default=None, help="directory with p2ft/ and f2pt/")
-  parser.add_argument("--dynamics", default=None, help="directory with ea_pe_gat/")
-  parser.add_argument("--tasks", default=None, help="task file (default WORKDIR/tasks.npz; "
-                      "drawn and saved there if missing)")
+  cli.model_flags(parser)
+  cli.tasks_flag(parser)
   parser.add_argument("--no-bench", action="store_true",
                       help="skip the MPC latency benchmark (an earlier call's result is kept)")
   parser.add_argument("--bench-only", action="store_true",
@@ -433,16 +35,17 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.no_bench and args.bench_only:
+    raise SystemExit("--no-bench and --bench-only exclude each other")
   if not args.bench_only:
     # The latency alone compiles no MJX program, so XLA keeps its GEMM autotuning, as a
     # controller that compiles only its solve would.
     mjx_xla_flags()
   enable_compilation_cache()
   workdir = Path(args.workdir or f"runs/shape_control_{cfg.name}")
-  if args.no_bench and args.bench_only:
-    raise SystemExit("--no-bench and --bench-only exclude each other")
-  results = evaluate(cfg, workdir, args.transformers, args.dynamics, args.tasks,
-                     bench=not args.no_bench, episodes=not args.bench_only)
+  results = shape_control(cfg, workdir, args.transformers, args.dynamics,
+                          args.tasks, bench=not args.no_bench,
+                          episodes=not args.bench_only, static_dir=args.static_transformers)
   if args.bench_only:
     print(f"wrote {workdir / 'shape_control_latency.json'}")
     return

@@ -8,13 +8,13 @@ from dlom_jax.config import get_preset
 
 
 def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, monkeypatch):
-  from experiments import ablate_properties as ab
+  from dlom_jax.train import ablation as ab
   trained = []
 
   def fake_train(cfg, run, *args, **kwargs):
     trained.append(run.name)
     raise RuntimeError("stop after the first rod to train")  # cut off mid-run
-  monkeypatch.setattr(ab.train_dynamics, "train_all", fake_train)
+  monkeypatch.setattr(ab, "train_all", fake_train)
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   done = {"varied": {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 2.0}}}
   (tmp_path / "property_ablation.json").write_text(json.dumps(
@@ -35,9 +35,9 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
 
 
 def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):
-  from experiments import ablate_properties as ab
-  monkeypatch.setattr(ab.train_dynamics, "train_all", lambda *a, **k: None)
-  monkeypatch.setattr(ab.eval_prediction, "evaluate", lambda *a, **k: {
+  from dlom_jax.train import ablation as ab
+  monkeypatch.setattr(ab, "train_all", lambda *a, **k: None)
+  monkeypatch.setattr(ab, "evaluate_prediction", lambda *a, **k: {
       "models": {"ea_pe_gat": {"rmse_mm": [1.0, 3.0]}, "ea_gat": {"rmse_mm": [2.0, 2.0]}}})
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   nominal = {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 1.0}}

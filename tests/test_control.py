@@ -134,7 +134,7 @@ def test_mpc_vmaps_over_hyperparameters(problem):
 
 
 def test_plan_errors_follow_the_mpc_solve_step_by_step(problem):
-  from experiments.plan_headroom import parse_solvers
+  from dlom_jax.control.headroom import parse_solvers
   model, params, history, past, pose, target, u_max = problem
   actions, horizon = jnp.zeros((12, 3)), jnp.asarray(8)
   for optimizer in ("sgd", "adam"):
@@ -181,7 +181,7 @@ def test_model_loop_executes_each_solve_in_the_learned_model(problem):
 
 def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
   from dlom_jax.control.tasks import ARRAYS, TaskSuite, save_suites
-  from experiments.plan_headroom import load_states, save_states, start_states
+  from dlom_jax.control.headroom import load_states, save_states, start_states
   k, rng = test_cfg.sim.n_keypoints, np.random.default_rng(0)
   arrays = {f: rng.normal(size=(2, *shape)).astype(np.float32) for f, shape in (
       ("start_qpos", (3,)), ("start_qvel", (3,)), ("start_ee_pose", (3,)),

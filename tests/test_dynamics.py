@@ -112,9 +112,10 @@ def test_fused_layers_match_flax(flax_module, ours, shape):
 
 @pytest.fixture(scope="module")
 def windows(tmp_path_factory, test_cfg):
-  from dlom_jax.data import open_or_collect
-  from experiments.train_dynamics import build_model, one_step_windows
-  ds = open_or_collect(test_cfg, tmp_path_factory.mktemp("dyn") / "ds", progress=False)
+  from dlom_jax.data import open_dataset
+  from dlom_jax.train.dynamics import build_model, one_step_windows
+  ds = open_dataset(test_cfg, tmp_path_factory.mktemp("dyn") / "ds", collect_missing=True,
+                    progress=False)
   train = ds.splits()["train"]
   data = one_step_windows(ds, train, test_cfg.dynamics.history)
   return ds, train, data, build_model
@@ -182,11 +183,11 @@ def test_model_restores_from_its_directory(windows, test_cfg, tmp_path):
 
 def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   from dlom_jax.config import apply_overrides
-  from experiments import eval_prediction, train_dynamics
+  from dlom_jax.train.dynamics import evaluate_prediction, train_all
   cfg = apply_overrides(test_cfg, ["--dynamics.models=ea_pe_gat,mlp",
                                    "--dynamics.train.steps=50"]).validate()
-  train_dynamics.train_all(cfg, tmp_path, progress=False)
-  results = eval_prediction.evaluate(cfg, tmp_path, progress=False)
+  train_all(cfg, tmp_path, progress=False)
+  results = evaluate_prediction(cfg, tmp_path, progress=False)
   assert set(results["models"]) == {"ea_pe_gat", "mlp"}
   assert len(results["models"]["mlp"]["rmse_mm"]) == cfg.dynamics.eval_horizon
   assert results["ratios"]["mlp_over_ea_pe_gat"]["ours"] > 0

@@ -16,7 +16,7 @@ pytest.importorskip("brax")
 def test_base_install_imports_no_brax():
   # Everything but dlom_jax.rl works without the rl extra.
   code = ("import sys; import dlom_jax.control, dlom_jax.models, dlom_jax.data, "
-          "experiments.shape_control, experiments.sweep_mpc; "
+          "dlom_jax.control.benchmark, dlom_jax.control.sweep, dlom_jax.pipeline; "
           "assert 'brax' not in sys.modules, 'brax imported'")
   subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -24,7 +24,7 @@ def trained(tmp_path_factory, env):
   """The test preset's dataset, P2FT, F2PT and EA-PE-GAT as the pipeline makes them, and a
   task file."""
   from dlom_jax.data import collect, load_dataset
-  from experiments import train_dynamics, train_transformers
+  from dlom_jax.train import dynamics as train_dynamics, representation as train_transformers
   cfg = apply_overrides(get_preset("test"), TRAINED).validate()
   root = tmp_path_factory.mktemp("scaling")
   collect(cfg, root / "dataset", progress=False)  # on both devices, as the pipeline does
@@ -50,17 +50,15 @@ def arc_suite(env, ds, bends=(1.5, -2.0, 2.5)) -> tasks.TaskSuite:
                          rmse.astype(np.float32))
 
 
-def test_scaling_benchmark_on_two_devices_and_split_runs(trained, tmp_path, monkeypatch):
-  from experiments import bench_scaling
+def test_scaling_benchmark_on_two_devices_and_split_runs(trained, tmp_path):
+  from dlom_jax.scaling import PARTS, bench_scaling
   assert len(jax.local_devices()) == 2  # conftest forces two CPU devices
-  # The GPU flag it adds would change XLA's cache keys, so that nothing compiled by the
-  # fixture (or other tests) is reused; it does nothing on a CPU.
-  monkeypatch.setattr(bench_scaling, "mjx_xla_flags", lambda: None)
-  args = ["--preset=test", f"--workdir={tmp_path}", "--no-progress",
-          f"--transformers={trained / 'transformers'}", f"--dynamics={trained / 'dynamics'}",
-          f"--dataset={trained / 'dataset'}", f"--tasks={trained / 'tasks.npz'}", *TRAINED,
-          *BENCH]
-  bench_scaling.main(args)
+  cfg = apply_overrides(get_preset("test"), TRAINED + BENCH).validate()
+
+  def run(parts=PARTS):
+    return bench_scaling(cfg, tmp_path, parts, trained / "transformers", trained / "dynamics",
+                         trained / "tasks.npz", trained / "dataset", progress=False)
+  run()
   out = json.loads((tmp_path / "scaling.json").read_text())
   assert out["device_counts"] == [1, 2] and len(out["devices"]) == 2
   assert set(out["parts"]) == {"collect", "sweep", "train"}
@@ -71,7 +69,12 @@ def test_scaling_benchmark_on_two_devices_and_split_runs(trained, tmp_path, monk
       for key in ("wall_s" if name != "train" else "warmup_s", "compile_s", "steady_s",
                   "efficiency"):
         assert math.isfinite(r[key]) and r[key] > 0, (name, r["n"], key, r[key])
-    assert runs[0]["efficiency"] == pytest.approx(1.0)
+    # Efficiency against n = 1 of the same run, from the run's own times and rates.
+    if name == "train":
+      expected = runs[1]["samples_per_s"] / (2 * runs[0]["samples_per_s"])
+    else:
+      expected = runs[0]["steady_s"] / runs[1]["steady_s"]
+    assert runs[1]["efficiency"] == pytest.approx(expected, rel=1e-9), name
   collect = out["parts"]["collect"]
   assert collect["n_trajectories"] == 2 * get_preset("test").data.n_trajectories
   assert [r["chunk_trajectories"] for r in collect["runs"]] == [4, 8]
@@ -89,7 +92,7 @@ def test_scaling_benchmark_on_two_devices_and_split_runs(trained, tmp_path, monk
   assert (tmp_path / "scaling.png").stat().st_size > 0
 
   # A run of one part keeps the other parts of the earlier run of the same config.
-  bench_scaling.main(args + ["--parts=train"])
+  run(("train",))
   again = json.loads((tmp_path / "scaling.json").read_text())
   assert set(again["parts"]) == set(out["parts"])
   assert again["parts"]["collect"] == out["parts"]["collect"]

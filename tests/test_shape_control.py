@@ -10,7 +10,8 @@ from dlom_jax.config import apply_overrides, get_preset
 
 
 def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypatch):
-  from experiments import reproduce, sweep_mpc
+  from dlom_jax import pipeline, report as report_lib
+  from dlom_jax.control import sweep as sweep_mpc
   cfg = apply_overrides(get_preset("test"), [
       "--transformers.models=p2ft,f2pt", "--transformers.train.steps=50",
       "--transformers.train.eval_every=50", "--dynamics.models=ea_pe_gat",
@@ -21,18 +22,18 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   def broken(*args, **kwargs):
     raise RuntimeError("injected failure")
   monkeypatch.setattr(sweep_mpc, "sweep", broken)
-  with pytest.raises(reproduce.StageError, match="stage 'sweep' failed .*injected failure"):
-    reproduce.reproduce(cfg, tmp_path, stages, progress=False)
+  with pytest.raises(pipeline.StageError, match="stage 'sweep' failed .*injected failure"):
+    pipeline.reproduce(cfg, tmp_path, stages, progress=False)
   record = json.loads((tmp_path / "stages.json").read_text())
   assert record["failed"]["stage"] == "sweep" and "shape_control" in record["done"]
   monkeypatch.setattr(sweep_mpc, "sweep", real_sweep)
   done_at = record["done"]["shape_control"]["at"]
-  record = reproduce.reproduce(cfg, tmp_path, stages, progress=False)  # resumes at the sweep
+  record = pipeline.reproduce(cfg, tmp_path, stages, progress=False)  # resumes at the sweep
   assert record["done"]["shape_control"]["at"] == done_at and "failed" not in record
   assert set(record["done"]) == set(stages)
   other = apply_overrides(cfg, ["--seed=1"]).validate()
-  with pytest.raises(reproduce.StageError, match="different config"):
-    reproduce.reproduce(other, tmp_path, stages, progress=False)
+  with pytest.raises(pipeline.StageError, match="different config"):
+    pipeline.reproduce(other, tmp_path, stages, progress=False)
 
   results = json.loads((tmp_path / "control" / "shape_control.json").read_text())
   tc = cfg.control.tasks
@@ -68,13 +69,13 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
     assert section in report, section
   assert "No result file was found for: dynamics models (prediction), PPO baseline." in report
   # The latency alone, on a saved suite: no simulator, no equilibrium search.
-  from experiments import shape_control
+  from dlom_jax.control import benchmark
 
   def no_sim(*args, **kwargs):
     raise AssertionError("the bench read the task file, so it needs no simulator")
-  monkeypatch.setattr(shape_control, "_arc_inputs", no_sim)
+  monkeypatch.setattr(benchmark, "arc_inputs", no_sim)
   unrolled = apply_overrides(cfg, ["--control.bench_unrolls=1,2"]).validate()
-  lat = shape_control.evaluate(unrolled, tmp_path / "bench", tmp_path / "transformers",
+  lat = benchmark.shape_control(unrolled, tmp_path / "bench", tmp_path / "transformers",
                                tmp_path / "dynamics", tmp_path / "control" / "tasks.npz",
                                episodes=False)
   b = cfg.control.bench_batch_sizes
@@ -92,7 +93,7 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   shutil.copy(tmp_path / "bench" / "shape_control_latency.json",
               flat / "shape_control_latency_other.json")
   # The held-success note names the run's hold, not the hold of the config drawing the report.
-  text = reproduce.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(), flat)
+  text = report_lib.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(), flat)
   assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
   assert f"each of the last {cfg.control.success_hold_steps} control steps" in text
   assert "### Shape control, another run: `shape_control_other/`" in text
@@ -104,7 +105,7 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
 
 def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_path):
   from dlom_jax.control.strategies import Setting
-  from experiments import shape_control
+  from dlom_jax.control import benchmark
   calls = []
 
   def fake_run(env, models, settings, suite, cfg, resume=None, devices=None):
@@ -115,10 +116,10 @@ def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_
     return ({"rmse": np.broadcast_to(tag[:, None, None], (n, b, t)).copy(), "waypoints": way,
              "unstable": np.zeros((n, b), bool)},
             {"wall_s": 1.0, "episodes": n * b})
-  monkeypatch.setattr(shape_control, "run_settings", fake_run)
+  monkeypatch.setattr(benchmark, "run_settings", fake_run)
   settings = [Setting("a", 1.0, 1, 1, 200, 0.0), Setting("b", 2.0, 1, 4, 50, 0.03),
               Setting("c", 3.0, 1, 1, 200, 0.0), Setting("d", 4.0, 1, 2, 50, 0.03)]
-  out, timing = shape_control.run_by_horizon(None, None, settings, None, None,
+  out, timing = benchmark.run_by_horizon(None, None, settings, None, None,
                                              tmp_path / "episodes")
   assert calls == [(["b", "d"], "episodes_h50.resume.npz"),
                    (["a", "c"], "episodes_h200.resume.npz")]
@@ -128,7 +129,7 @@ def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_
 
 
 def test_sweep_grid_skips_repeats_of_position_only_rows():
-  from experiments.sweep_mpc import grid
+  from dlom_jax.control.sweep import grid
   cc = apply_overrides(get_preset("paper"), ["--control.sweep_learning_rates=0.1",
                                              "--control.sweep_grad_steps=2",
                                              "--control.sweep_waypoints=1,4",
@@ -141,7 +142,7 @@ def test_sweep_grid_skips_repeats_of_position_only_rows():
 
 
 def test_rl_row_joins_the_table_whichever_experiment_writes_last():
-  from experiments.shape_control import PAPER_TABLE, merge_rl_row
+  from dlom_jax.control.benchmark import PAPER_TABLE, merge_rl_row
   table = {"table": {"hybrid": {}, "rl": {"ours": None}},
            "suites": {"paper": {"strategies": {"hybrid": {"all": {}}}}}}
   ppo = {"table": {"rl": {"ours": {"large": 0.5, "small": 1.0, "rmse_mm": 40.0},
@@ -167,17 +168,3 @@ def test_named_strategies_map_to_settings_of_the_loop():
     apply_overrides(get_preset("paper"), ["--control.strategies=ppo"]).validate()
   with pytest.raises(ValueError, match="strategy 'ppo'"):
     strategy_setting("ppo", cc)
-
-
-@pytest.mark.parametrize("flags, mjx_flags", [([], True), (["--bench-only"], False)])
-def test_only_runs_with_episodes_turn_off_gemm_autotuning(flags, mjx_flags, monkeypatch,
-                                                          tmp_path):
-  """The latency bench alone compiles no MJX program, so it keeps XLA's autotuning."""
-  from experiments import shape_control
-  calls = []
-  monkeypatch.setattr(shape_control, "mjx_xla_flags", lambda: calls.append("mjx"))
-  monkeypatch.setattr(shape_control, "enable_compilation_cache", lambda: None)
-  monkeypatch.setattr(shape_control, "evaluate",
-                      lambda *a, **k: calls.append(k["episodes"]) or {"table": {}})
-  shape_control.main(["--preset=test", f"--workdir={tmp_path}", *flags])
-  assert calls == (["mjx", True] if mjx_flags else [False])

@@ -230,7 +230,7 @@ def test_f2pt_mlp_layers_follow_the_paper(data):
 
 
 def test_transformer_experiment_runs_end_to_end(tmp_path):
-  from experiments import train_transformers
+  from dlom_jax.train import representation as train_transformers
   from dlom_jax.config import apply_overrides
   cfg = apply_overrides(get_preset("test"), ["--transformers.models=p2ft,f2pt",
                                              "--transformers.train.steps=100"]).validate()

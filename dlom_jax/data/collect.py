@@ -223,15 +223,25 @@ def _progress(total: int, enabled: bool, desc: str):
   return tqdm(total=total, disable=not enabled, desc=desc, unit="traj", dynamic_ncols=True)
 
 
-def open_or_collect(cfg: Config, path: str | Path, progress: bool = True):
-  """Loads the dataset of ``cfg`` at ``path``, collecting (or resuming) it first if needed.
+def open_dataset(cfg: Config, path: str | Path, *, collect_missing: bool = False,
+                 progress: bool = True):
+  """Loads the dataset of ``cfg`` at ``path``.
 
-  Raises DatasetError if the dataset there was collected with another sim/data config
-  or seed, so a model is never trained on data it does not describe.
+  With ``collect_missing`` a dataset that is not there yet (or only partly) is collected
+  (or resumed) there first; without it a path that holds no dataset raises DatasetError,
+  so a mistyped ``--dataset`` is not silently filled with new data. Raises DatasetError
+  too if the dataset there was collected with another sim/data config or seed, so a
+  model is never trained on data it does not describe.
   """
-  from dlom_jax.data.dataset import DatasetError, dataset_id, load_dataset
+  from dlom_jax.data.dataset import MANIFEST, DatasetError, dataset_id, load_dataset
 
-  collect(cfg, path, progress=progress)  # returns at once for a complete dataset
+  path = Path(path)
+  if collect_missing:
+    collect(cfg, path, progress=progress)  # returns at once for a complete dataset
+  elif not (path / MANIFEST).exists():
+    raise DatasetError(f"{path}: no dataset there ({MANIFEST} missing); collect it with "
+                       f"python -m experiments.collect_data --preset {cfg.name} --dataset {path}, "
+                       "or leave the path out to collect into the work directory")
   ds = load_dataset(path)
   if ds.manifest["dataset_id"] != dataset_id(cfg):
     raise DatasetError(f"{path} was collected with another sim/data config or seed than this "

@@ -1,18 +1,16 @@
-"""Typed, frozen configuration with named presets and command-line overrides.
+"""The configuration's schema: typed, frozen dataclasses, one section per pipeline stage.
 
-Every experiment takes ``--preset NAME`` and any number of ``--section.field=value``
-overrides, e.g. ``--sim.n_capsules=10 --sim.timestep=0.001``. The resolved config
-is written next to the results so that a run can be reproduced from its output.
+Every field has a default (the paper's setting where the paper gives one) and each
+section's ``validate`` raises :class:`ConfigError` naming the first impossible value.
+Presets are in :mod:`dlom_jax.config.presets`, command-line overrides and the JSON round
+trip in :mod:`dlom_jax.config.overrides`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import typing
 from typing import Any
-
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
@@ -500,177 +498,3 @@ class ConfigError(ValueError):
 def _check(ok: bool, field: str, value: Any, why: str) -> None:
   if not ok:
     raise ConfigError(f"{field}={value!r}: {why}")
-
-
-def _paper() -> Config:
-  return Config(name="paper")
-
-
-def _quick() -> Config:
-  # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
-  # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
-  # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
-  # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
-  # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
-  # here it has only to show that the RL stage runs. The 40-step episodes are too short
-  # for the large tasks (the gripper's travel alone takes longer), so none is filtered.
-  # The equilibrium search was the longest part of the shape-control and PPO stages on 2
-  # cores (its run, not its compile: about 3 minutes for 48 equilibria, 1.5 for 16), so
-  # the pools are small (24 equilibria for the suites, 8 for PPO) and the helper settles
-  # for 60 control steps, not 100: 16 of the suites' 24 settle either way, and 7 of PPO's
-  # 8 against all 8 (the unsettled ones are dropped).
-  return Config(
-      name="quick",
-      sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
-      data=DataConfig(n_trajectories=256, n_steps=60, chunk_trajectories=128),
-      transformers=TransformersConfig(
-          vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
-          train=TrainConfig(steps=2_000, eval_every=500, val_samples=4_096)),
-      dynamics=DynamicsConfig(
-          latent=64, mlp_layers=2, transformer_depth=1, transformer_heads=4,
-          transformer_mlp_dim=128, eval_horizon=20, bench_calls=50,
-          train=TrainConfig(steps=1_000, batch_size=64, eval_every=500, val_samples=2_048)),
-      control=ControlConfig(
-          n_steps=40, success_hold_steps=10, steps_per_waypoint=10, p_mpc_horizon=40,
-          grad_steps=2, segment_steps=20,
-          sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
-          sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
-          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0)),
-      ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
-                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
-                    num_eval_envs=8, task_pool=4),
-      bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
-                        paper_trajectories=64, paper_steps=20),
-  )
-
-
-def _test() -> Config:
-  # Four capsules and 5 keypoints: seconds to compile on a CPU.
-  return Config(
-      name="test",
-      sim=SimConfig(n_capsules=4, n_keypoints=5),
-      data=DataConfig(n_trajectories=10, n_steps=6, chunk_trajectories=4, timeout_steps=4),
-      transformers=TransformersConfig(
-          vit_dim=16, vit_depth=1, vit_heads=2, vit_mlp_dim=32, dit_dim=16, dit_depth=1,
-          dit_heads=2, dit_mlp_dim=32, dit_steps=5, bench_calls=5, bench_budget_s=1.0,
-          train=TrainConfig(steps=200, batch_size=32, eval_every=50, val_samples=256)),
-      dynamics=DynamicsConfig(
-          history=3, latent=16, mlp_layers=1, transformer_depth=1, transformer_heads=2,
-          transformer_head_dim=8, transformer_mlp_dim=32, mlp_hidden=(16, 16), eval_horizon=2,
-          bench_calls=3, train=TrainConfig(steps=100, batch_size=16, eval_every=50,
-                                           val_samples=64)),
-      control=ControlConfig(
-          n_steps=6, success_hold_steps=2, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6,
-          grad_steps=2,
-          segment_steps=3,
-          sweep_learning_rates=(0.5,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 2),
-          sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),
-          bench_calls=2,
-          tasks=TasksConfig(pool=8, n_large=2, n_small=1, n_extended=4,
-                            small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
-      ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
-                    batch_size=4, num_minibatches=2, num_updates_per_batch=1,
-                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
-      bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
-                        paper_trajectories=8, paper_steps=2),
-  )
-
-
-PRESETS = {"paper": _paper, "quick": _quick, "test": _test}
-
-
-def get_preset(name: str) -> Config:
-  """Returns the named preset: ``paper``, ``quick`` or ``test``."""
-  if name not in PRESETS:
-    raise ConfigError(f"preset={name!r}: unknown, choose one of {sorted(PRESETS)}")
-  return PRESETS[name]()
-
-
-def _coerce(text: str, annotation: Any, where: str) -> Any:
-  """Parses ``text`` into the type named by a dataclass field annotation."""
-  origin = typing.get_origin(annotation)
-  if origin is tuple:
-    args = typing.get_args(annotation)
-    items = [t for t in text.strip("()[] ").split(",") if t.strip()]
-    elem = args[0]
-    if len(args) != 2 or args[1] is not Ellipsis:
-      if len(items) != len(args):
-        raise ConfigError(f"{where}={text!r}: expected {len(args)} comma-separated values")
-      return tuple(_coerce(t, a, where) for t, a in zip(items, args))
-    return tuple(_coerce(t, elem, where) for t in items)
-  try:
-    if annotation is bool:
-      if text.lower() in ("1", "true", "yes", "on"):
-        return True
-      if text.lower() in ("0", "false", "no", "off"):
-        return False
-      raise ValueError(text)
-    if annotation is int:
-      return int(text)
-    if annotation is float:
-      return float(text)
-    if annotation is str:
-      return text
-  except ValueError:
-    raise ConfigError(f"{where}={text!r}: not a valid {annotation.__name__}") from None
-  raise ConfigError(f"{where}: cannot override a field of type {annotation}")
-
-
-def override(cfg: Any, dotted: str, text: str) -> Any:
-  """Returns a copy of ``cfg`` with the field at ``dotted`` (e.g. ``sim.n_capsules``) set."""
-  head, _, rest = dotted.partition(".")
-  hints = typing.get_type_hints(type(cfg))
-  names = {f.name for f in dataclasses.fields(cfg)}
-  if head not in names:
-    raise ConfigError(f"{dotted}: unknown field {head!r} of {type(cfg).__name__}; "
-                      f"known: {sorted(names)}")
-  current = getattr(cfg, head)
-  if rest:
-    if not dataclasses.is_dataclass(current):
-      raise ConfigError(f"{dotted}: {head!r} has no sub-fields")
-    return dataclasses.replace(cfg, **{head: override(current, rest, text)})
-  if dataclasses.is_dataclass(current):
-    raise ConfigError(f"{dotted}: is a section; set one of its fields")
-  return dataclasses.replace(cfg, **{head: _coerce(text, hints[head], dotted)})
-
-
-def apply_overrides(cfg: Config, args: list[str]) -> Config:
-  """Applies ``--a.b=value`` (or ``--a.b value``) arguments; raises on anything unknown."""
-  i = 0
-  while i < len(args):
-    arg = args[i]
-    if not arg.startswith("--"):
-      raise ConfigError(f"{arg!r}: overrides look like --section.field=value")
-    key, eq, value = arg[2:].partition("=")
-    if not eq:
-      if i + 1 >= len(args):
-        raise ConfigError(f"{arg}: missing a value")
-      i += 1
-      value = args[i]
-    cfg = override(cfg, key, value)
-    i += 1
-  return cfg
-
-
-def to_dict(cfg: Any) -> dict:
-  return dataclasses.asdict(cfg)
-
-
-def to_json(cfg: Any) -> str:
-  return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
-
-
-def from_dict(cls: type, data: dict) -> Any:
-  """Rebuilds a (nested) config dataclass from ``to_dict`` output."""
-  hints = typing.get_type_hints(cls)
-  kwargs = {}
-  for f in dataclasses.fields(cls):
-    if f.name not in data:
-      continue
-    value, hint = data[f.name], hints[f.name]
-    if dataclasses.is_dataclass(hint):
-      value = from_dict(hint, value)
-    elif typing.get_origin(hint) is tuple:
-      value = tuple(value)
-    kwargs[f.name] = value
-  return cls(**kwargs)

@@ -1,0 +1,90 @@
+"""Named presets: ``paper`` (the paper's scale), ``quick`` (the CPU demo) and ``test`` (CI)."""
+
+from __future__ import annotations
+
+from dlom_jax.config.schema import (BenchConfig, Config, ConfigError, ControlConfig, DataConfig,
+                                    DynamicsConfig, PPOConfig, SimConfig, TasksConfig,
+                                    TrainConfig, TransformersConfig)
+
+def _paper() -> Config:
+  return Config(name="paper")
+
+
+def _quick() -> Config:
+  # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
+  # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
+  # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
+  # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
+  # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
+  # here it has only to show that the RL stage runs. The 40-step episodes are too short
+  # for the large tasks (the gripper's travel alone takes longer), so none is filtered.
+  # The equilibrium search was the longest part of the shape-control and PPO stages on 2
+  # cores (its run, not its compile: about 3 minutes for 48 equilibria, 1.5 for 16), so
+  # the pools are small (24 equilibria for the suites, 8 for PPO) and the helper settles
+  # for 60 control steps, not 100: 16 of the suites' 24 settle either way, and 7 of PPO's
+  # 8 against all 8 (the unsettled ones are dropped).
+  return Config(
+      name="quick",
+      sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
+      data=DataConfig(n_trajectories=256, n_steps=60, chunk_trajectories=128),
+      transformers=TransformersConfig(
+          vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
+          train=TrainConfig(steps=2_000, eval_every=500, val_samples=4_096)),
+      dynamics=DynamicsConfig(
+          latent=64, mlp_layers=2, transformer_depth=1, transformer_heads=4,
+          transformer_mlp_dim=128, eval_horizon=20, bench_calls=50,
+          train=TrainConfig(steps=1_000, batch_size=64, eval_every=500, val_samples=2_048)),
+      control=ControlConfig(
+          n_steps=40, success_hold_steps=10, steps_per_waypoint=10, p_mpc_horizon=40,
+          grad_steps=2, segment_steps=20,
+          sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
+          sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
+          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0)),
+      ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
+                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
+                    num_eval_envs=8, task_pool=4),
+      bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
+                        paper_trajectories=64, paper_steps=20),
+  )
+
+
+def _test() -> Config:
+  # Four capsules and 5 keypoints: seconds to compile on a CPU.
+  return Config(
+      name="test",
+      sim=SimConfig(n_capsules=4, n_keypoints=5),
+      data=DataConfig(n_trajectories=10, n_steps=6, chunk_trajectories=4, timeout_steps=4),
+      transformers=TransformersConfig(
+          vit_dim=16, vit_depth=1, vit_heads=2, vit_mlp_dim=32, dit_dim=16, dit_depth=1,
+          dit_heads=2, dit_mlp_dim=32, dit_steps=5, bench_calls=5, bench_budget_s=1.0,
+          train=TrainConfig(steps=200, batch_size=32, eval_every=50, val_samples=256)),
+      dynamics=DynamicsConfig(
+          history=3, latent=16, mlp_layers=1, transformer_depth=1, transformer_heads=2,
+          transformer_head_dim=8, transformer_mlp_dim=32, mlp_hidden=(16, 16), eval_horizon=2,
+          bench_calls=3, train=TrainConfig(steps=100, batch_size=16, eval_every=50,
+                                           val_samples=64)),
+      control=ControlConfig(
+          n_steps=6, success_hold_steps=2, n_waypoints=2, steps_per_waypoint=3, p_mpc_horizon=6,
+          grad_steps=2,
+          segment_steps=3,
+          sweep_learning_rates=(0.5,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 2),
+          sweep_switch_tols=(0.03,), sweep_horizons=(3,), bench_batch_sizes=(1, 4),
+          bench_calls=2,
+          tasks=TasksConfig(pool=8, n_large=2, n_small=1, n_extended=4,
+                            small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0)),
+      ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
+                    batch_size=4, num_minibatches=2, num_updates_per_batch=1,
+                    hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
+      bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
+                        paper_trajectories=8, paper_steps=2),
+  )
+
+
+PRESETS = {"paper": _paper, "quick": _quick, "test": _test}
+
+
+def get_preset(name: str) -> Config:
+  """Returns the named preset: ``paper``, ``quick`` or ``test``."""
+  if name not in PRESETS:
+    raise ConfigError(f"preset={name!r}: unknown, choose one of {sorted(PRESETS)}")
+  return PRESETS[name]()

@@ -1,0 +1,213 @@
+"""REPORT.md: every result beside the paper's, with its command, commit, device and date.
+
+:func:`report` reads the result files of one pipeline run (each stage in its folder) or
+of a folder that keeps separate runs' files side by side, such as ``results/``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from dlom_jax import config as config_lib
+from dlom_jax.control.benchmark import PAPER_TABLE
+from dlom_jax.utils import utc_now
+
+
+def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
+  """A stage's result and its folder relative to ``workdir`` ("" or ``stage_dir/``).
+
+  A run of this module keeps each stage in its folder; ``results/`` holds the same files
+  side by side (each from its own run), so the report reads either layout.
+  """
+  for rel in (f"{stage_dir}/", ""):
+    path = workdir / rel / name
+    if path.exists():
+      return json.loads(path.read_text()), rel
+  return None, ""
+
+
+def _fmt(x, spec=".3g") -> str:
+  if x is None:
+    return "–"
+  if isinstance(x, (list, tuple)):
+    return ", ".join(_fmt(v, spec) for v in x)
+  return format(x, spec)
+
+
+def _prov(r: dict) -> str:
+  p = r["provenance"]
+  return (f"`{p['command']}` · commit `{p['commit'][:7]}` · "
+          f"{', '.join(p['device']['devices'])} · {p['date']}")
+
+
+def _sweep_time(t: dict) -> str:
+  """How long a sweep took, from run_settings' timing (which a resumed run splits)."""
+  runs = t.get("segment_s") or []
+  step = t.get("ms_per_control_step")
+  per_step = f"; {step:.0f} ms per control step of all its episodes" if step else ""
+  if len(runs) > 1:
+    return (f"{sum(map(sum, runs)):.1f} s of segments over {len(runs)} invocations, each "
+            f"first segment with its compile{per_step}")
+  return f"{t['wall_s']:.1f} s, compile included{per_step}"
+
+
+def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold: int,
+                         heading: str) -> list[str]:
+  """The report's Table I section for one shape_control.json (its files in ``d``)."""
+  lines = [heading, "", _prov(sc), "",
+           f"MPC optimizer: {sc.get('optimizer', 'sgd')}.", "",
+           "| strategy | success large | success small | RMSE (mm) | paper large | "
+           "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+  for name, row in sc["table"].items():
+    ours, paper = row.get("ours") or {}, row.get("paper") or {}
+    lines.append(f"| {name} | {_fmt(ours.get('large'), '.1%')} | "
+                 f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
+                 f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
+                 f"{_fmt(paper.get('rmse_mm'))} |")
+  ext = dict(sc["suites"].get("extended", {}).get("strategies", {}))
+  if pp and "extended" in pp["suites"]:
+    ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)
+  if ext:
+    lines += ["", "Extended suite (95% intervals):", "",
+              "| strategy | tasks | success | interval | held success | mean RMSE (mm) | "
+              "interval |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, s in ext.items():
+      a = s["all"]
+      held = _fmt(a.get("held_success_rate"), ".0%")
+      lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
+                   f"{_fmt(a['success_ci95'], '.2f')} | {held} "
+                   f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
+                   f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+    lines += ["", "Held success: below the threshold at each of the last "
+              f"{sc.get('success_hold_steps', hold)} control steps "
+              "(– where the run predates it)."]
+  failed = {name: s["all"] for name, s in ext.items()
+            if "failed_plan_rmse_mm_median" in s.get("all", {})}
+  if failed:
+    lines += ["", "Failed episodes of the extended suite: measured final RMSE against the "
+              "RMSE the MPC's own plans predict (medians, mm; both high: the plans fall "
+              "short; predicted low: the model is wrong):", "",
+              "| strategy | failed | measured | plans' own |", "| --- | --- | --- | --- |"]
+    for name, a in failed.items():
+      # Older results lack the count: there the failures are the unsuccessful episodes.
+      n_failed = a.get("failed_episodes", a["n"] - round(a["success_rate"] * a["n"]))
+      lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
+                   f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
+  gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
+          if (workdir / d / f"shape_control_{name}.gif").exists()]
+  lines += ["", f"![errors]({d}shape_control_errors.png)",
+            f"![snapshots]({d}shape_control_snapshots.png)", ""]
+  if gifs:
+    lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
+  return lines
+
+
+def _latency_lines(lat: dict, heading: str) -> list[str]:
+  """The report's section for one shape_control_latency.json."""
+  period = lat["control_period_ms"]
+  lines = [heading, "", _prov(lat), "",
+           f"| solve | ms | against the {period:.0f} ms control period | ms per task |",
+           "| --- | --- | --- | --- |"]
+  for key, ms in lat["mpc_step_ms"].items():
+    tasks = re.search(r"_b(\d+)", key)
+    per_task = ms / int(tasks.group(1)) if tasks else None
+    lines.append(f"| {key} | {ms:.1f} | {ms / period:.2f}× | {_fmt(per_task, '.2f')} |")
+  lines.append("")
+  return lines
+
+
+def report(cfg: config_lib.Config, workdir: Path) -> str:
+  """REPORT.md: every result of the run beside the paper's, with provenance."""
+  lines = [f"# Reproduction report: preset `{cfg.name}`", "",
+           f"Generated {utc_now()} by `python -m experiments.reproduce`. " + (
+               "The resolved config is in [`config.json`](config.json)."
+               if (workdir / "config.json").exists() else
+               "The results come from separate runs; each section names its command, commit, "
+               "device and date, and each run's config is in its JSON."), ""]
+  col, _ = _load(workdir, ".", f"collect_{cfg.name}.json")
+  if col:
+    d, t = col["dataset"], col["timing_s"]
+    lines += ["## Data", "", _prov(col), "",
+              f"{d['n_trajectories']} trajectories × {d['n_steps']} steps "
+              f"({d['n_unstable']} unstable) in {t['total_wall_including_compile']:.1f} s, "
+              f"compile {t['compile']:.1f} s.", "",
+              f"![coverage](coverage_{cfg.name}.png)", ""]
+  tr, d = _load(workdir, "transformers", "transformers.json")
+  if tr:
+    lines += ["## Representation transformers (paper: Representation Transformers)", "",
+              _prov(tr), "", "| model | ours | paper | inference (ms) | paper (ms) |",
+              "| --- | --- | --- | --- | --- |"]
+    for name, m in tr["models"].items():
+      ours = m.get("mae", m.get("keypoint_error_mm"))
+      paper = m["paper"].get("mae", m["paper"].get("keypoint_error_mm"))
+      lines.append(f"| {name} | {_fmt(ours)} | {_fmt(paper)} | "
+                   f"{_fmt(m['inference']['default_device']['median_ms'])} | "
+                   f"{_fmt(m['paper']['inference_ms'])} |")
+    lines += ["", f"![cases]({d}transformers_cases.png)", ""]
+  dy, d = _load(workdir, "dynamics", "dynamics.json")
+  if dy:
+    lines += ["## Dynamics models (paper: Fig. 6 and 7)", "", _prov(dy), "",
+              "| model | RMSE step 1 (mm) | step 20 (mm) | inference batch 1 (ms) |",
+              "| --- | --- | --- | --- |"]
+    for name, m in dy["models"].items():
+      lines.append(f"| {name} | {_fmt(m['rmse_mm'][0])} | {_fmt(m['rmse_mm'][-1])} | "
+                   f"{_fmt(m['inference_ms']['1'])} |")
+    lines += ["", "| ratio | ours | paper |", "| --- | --- | --- |"]
+    for key, r in dy["ratios"].items():
+      lines.append(f"| {key} | {_fmt(r['ours'])} | {r['paper']} |")
+    lines += ["", f"![rmse]({d}dynamics_rmse.png) ![time]({d}dynamics_time.png)", ""]
+  sc, d = _load(workdir, "control", "shape_control.json")
+  pp, d_pp = _load(workdir, "control", "ppo.json")
+  hold = cfg.control.success_hold_steps
+  if sc:
+    lines += _shape_control_lines(sc, pp, d, workdir, hold,
+                                  "## Shape control (paper: Table I, Figs. 9 and 10)")
+  # results/ also keeps other runs of the experiment (another optimizer, another card), each
+  # in its own folder, and other latency benches beside the first.
+  for path in sorted(workdir.glob("shape_control_*/shape_control.json")):
+    rel = f"{path.parent.name}/"
+    lines += _shape_control_lines(json.loads(path.read_text()), None, rel, workdir, hold,
+                                  f"### Shape control, another run: `{rel}`")
+  lat, _ = _load(workdir, "control", "shape_control_latency.json")
+  if lat:
+    lines += _latency_lines(lat, "## MPC latency per control step")
+  for path in sorted(workdir.glob("shape_control_latency_*.json")):
+    lines += _latency_lines(json.loads(path.read_text()),
+                            f"### MPC latency, another run: `{path.name}`")
+  sw, d = _load(workdir, "control", "sweep_mpc.json")
+  if sw:
+    lines += ["## MPC sweep", "", _prov(sw), "",
+              f"{sw['n_settings']} settings × {sw['n_tasks']} tasks ({sw['suite']} suite), "
+              f"optimizer {sw.get('optimizer', 'sgd')}, in one program: "
+              f"{_sweep_time(sw['timing'])} "
+              f"([`{d}sweep_mpc.md`]({d}sweep_mpc.md)).", ""]
+    table = workdir / d / "sweep_mpc.md"
+    if table.exists():
+      lines += [table.read_text().rstrip(), ""]
+    paper = PAPER_TABLE["hybrid"]
+    lines += [f"The paper's Hybrid (Table I), for comparison: {paper['large']:.0%} large, "
+              f"{paper['small']:.0%} small, {paper['rmse_mm']} mm.", ""]
+    lines += [f"![sweep]({d}sweep_mpc.png)", ""]
+  if pp:
+    tr = pp["training"]
+    steps = tr.get("checkpoint_env_steps") or tr.get("env_steps")
+    lines += ["## PPO baseline", "", _prov(pp), "",
+              f"Policy trained for {_fmt(steps, ',')} environment steps"
+              f"{' in ' + str(tr['legs']) + ' legs' if tr.get('legs', 1) > 1 else ''}; "
+              f"training throughput {_fmt(tr.get('env_steps_per_s'), '.0f')} environment "
+              f"steps/s (evaluations included), brax's training-only rate "
+              f"{_fmt(tr.get('training_sps_median'), '.0f')}.", ""]
+    if pp.get("training_note"):
+      lines += [f"Note: {pp['training_note']}.", ""]
+    lines += [f"![curve]({d_pp}ppo_curve.png)", ""]
+  missing = [what for what, r in (("data (collect)", col), ("transformers", tr),
+                                   ("dynamics models (prediction)", dy),
+                                   ("shape control (Table I)", sc), ("MPC sweep", sw),
+                                   ("PPO baseline", pp)) if r is None]
+  if missing:
+    lines += ["## Not in this report", "",
+              "No result file was found for: " + ", ".join(missing) + ". Run those stages "
+              "(`--stages ...`) to add them.", ""]
+  return "\n".join(lines) + "\n"

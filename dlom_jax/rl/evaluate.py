@@ -1,0 +1,102 @@
+"""The RL baseline's experiment: PPO (brax) trained on the MJX task, evaluated on the suites.
+
+Training tasks come from a pool of their own (``ppo.task_seed``); :func:`evaluate_policy`
+runs the deterministic policy on the ``paper`` and ``extended`` suites of the shape-control
+benchmark through the same episode outputs and metrics as the MPC strategies.
+:func:`train_and_evaluate` writes ``WORKDIR/ppo/`` (brax checkpoints, ``metrics.jsonl``),
+``WORKDIR/ppo.json`` (training curve, throughput, the RL row of Table I beside the paper's,
+the extended suite with 95% intervals) and ``WORKDIR/ppo_curve.png``; if
+``WORKDIR/shape_control.json`` exists, its table gains the RL row (and the benchmark adds
+it from ``ppo.json`` when that runs later). Needs the ``rl`` extra (brax).
+``python -m experiments.train_ppo`` is its command line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.control import metrics, tasks as tasks_lib
+from dlom_jax.control.benchmark import PAPER_TABLE, merge_rl_row
+from dlom_jax.control.strategies import run_policy_episode, to_numpy
+from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import display_path, provenance, save_figure, write_json
+
+
+def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -> dict:
+  """Per-suite summaries (and per-task rows for the paper suite) of a policy.
+
+  Every suite's episodes run as one vmapped program (one compile of the 40-capsule
+  simulator, not one per suite size).
+  """
+  run = jax.jit(jax.vmap(lambda s, t: run_policy_episode(
+      sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench)))
+  joined = tasks_lib.join_suites(suites)
+  every = to_numpy(run(joined.start_states(sim), jnp.asarray(joined.target_keypoints)))
+  results = {}
+  for name, sl in tasks_lib.suite_slices(suites).items():
+    suite = suites[name]
+    out = {k: v[sl] for k, v in every.items()}
+    m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
+                                suite.start_keypoints, cfg.sim, cfg.control, out["unstable"])
+    entry = metrics.summarise(m, suite.large)
+    entry["unstable_episodes"] = int(out["unstable"].sum())
+    if name == "paper":
+      entry["tasks"] = [{"large": bool(suite.large[b]),
+                         "final_rmse_mm": float(m["final_rmse_mm"][b]),
+                         "success": bool(m["success"][b])} for b in range(len(suite))]
+      entry["rmse_curves_mm"] = (1e3 * out["rmse"]).round(2).tolist()
+    results[name] = entry
+  return results
+
+
+def plot_curve(curve: list[dict], path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  steps = [r["env_steps"] for r in curve]
+  fig, ax = plt.subplots(figsize=(5, 3.2))
+  ax.plot(steps, [r.get("eval/episode_reward", np.nan) for r in curve], "o-")
+  ax.set(xlabel="environment steps", ylabel="eval episode reward (−Σ RMSE, m)",
+         title="PPO training curve")
+  fig.tight_layout()
+  save_figure(fig, path)
+
+
+def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=None,
+                       train: bool = True) -> dict:
+  from dlom_jax.rl import ppo
+
+  workdir = Path(workdir)
+  cli.write_config(cfg, workdir)
+  sim = DLOEnv(cfg.sim)
+  if train:  # goes on from an earlier, cut-off run's newest checkpoint
+    summary = ppo.train(cfg, workdir / "ppo", ppo.make_env(cfg, sim),
+                        log=lambda m: print(m, flush=True))
+  else:  # evaluating only: the training an earlier run reported
+    summary = ppo.training_summary(workdir / "ppo")
+  if summary.get("curve"):
+    plot_curve(summary["curve"], workdir / "ppo_curve.png")
+  suites = tasks_lib.open_or_make_suites(sim, cfg, tasks_path or workdir / "tasks.npz")
+  policy = ppo.load_policy(workdir / "ppo", cfg)
+  evaluation = evaluate_policy(cfg, sim, policy, suites)
+  paper = evaluation.get("paper", {})
+  row = {"ours": {"large": paper.get("large", {}).get("success_rate"),
+                  "small": paper.get("small", {}).get("success_rate"),
+                  "rmse_mm": paper.get("all", {}).get("final_rmse_mm_mean")},
+         "paper": PAPER_TABLE["rl"]}
+  results = {"provenance": provenance(), "preset": cfg.name, "training": summary,
+             "checkpoint": display_path(ppo.latest_checkpoint(workdir / "ppo")),
+             "table": {"rl": row},
+             "suites": evaluation}
+  write_json(workdir / "ppo.json", results)
+  table = workdir / "shape_control.json"
+  if table.exists():
+    write_json(table, merge_rl_row(json.loads(table.read_text()), results))
+  return results

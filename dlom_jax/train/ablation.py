@@ -1,0 +1,60 @@
+"""Ablation: does the property extractor (the GRU) help once the rod's properties vary?
+
+The paper's dataset has one rod, so a model cannot gain from identifying stiffness or
+damping from the history. :func:`ablate` trains the same models on two datasets that
+differ only in ``data.stiffness_scale`` and ``data.damping_scale`` (the nominal rod, and
+per-trajectory multipliers log-uniform in ``scale``), evaluates each on its own test
+split and writes ``property_ablation.json`` with the ratio of the models' multi-step
+RMSE on both. If the property extractor matters, EA-PE-GAT's advantage over EA-GAT grows
+on the varied data. ``python -m experiments.ablate_properties`` is its command line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dlom_jax import config as config_lib
+from dlom_jax.train.dynamics import evaluate_prediction, train_all
+from dlom_jax.utils import provenance, write_json
+
+
+DATASETS = ("nominal", "varied")
+
+
+def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, float],
+           models: tuple[str, ...], progress: bool = True,
+           datasets: tuple[str, ...] = DATASETS) -> dict:
+  """Trains and evaluates ``models`` on each of ``datasets`` (in that order), writing
+  ``property_ablation.json`` after each; a dataset already in it is not run again."""
+  workdir = Path(workdir)
+  unknown = set(datasets) - set(DATASETS)
+  if unknown:
+    raise ValueError(f"datasets {sorted(unknown)}: choose from {DATASETS}")
+  path = workdir / "property_ablation.json"
+  results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
+             "models": list(models), "datasets": {}}
+  if path.exists():  # a cut-off run of the same ablation keeps all its finished rods
+    prev = json.loads(path.read_text())
+    if all(prev.get(k) == results[k] for k in ("preset", "scale", "models")):
+      results["datasets"] = dict(prev["datasets"])
+  ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
+  for name in dict.fromkeys(datasets):  # in order, each once
+    if name in results["datasets"]:
+      continue
+    lo_hi = ranges[name]
+    c = config_lib.apply_overrides(cfg, [
+        f"--data.stiffness_scale={lo_hi[0]},{lo_hi[1]}",
+        f"--data.damping_scale={lo_hi[0]},{lo_hi[1]}",
+        f"--dynamics.models={','.join(models)}"]).validate()
+    run = workdir / name
+    train_all(c, run, run / "dataset", progress=progress)
+    ev = evaluate_prediction(c, run, run / "dataset", progress=progress)
+    mean = {m: sum(r["rmse_mm"]) / len(r["rmse_mm"]) for m, r in ev["models"].items()}
+    entry = {"provenance": provenance(), "mean_rmse_mm": mean,
+             "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
+    if len(models) >= 2:
+      entry[f"{models[0]}_over_{models[1]}"] = mean[models[0]] / mean[models[1]]
+    results["datasets"][name] = entry
+    write_json(path, results)
+  return results
