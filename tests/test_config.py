@@ -60,3 +60,36 @@ def test_derived_physics():
 def test_impossible_settings_are_refused(args, needle):
   with pytest.raises(ConfigError, match=needle):
     config.apply_overrides(config.get_preset("paper"), args).validate()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--control.sweep_waypoints=0,4"], "control.sweep_waypoints=(0, 4): need at least one value"),
+    (["--control.sweep_grad_steps=0"], "control.sweep_grad_steps=(0,)"),
+    (["--control.sweep_learning_rates=-0.1"], "control.sweep_learning_rates=(-0.1,)"),
+    (["--control.solvers=adam:0.01,lbfgs:1"], "'lbfgs:1': write optimizer:learning_rate"),
+    (["--control.solvers=adam:0.01,adam:0.01"], "lists a solver twice"),
+])
+def test_bad_sweeps_and_solvers_are_refused(args, needle):
+  with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+    config.apply_overrides(config.get_preset("paper"), args).validate()
+
+
+def test_stored_configs_with_unknown_fields_are_refused():
+  data = config.to_dict(config.get_preset("test"))
+  data["control"]["tasks"]["n_extendd"] = 3
+  with pytest.raises(ConfigError, match=r"control.tasks.TasksConfig: unknown field\(s\) \['n_extendd'\]"):
+    config.from_dict(config.Config, data)
+
+
+def test_a_mistyped_command_flag_is_named(capsys):
+  from dlom_jax import cli
+
+  def flags(parser):
+    parser.add_argument("--no-bench", action="store_true")
+  with pytest.raises(SystemExit):
+    cli.parse("test", ["--preset=test", "--no-bnech"], add_arguments=flags)
+  err = capsys.readouterr().err
+  assert "unrecognized flag '--no-bnech'" in err and "--no-bench" in err
+  with pytest.raises(SystemExit):
+    cli.parse("test", ["--preset=test", "--sim.implicit_damping=ture"], add_arguments=flags)
+  assert "sim.implicit_damping='ture': not a valid bool" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """The force-space planner and the gradient MPC solver."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -194,11 +195,12 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
   h, t = test_cfg.dynamics.history, test_cfg.control.steps_per_waypoint
   from types import SimpleNamespace
   from dlom_jax.control import episode_init
-  _, history, past, actions, _, _ = episode_init(
-      SimpleNamespace(history=h), SimpleNamespace(keypoints=arrays["start_keypoints"][1]), t)
-  np.testing.assert_array_equal(states["history"][1], history)
-  np.testing.assert_array_equal(states["past_actions"][1], past)
-  np.testing.assert_array_equal(states["actions"][1], actions)
+  from dlom_jax.control.closed_loop import Observation
+  at_rest = SimpleNamespace(observe=lambda s: Observation(jnp.asarray(s), None, None, None))
+  carry = episode_init(at_rest, arrays["start_keypoints"][1], h, t)
+  np.testing.assert_array_equal(states["history"][1], carry.history)
+  np.testing.assert_array_equal(states["past_actions"][1], carry.past_actions)
+  np.testing.assert_array_equal(states["actions"][1], carry.actions)
   np.testing.assert_array_equal(states["goal"], arrays["target_keypoints"])
   np.testing.assert_array_equal(states["ee_pose"], arrays["start_ee_pose"])
   np.testing.assert_allclose(states["final_rmse_mm"], 1e3 * arrays["initial_rmse"], rtol=1e-6)
@@ -350,3 +352,52 @@ def test_policy_strategies_share_the_episode_outputs(env, test_cfg):
   assert (np.abs(np.asarray(out["actions"])) <= np.asarray(test_cfg.sim.u_max) + 1e-6).all()
   assert float(out["rmse"][-1]) < float(jnp.sqrt(jnp.mean(jnp.sum(
       (start.keypoints - targets[0]) ** 2, -1))))
+
+
+def test_a_horizon_longer_than_the_plan_buffer_is_refused(problem, env):
+  from dlom_jax.control.closed_loop import Hyper, run_episode
+  model, params, history, past, pose, target, u_max = problem
+  actions = jnp.zeros((12, 3))
+  with pytest.raises(ValueError, match="horizon 20: the action buffer holds 12"):
+    optimise_actions(model, params, history, past, pose, actions, target, jnp.asarray([20])[0],
+                     0.1, 1, u_max, max_steps=1)
+  hyper = Hyper(learning_rate=jnp.asarray(0.1), grad_steps=jnp.asarray(1),
+                steps_per_waypoint=jnp.asarray(5), switch_tol=jnp.asarray(0.03),
+                n_waypoints=jnp.asarray(1))
+  with pytest.raises(ValueError, match="the action buffer holds 3 steps"):
+    run_episode(env, model, params, env.reset(), target[None], hyper, n_steps=2,
+                max_horizon=3, max_grad_steps=1)
+
+
+def test_zero_waypoints_are_refused():
+  w0, w1 = jnp.zeros(3), jnp.ones(3)
+  with pytest.raises(ValueError, match="n_waypoints=0: need at least one"):
+    force_waypoints(w0, w1, 0)
+  from dlom_jax.control import Setting
+  with pytest.raises(ValueError, match="n_waypoints=0 must be >= 1"):
+    Setting("x", 0.1, 2, 0, 50, 0.03, "sgd")
+
+
+def test_dropping_infeasible_waypoints_keeps_the_path_and_the_target():
+  from dlom_jax.control.planner import drop_infeasible
+  shapes = jnp.arange(5.0)[:, None, None] * jnp.ones((5, 2, 2))
+  ok = jnp.array([True, False, False, True, False])
+  # Waypoints 1 and 2 become waypoint 3; the target (index 3 of 4 in use) stays, and so
+  # do the paddings after it.
+  got = np.asarray(drop_infeasible(shapes, ok, 4))[:, 0, 0]
+  np.testing.assert_array_equal(got, [0, 3, 3, 3, 4])
+  got = np.asarray(drop_infeasible(shapes, jnp.zeros(5, bool), 3))[:, 0, 0]
+  np.testing.assert_array_equal(got, [2, 2, 2, 3, 4])
+
+
+def test_run_task_refuses_a_batch_and_models_of_another_rod(env, controllers, test_cfg):
+  from dlom_jax.control import Models
+  start, starts, targets = _tasks(env, 2)
+  with pytest.raises(ValueError, match="start holds a batch of states"):
+    run_task(env, controllers, test_cfg.control, starts, np.asarray(targets[0]))
+  model, params = controllers.dynamics, controllers.dynamics_params
+  other = dataclasses.replace(model, n_keypoints=model.n_keypoints + 1)
+  wrong = Models(other, params, controllers.p2ft, controllers.p2ft_params, controllers.f2pt,
+                 controllers.f2pt_params)
+  with pytest.raises(ValueError, match="dynamics model has 6 keypoints; .*sim.n_keypoints=5"):
+    run_task(env, wrong, test_cfg.control, start, np.asarray(targets[0]))

@@ -129,6 +129,14 @@ def test_interrupted_collection_resumes(tmp_path, ds, data_cfg):
   assert collect(data_cfg, path, progress=False).chunks_written == 0
 
 
+def test_a_named_dataset_path_that_holds_none_is_refused(tmp_path, dataset_dir, data_cfg):
+  from dlom_jax.data import open_dataset
+  with pytest.raises(DatasetError, match="typo: no dataset there"):
+    open_dataset(data_cfg, tmp_path / "typo")
+  assert not (tmp_path / "typo").exists()  # nothing was collected in its place
+  assert open_dataset(data_cfg, dataset_dir).n_trajectories == data_cfg.data.n_trajectories
+
+
 def test_existing_dataset_of_another_config_is_not_overwritten(dataset_dir, data_cfg):
   with pytest.raises(DatasetError, match="another config or seed"):
     DatasetWriter(dataset_dir, dataclasses.replace(data_cfg, seed=7))

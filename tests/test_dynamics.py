@@ -192,3 +192,56 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   assert len(results["models"]["mlp"]["rmse_mm"]) == cfg.dynamics.eval_horizon
   assert results["ratios"]["mlp_over_ea_pe_gat"]["ours"] > 0
   assert (tmp_path / "dynamics_rmse.png").exists() and (tmp_path / "dynamics_time.png").exists()
+
+
+def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg):
+  """With the plant's workspace the model's predicted poses follow the simulator's command
+  projection (the MPC plans with what the robot executes); without it they leave the disc."""
+  from dlom_jax.sim.env import Workspace, project_command
+  sim = test_cfg.sim
+  ws = Workspace.of(sim)
+  k = sim.n_keypoints
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  model = dynamics.build("ea_pe_gat", test_cfg.dynamics, stats, k, sim.control_dt)
+  params = model.init(jax.random.PRNGKey(0))
+  h = model.history
+  pose = jnp.array([ws.radius * 0.999, 0.0, 0.0])
+  history = jnp.repeat(jnp.stack([jnp.linspace(0, ws.radius, k), jnp.zeros(k)], -1)[None], h, 0)
+  actions = jnp.tile(jnp.array([0.05, 0.05, 0.0]), (6, 1))  # outward and along the rim
+  state = (history, jnp.zeros((h - 1, 3)), pose)
+  expected = pose
+  plant = model.for_plant(ws)
+  for u in actions:
+    state, _ = plant.advance(params, state, u)
+    expected, applied, _ = project_command(ws, expected, u)
+    np.testing.assert_allclose(np.asarray(state[2]), np.asarray(expected), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state[1][-1]), np.asarray(applied), atol=1e-5)
+  assert float(jnp.linalg.norm(state[2][:2])) <= ws.radius + 1e-6
+  free = (history, jnp.zeros((h - 1, 3)), pose)
+  for u in actions:
+    free, _ = model.advance(params, free, u)
+  assert float(jnp.linalg.norm(free[2][:2])) > ws.radius + 0.01  # recorded-action mode
+  with pytest.raises(ValueError, match="control step"):
+    model.for_plant(Workspace(ws.u_max, 2 * ws.control_dt, ws.radius, ws.max_angle))
+
+
+def test_rigid_neighbours_out_of_range_are_refused(test_cfg):
+  from dlom_jax.config import ConfigError, apply_overrides
+  with pytest.raises(ConfigError, match="dynamics.rigid_neighbours=-1"):
+    apply_overrides(test_cfg, ["--dynamics.rigid_neighbours=-1"]).validate()
+  with pytest.raises(ConfigError, match="dynamics.rigid_neighbours=4: the rod has"):
+    apply_overrides(test_cfg, ["--dynamics.rigid_neighbours=4"]).validate()
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  bad = dataclasses.replace(test_cfg.dynamics, rigid_neighbours=-1)
+  with pytest.raises(ValueError, match="rigid_neighbours=-1"):
+    dynamics.build("ea_pe_gat", bad, stats, test_cfg.sim.n_keypoints, 0.1)
+
+
+def test_loading_a_directory_of_another_model_kind_is_refused(tmp_path, test_cfg):
+  from dlom_jax.models import representation
+  from dlom_jax.train.trainer import CheckpointError, write_card
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  model = dynamics.build("mlp", test_cfg.dynamics, stats, test_cfg.sim.n_keypoints, 0.1)
+  write_card(tmp_path, model.card())
+  with pytest.raises(CheckpointError, match="holds a 'dynamics' model .*not a representation"):
+    representation.load_model(tmp_path)

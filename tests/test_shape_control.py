@@ -117,8 +117,8 @@ def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_
              "unstable": np.zeros((n, b), bool)},
             {"wall_s": 1.0, "episodes": n * b})
   monkeypatch.setattr(benchmark, "run_settings", fake_run)
-  settings = [Setting("a", 1.0, 1, 1, 200, 0.0), Setting("b", 2.0, 1, 4, 50, 0.03),
-              Setting("c", 3.0, 1, 1, 200, 0.0), Setting("d", 4.0, 1, 2, 50, 0.03)]
+  settings = [Setting("a", 1.0, 1, 1, 200, 0.0, "sgd"), Setting("b", 2.0, 1, 4, 50, 0.03, "sgd"),
+              Setting("c", 3.0, 1, 1, 200, 0.0, "sgd"), Setting("d", 4.0, 1, 2, 50, 0.03, "sgd")]
   out, timing = benchmark.run_by_horizon(None, None, settings, None, None,
                                              tmp_path / "episodes")
   assert calls == [(["b", "d"], "episodes_h50.resume.npz"),
@@ -160,10 +160,10 @@ def test_named_strategies_map_to_settings_of_the_loop():
   from dlom_jax.control import Setting, strategy_setting
   cc = apply_overrides(get_preset("paper"), [
       "--control.strategies=hybrid,p_mpc_short", "--control.learning_rate=0.03"]).validate().control
-  assert strategy_setting("hybrid", cc) == Setting("hybrid", 0.03, 2, 4, 50, 0.03)
-  assert strategy_setting("p_mpc", cc) == Setting("p_mpc", 0.03, 2, 1, 200, 0.0)
+  assert strategy_setting("hybrid", cc) == Setting("hybrid", 0.03, 2, 4, 50, 0.03, "sgd")
+  assert strategy_setting("p_mpc", cc) == Setting("p_mpc", 0.03, 2, 1, 200, 0.0, "sgd")
   # Position-only over Hybrid's 50-step horizon: the sweep's W = 1, H = 50 row.
-  assert strategy_setting("p_mpc_short", cc) == Setting("p_mpc_short", 0.03, 2, 1, 50, 0.0)
+  assert strategy_setting("p_mpc_short", cc) == Setting("p_mpc_short", 0.03, 2, 1, 50, 0.0, "sgd")
   with pytest.raises(ConfigError, match="'ppo' is not one of"):
     apply_overrides(get_preset("paper"), ["--control.strategies=ppo"]).validate()
   with pytest.raises(ValueError, match="strategy 'ppo'"):

@@ -226,3 +226,48 @@ def test_nan_is_detected_not_passed_on(env, jit_reset, jit_step):
   with pytest.raises(SimulationError, match="became unstable"):
     raise_if_unstable(s1)
   raise_if_unstable(jit_step(s0, jnp.array([0.01, 0.0, 0.0])))  # a healthy step passes
+
+
+def test_commands_at_the_rim_stay_within_u_max_and_the_workspace(env, jit_step, jit_reset):
+  """Near the workspace's rim a plain radial projection asked up to 1.18 x u_max on one axis
+  (this test's draw); the step keeps every axis within u_max and the pose on the disc, and
+  goes to the reachable pose nearest the commanded one."""
+  from dlom_jax.sim.env import project_command
+  cfg, ws = env.cfg, env.workspace
+  r, u_max, dt = ws.radius, np.asarray(cfg.u_max), cfg.control_dt
+  rng = np.random.default_rng(0)
+  n = 2000
+  phi = rng.uniform(-np.pi, np.pi, n)
+  rad = r - rng.uniform(0.0, 0.01, n)
+  pose = np.stack([rad * np.cos(phi), rad * np.sin(phi), rng.uniform(-2, 2, n)], -1)
+  u = rng.uniform(-1.5, 1.5, (n, 3)) * u_max
+  nxt, applied, moved = jax.jit(jax.vmap(lambda p, v: project_command(ws, p, v)))(
+      jnp.asarray(pose, jnp.float32), jnp.asarray(u, jnp.float32))
+  nxt, applied = np.asarray(nxt, np.float64), np.asarray(applied, np.float64)
+  assert (np.abs(applied) <= u_max * (1 + 1e-5)).all(), np.abs(applied / u_max).max(0)
+  assert (np.linalg.norm(nxt[:, :2], axis=-1) <= r + 1e-6).all()
+  assert np.asarray(moved).any() and not np.asarray(moved).all()
+  # Nearest: no point of the feasible set (disc within one step's box) on a fine grid is
+  # closer to where the clipped command would go.
+  want = pose[:, :2] + np.clip(u, -u_max, u_max)[:, :2] * dt
+  box = u_max[:2] * dt
+  gx, gy = np.meshgrid(np.linspace(-1, 1, 201), np.linspace(-1, 1, 201))
+  grid = np.stack([gx.ravel(), gy.ravel()], -1) * box
+  for i in range(0, n, 50):
+    pts = pose[i, :2] + grid
+    pts = pts[np.linalg.norm(pts, axis=-1) <= r]
+    best = np.linalg.norm(pts - want[i], axis=-1).min()
+    assert np.linalg.norm(nxt[i, :2] - want[i]) <= best + box.max() / 100, i
+  # Through the environment's step: tangential and outward at the rim, both at u_max.
+  s0 = jit_reset()
+  at = s0.replace(ee_pose=jnp.array([r * np.cos(0.7), r * np.sin(0.7), 0.0]))
+  s1 = jit_step(at, jnp.array([0.05, 0.05, 0.0]))
+  assert bool(s1.ee_clipped)
+  assert (np.abs(np.asarray(s1.applied_u)) <= u_max * (1 + 1e-5)).all(), s1.applied_u
+  assert float(jnp.linalg.norm(s1.ee_pose[:2])) <= r + 1e-6
+
+
+def test_actions_that_are_not_arrays_are_refused(env, jit_reset):
+  s0 = jit_reset()
+  with pytest.raises(TypeError, match=r"action u=\[0.01, 0.0, 0.0\] is a list"):
+    env.step(s0, [0.01, 0.0, 0.0])

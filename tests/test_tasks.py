@@ -79,6 +79,9 @@ def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   path.write_bytes(b"not a task file")
   with pytest.raises(TaskError, match="not a readable task file"):
     load_suites(path, test_cfg)
+  with pytest.raises(TaskError, match="no such task file"):  # a typo is not a new draw
+    load_suites(tmp_path / "taks.npz", test_cfg)
+  assert not (tmp_path / "taks.npz").exists()
 
 
 def test_malformed_or_infeasible_targets_are_refused():
@@ -112,10 +115,13 @@ def test_metrics_on_hand_made_episodes():
   m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc)
   np.testing.assert_array_equal(m["success"], [True, False])
   np.testing.assert_allclose(m["final_rmse_mm"], [4.0, 30.0])
-  np.testing.assert_array_equal(m["steps_to_success"], [4, 3])
+  # Task 1 passed through the band at step 3 but failed: it has no step to success.
+  np.testing.assert_array_equal(m["steps_to_success"], [4, np.nan])
   np.testing.assert_array_equal(m["abrupt_steps"], [0, 1])
   summary = metrics.summarise(m, np.array([True, False]))
   assert summary["large"]["success_rate"] == 1.0 and summary["small"]["success_rate"] == 0.0
+  assert summary["all"]["steps_to_success_median"] == 4.0
+  assert summary["small"]["steps_to_success_median"] is None
   assert summary["all"]["abrupt_episodes"] == 1
   # Held: below the threshold at each of the last success_hold_steps steps. Episode 0 is
   # below for its last 3; one that ends below after leaving the band is not held.

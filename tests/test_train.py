@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from dlom_jax.config import TrainConfig, TransformersConfig, get_preset
-from dlom_jax.data import FieldStats
-from dlom_jax.models import build, from_card
+from dlom_jax.data import DatasetError, FieldStats
+from dlom_jax.models import build, from_card, load_model
 from dlom_jax.train import CheckpointError, fit, learning_rate, read_card, restore_best
 
 N_KEYPOINTS = 5
@@ -236,7 +236,20 @@ def test_transformer_experiment_runs_end_to_end(tmp_path):
                                              "--transformers.train.steps=100"]).validate()
   results = train_transformers.train_and_evaluate(cfg, tmp_path, progress=False)
   assert set(results["models"]) == {"p2ft", "f2pt"}
-  assert len(results["models"]["p2ft"]["mae"]) == 3
-  assert results["models"]["f2pt"]["keypoint_error_mm"] > 0
-  assert results["models"]["p2ft"]["inference"]["cpu"]["median_ms"] > 0
-  assert (tmp_path / "transformers.json").exists() and (tmp_path / "transformers_cases.png").exists()
+  # The reported test errors are those of the saved best checkpoints on the test split.
+  from dlom_jax.data import load_dataset
+  ds = load_dataset(tmp_path / "dataset")
+  kp, wr = train_transformers.state_pairs(ds, ds.splits()["test"])
+  p2ft, p_params = load_model(tmp_path / "p2ft")
+  f2pt, f_params = load_model(tmp_path / "f2pt")
+  mae = np.abs(np.asarray(p2ft.predict(p_params, jnp.asarray(kp))) - wr).mean(0)
+  np.testing.assert_allclose(results["models"]["p2ft"]["mae"], mae, rtol=1e-4)
+  dist = np.linalg.norm((np.asarray(f2pt.predict(f_params, jnp.asarray(wr))) - kp).reshape(
+      len(kp), -1, 2), axis=-1)
+  assert results["models"]["f2pt"]["keypoint_error_mm"] == pytest.approx(1e3 * dist.mean(),
+                                                                          rel=1e-4)
+  assert results["dataset"]["test_states"] == len(kp)
+  assert (tmp_path / "transformers_cases.png").exists()
+  with pytest.raises(DatasetError, match="no dataset there"):  # a named path must hold one
+    train_transformers.train_and_evaluate(cfg, tmp_path / "again", tmp_path / "datset",
+                                          progress=False)

@@ -39,22 +39,23 @@ def _coerce(text: str, annotation: Any, where: str) -> Any:
   raise ConfigError(f"{where}: cannot override a field of type {annotation}")
 
 
-def override(cfg: Any, dotted: str, text: str) -> Any:
+def override(cfg: Any, dotted: str, text: str, _where: str = "") -> Any:
   """Returns a copy of ``cfg`` with the field at ``dotted`` (e.g. ``sim.n_capsules``) set."""
+  where = _where or dotted
   head, _, rest = dotted.partition(".")
   hints = typing.get_type_hints(type(cfg))
   names = {f.name for f in dataclasses.fields(cfg)}
   if head not in names:
-    raise ConfigError(f"{dotted}: unknown field {head!r} of {type(cfg).__name__}; "
+    raise ConfigError(f"{where}: unknown field {head!r} of {type(cfg).__name__}; "
                       f"known: {sorted(names)}")
   current = getattr(cfg, head)
   if rest:
     if not dataclasses.is_dataclass(current):
-      raise ConfigError(f"{dotted}: {head!r} has no sub-fields")
-    return dataclasses.replace(cfg, **{head: override(current, rest, text)})
+      raise ConfigError(f"{where}: {head!r} has no sub-fields")
+    return dataclasses.replace(cfg, **{head: override(current, rest, text, where)})
   if dataclasses.is_dataclass(current):
-    raise ConfigError(f"{dotted}: is a section; set one of its fields")
-  return dataclasses.replace(cfg, **{head: _coerce(text, hints[head], dotted)})
+    raise ConfigError(f"{where}: is a section; set one of its fields")
+  return dataclasses.replace(cfg, **{head: _coerce(text, hints[head], where)})
 
 
 def apply_overrides(cfg: Config, args: list[str]) -> Config:

@@ -283,6 +283,8 @@ class DynamicsConfig:
       _check(m in DYNAMICS_MODELS, "dynamics.models", self.models,
              f"{m!r} is not one of {DYNAMICS_MODELS}")
     _check(self.history >= 2, "dynamics.history", self.history, "need at least 2 states")
+    _check(self.rigid_neighbours >= 0, "dynamics.rigid_neighbours", self.rigid_neighbours,
+           "must be >= 0 (0: the explicit action encoder moves the grasped node alone)")
     _check(self.radius > 0, "dynamics.radius", self.radius, "must be positive")
     _check(self.eval_horizon >= 1, "dynamics.eval_horizon", self.eval_horizon, "must be positive")
     self.train.validate("dynamics.train")
@@ -290,9 +292,14 @@ class DynamicsConfig:
 
 # hybrid_anchored is ours: the hybrid strategy with the planner's end-point correction.
 STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
-# Also selectable, not run by default: p_mpc_short, position-only MPC over Hybrid's
-# per-waypoint horizon (started again when it runs out), the sweep's best row with Adam.
-STRATEGY_NAMES = STRATEGIES + ("p_mpc_short",)
+# Also selectable, not run by default (see dlom_jax.control.strategies): p_mpc_short,
+# position-only MPC over Hybrid's per-waypoint horizon (started again when it runs out);
+# hybrid_static, Hybrid with P2FT/F2PT trained on static equilibria; hybrid_exact, Hybrid
+# planning with the exact static map (an oracle), and hybrid_exact_linear, the same
+# without the planner's feasibility repair.
+STRATEGY_NAMES = STRATEGIES + ("p_mpc_short", "hybrid_static", "hybrid_exact",
+                               "hybrid_exact_linear")
+OPTIMIZER_NAMES = ("sgd", "adam", "momentum")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,6 +354,10 @@ class ControlConfig:
   learning_rate: float = 0.1
   grad_steps: int = 2
   optimizer: str = "sgd"
+  # Run every strategy under each of these "optimizer:learning_rate" solvers, in one
+  # program (e.g. sgd:0.1,adam:0.01); empty: optimizer and learning_rate alone. The first
+  # keeps the strategies' names, the others label them <strategy>@<solver>.
+  solvers: tuple[str, ...] = ()
   # Tension guard (N; 0: off): while the clamp's force exceeds it, the closed loop drops the
   # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
   # pulls the rod taut cannot tear its weld. Off by default: the committed runs predate it.
@@ -387,8 +398,28 @@ class ControlConfig:
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
            "must be >= 0 (0 turns the tension guard off)")
-    _check(self.optimizer in ("sgd", "adam", "momentum"), "control.optimizer", self.optimizer,
-           "choose sgd, adam or momentum")
+    _check(self.optimizer in OPTIMIZER_NAMES, "control.optimizer", self.optimizer,
+           f"choose one of {OPTIMIZER_NAMES}")
+    for solver in self.solvers:
+      name, _, lr = solver.partition(":")
+      try:
+        ok = name in OPTIMIZER_NAMES and float(lr) > 0
+      except ValueError:
+        ok = False
+      _check(ok, "control.solvers", self.solvers,
+             f"{solver!r}: write optimizer:learning_rate with an optimizer of {OPTIMIZER_NAMES} "
+             "and a positive rate")
+    _check(len(set(self.solvers)) == len(self.solvers), "control.solvers", self.solvers,
+           "lists a solver twice")
+    for name, values, ok, why in (
+        ("sweep_learning_rates", self.sweep_learning_rates, lambda v: v > 0, "must be > 0"),
+        ("sweep_grad_steps", self.sweep_grad_steps, lambda v: v >= 1, "must be >= 1"),
+        ("sweep_waypoints", self.sweep_waypoints, lambda v: v >= 1,
+         "must be >= 1 (the target itself is the last waypoint)"),
+        ("sweep_switch_tols", self.sweep_switch_tols, lambda v: v >= 0, "must be >= 0"),
+        ("sweep_horizons", self.sweep_horizons, lambda v: v >= 1, "must be >= 1")):
+      _check(len(values) >= 1 and all(ok(v) for v in values), f"control.{name}", values,
+             f"need at least one value; each {why}")
     _check(self.sweep_suite in ("paper", "extended"), "control.sweep_suite", self.sweep_suite,
            "choose paper or extended")
     _check(self.tasks.max_travel_steps <= self.n_steps, "control.tasks.max_travel_steps",
@@ -481,6 +512,10 @@ class Config:
   bench: BenchConfig = BenchConfig()
 
   def validate(self) -> "Config":
+    _check(self.dynamics.rigid_neighbours <= self.sim.n_keypoints - 2,
+           "dynamics.rigid_neighbours", self.dynamics.rigid_neighbours,
+           f"the rod has sim.n_keypoints={self.sim.n_keypoints}: at most "
+           f"{self.sim.n_keypoints - 2} neighbours of the grasped node can move with it")
     self.sim.validate()
     self.data.validate(self.sim)
     self.transformers.validate()

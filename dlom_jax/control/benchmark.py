@@ -29,10 +29,14 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
-from dlom_jax.control.strategies import (Models, Setting, episodes_program, resume_devices,
-                                         run_episodes, stack_settings, strategy_setting)
+from dlom_jax.control.strategies import (Models, RepresentationPair, Setting, episodes_program,
+                                         resume_devices, run_episodes, stack_settings,
+                                         strategy_settings)
+from dlom_jax.control.strategies import check_models as check_model_keypoints
 from dlom_jax.models import dynamics, representation
+from dlom_jax.train.trainer import CheckpointError, read_card
 from dlom_jax.sim import DLOEnv
+from dlom_jax.sim.env import Workspace
 from dlom_jax.utils import call_times_ms, display_path, provenance, save_figure, write_json
 from dlom_jax.viz import animate_episode
 
@@ -55,8 +59,9 @@ DEFINITIONS = {
                    "(dlom_jax.control.closed_loop.tension_guard)",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
-    "steps_to_success": "first control step after which the RMSE is below the success "
-                        "threshold; medians over the episodes that get there",
+    "steps_to_success": "for a successful episode, the first control step after which the "
+                        "RMSE is below the success threshold; medians over the successful "
+                        "episodes (a failed one that passed through the band counts not)",
     "abrupt_episodes": "episodes with a step in which a keypoint moved more than "
                        "control.abrupt_factor times dt*(|u_xy| + |u_theta|*L) + 1 mm "
                        "(see dlom_jax.control.metrics)",
@@ -84,20 +89,38 @@ def default_model_dirs(preset: str) -> tuple[Path, Path]:
   return Path(f"runs/{preset}/transformers"), Path(f"runs/{preset}/dynamics")
 
 
+def load_pair(directory: str | Path, trained_on: str = "moving") -> RepresentationPair:
+  """The P2FT and F2PT under ``directory`` (``p2ft/`` and ``f2pt/``), refusing a directory
+  of another model, or one trained on other data than ``trained_on`` (``moving``: the
+  random-destination trajectories; ``equilibria``: static states)."""
+  directory = Path(directory)
+  out = []
+  for name in ("p2ft", "f2pt"):
+    model, params = representation.load_model(directory / name)
+    if not model.name.endswith(name):
+      raise CheckpointError(f"{directory / name}: holds a {model.name} model, not a {name}")
+    source = read_card(directory / name).get("trained_on", "moving")
+    if source != trained_on:
+      raise CheckpointError(f"{directory / name}: a {name} trained on {source} data; this "
+                            f"planner needs one trained on {trained_on} data")
+    out += [model, params]
+  return RepresentationPair(*out)
+
+
 def load_models(transformers_dir: str | Path, dynamics_dir: str | Path,
-                dynamics_name: str = "ea_pe_gat") -> Models:
-  """P2FT, F2PT and a dynamics model, each from its own checkpoint directory."""
-  p2ft, p_params = representation.load_model(Path(transformers_dir) / "p2ft")
-  f2pt, f_params = representation.load_model(Path(transformers_dir) / "f2pt")
+                dynamics_name: str = "ea_pe_gat", static_dir: str | Path | None = None) -> Models:
+  """The planner's P2FT and F2PT, a dynamics model and, with ``static_dir``, the
+  equilibrium-trained P2FT and F2PT, each from its own checkpoint directory."""
+  moving = load_pair(transformers_dir)
   dyn, d_params = dynamics.load_model(Path(dynamics_dir) / dynamics_name)
-  return Models(dyn, d_params, p2ft, p_params, f2pt, f_params)
+  static = None if static_dir is None else load_pair(static_dir, "equilibria")
+  return Models(dyn, d_params, moving.p2ft, moving.p2ft_params, moving.f2pt,
+                moving.f2pt_params, static=static)
 
 
 def check_models(models: Models, cfg: config_lib.Config) -> None:
-  k = cfg.sim.n_keypoints
-  if models.dynamics.n_keypoints != k:
-    raise ValueError(f"the dynamics model has {models.dynamics.n_keypoints} keypoints; "
-                     f"sim.n_keypoints={k}: train it on this preset's data")
+  """Refuses models whose keypoint count is not the preset's (see strategies.check_models)."""
+  check_model_keypoints(models, cfg.sim.n_keypoints)
 
 
 def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
@@ -115,7 +138,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   cc = cfg.control
   devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, optimizer=cc.optimizer,
+                             segment_steps=cc.segment_steps,
                              max_tension=cc.max_tension)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
@@ -195,7 +218,7 @@ def _fingerprint(settings, suite, cfg, models) -> str:
   cc = cfg.control
   h.update(config_lib.to_json(cfg.sim).encode())
   # The guard joins only when on, so files from before it still resume.
-  h.update(json.dumps([cc.n_steps, cc.segment_steps, cc.optimizer]
+  h.update(json.dumps([cc.n_steps, cc.segment_steps]
                       + ([cc.max_tension] if cc.max_tension else [])).encode())
   for f in tasks_lib.ARRAYS:
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
@@ -215,15 +238,17 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
 
 
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
-                horizon: int, batch: int, remat: bool = True, unroll: int = 1) -> float:
-  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks.
+                setting: Setting, batch: int, remat: bool = True, unroll: int = 1) -> float:
+  """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks,
+  with ``setting``'s optimizer, learning rate, gradient steps and horizon.
 
   ``remat=False`` keeps the rollout's activations for the backward pass instead of
   recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``);
   ``unroll`` is the rollout's ``lax.scan`` unroll.
   """
   cc = cfg.control
-  model = dataclasses.replace(models.dynamics, unroll=unroll)
+  horizon = setting.steps_per_waypoint
+  model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=unroll)
   idx = np.arange(batch) % len(suite.start_keypoints)
   h = models.dynamics.history
   history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
@@ -234,9 +259,9 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
 
   def solve(hist, pa, po, tgt, actions):
     return optimise_actions(model, models.dynamics_params, hist, pa, po, actions, tgt,
-                            jnp.asarray(horizon), jnp.asarray(cc.learning_rate),
-                            jnp.asarray(cc.grad_steps), u_max, cc.grad_steps, cc.optimizer,
-                            remat=remat)[0]
+                            jnp.asarray(horizon), jnp.asarray(setting.learning_rate),
+                            jnp.asarray(setting.grad_steps), u_max, setting.grad_steps,
+                            setting.optimizer, remat=remat)[0]
 
   fn = jax.jit(jax.vmap(solve))
   actions = jnp.zeros((batch, horizon, 3))
@@ -311,8 +336,11 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
                   episodes: bool = True, static_dir=None) -> dict:
   """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``.
 
-  ``bench=False`` keeps an earlier call's latency; ``episodes=False`` measures only the
-  latency (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
+  ``tasks_path`` names a saved task file, which must exist; without it the suites are
+  drawn into ``workdir/tasks.npz`` (or read from there). ``static_dir`` holds the
+  equilibrium-trained P2FT and F2PT (for ``hybrid_static``). ``bench=False`` keeps an
+  earlier call's latency; ``episodes=False`` measures only the latency
+  (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
   """
   if not (bench or episodes):
     raise ValueError("bench=False with episodes=False leaves nothing to run")
@@ -320,12 +348,16 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
   t_dir, d_dir = default_model_dirs(cfg.name)
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
+  settings = strategy_settings(cfg.control)
+  labels = [s.label for s in settings]
+  if static_dir is None and any(s.planner == "static" for s in settings):
+    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
+                     "directory (--static-transformers DIR)")
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
   check_models(models, cfg)
-  labels = list(cfg.control.strategies)
-  settings = [strategy_setting(s, cfg.control) for s in labels]
   if episodes:
-    suites = tasks_lib.open_or_make_suites(env, cfg, tasks_path or workdir / "tasks.npz")
+    suites = (tasks_lib.load_suites(tasks_path, cfg) if tasks_path else
+              tasks_lib.open_or_make_suites(env, cfg, workdir / "tasks.npz"))
     # Both suites in one batch: one compile, and the GPU sees all episodes at once.
     joined = tasks_lib.join_suites(suites)
   elif tasks_path:  # a saved suite needs no simulation at all
@@ -335,7 +367,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   latency = {}
   if bench:  # first: it needs no simulator, so it is there even if the episodes fail
     for label, setting in zip(labels, settings):
-      if label not in cfg.control.bench_strategies:
+      if label.split("@")[0] not in cfg.control.bench_strategies:
         continue
       for b in cfg.control.bench_batch_sizes:
         # One task's activations fit; batches need the rematerialised backward pass.
@@ -344,8 +376,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
         for remat, unroll in variants:
           key = (f"{label}_h{setting.steps_per_waypoint}_b{b}" + ("" if remat else "_no_remat")
                  + ("" if unroll == 1 else f"_unroll{unroll}"))
-          latency[key] = mpc_latency(models, cfg, joined, setting.steps_per_waypoint, b, remat,
-                                     unroll)
+          latency[key] = mpc_latency(models, cfg, joined, setting, b, remat, unroll)
           print(f"MPC solve, {key}: {latency[key]:.1f} ms", flush=True)
     write_json(workdir / "shape_control_latency.json",
                {"provenance": provenance(), "mpc_step_ms": latency,
@@ -361,12 +392,14 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
                               out["predicted"])
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
-             "optimizer": cfg.control.optimizer,
+             "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,
              "max_tension": cfg.control.max_tension,
              "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": display_path(transformers_dir or t_dir),
-                        "dynamics": display_path(dynamics_dir or d_dir)},
+                        "dynamics": display_path(dynamics_dir or d_dir),
+                        "static_transformers": (display_path(static_dir) if static_dir
+                                                else None)},
              "timing": timing, "mpc_step_ms": latency,
              "control_period_ms": 1e3 * cfg.sim.control_dt, "suites": {}, "table": {}}
   for name, sl in tasks_lib.suite_slices(suites).items():
@@ -377,14 +410,14 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
     for s, label in enumerate(labels):
       ms = {k: v[s, sl] for k, v in m.items()}
       entry["strategies"][label] = metrics.summarise(ms, suite.large)
-      if name == "paper":
-        entry["strategies"][label]["tasks"] = [
-            {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
-             "travel_steps": int(travel[b]),
-             **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
-                else v[b].item() for k, v in ms.items()},
-             "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}
-            for b in range(n)]
+      # Per task, for every suite: later analyses need no rerun.
+      entry["strategies"][label]["tasks"] = [
+          {"large": bool(suite.large[b]), "initial_rmse_mm": 1e3 * float(suite.initial_rmse[b]),
+           "travel_steps": int(travel[b]),
+           **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
+              else v[b].item() for k, v in ms.items()},
+           "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}
+          for b in range(n)]
     results["suites"][name] = entry
   paper = results["suites"].get("paper", {}).get("strategies", {})
   for label in labels:
@@ -394,7 +427,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
           "ours": {"large": row.get("large", {}).get("success_rate"),
                    "small": row.get("small", {}).get("success_rate"),
                    "rmse_mm": row["all"]["final_rmse_mm_mean"]},
-          "paper": PAPER_TABLE.get(label)}
+          "paper": PAPER_TABLE.get(label.split("@")[0]) if label.split("@")[0] in (
+              "hybrid", "p_mpc") else None}
   results["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"],
                             "note": "no ppo.json here yet: run experiments.train_ppo"}
   if (workdir / "ppo.json").exists():  # PPO evaluated first (or in parallel): its row joins
@@ -407,6 +441,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   plot_snapshots(part, labels, paper_suite, cfg, workdir / "shape_control_snapshots.png")
   b = snapshot_task(paper_suite)
   for s, label in enumerate(labels):
+    if "@" in label:  # the first solver's rows are animated; the others are in the figures
+      continue
     animate_episode(part["keypoints"][s, b], paper_suite.target_keypoints[b],
                     workdir / f"shape_control_{label}.gif", start=paper_suite.start_keypoints[b],
                     waypoints=part["waypoints"][s, b], waypoint_index=part["waypoint"][s, b],

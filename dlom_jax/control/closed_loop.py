@@ -1,11 +1,17 @@
-"""The closed loop: gradient MPC on the learned model, executed in the MJX simulator.
+"""The closed loop: gradient MPC on the learned model, executed in a plant.
 
-One episode is a ``lax.scan`` over control steps. Each step measures the state,
+One episode is a ``lax.scan`` over control steps. Each step measures the plant,
 optimises the remaining action sequence toward the current waypoint
-(:func:`dlom_jax.control.mpc.optimise_actions`), executes the first action in the
-simulator, warm-starts the rest, and moves to the next waypoint once the shape is
-within ``switch_tol`` of this one or after ``steps_per_waypoint`` steps. Position-only
-MPC is the same loop with a single waypoint, the target, and one long horizon.
+(:func:`dlom_jax.control.mpc.optimise_actions`), executes the first action, warm-starts
+the rest, and moves to the next waypoint once the shape is within ``switch_tol`` of this
+one or after ``steps_per_waypoint`` steps, which is also the MPC's shrinking horizon; on
+the last waypoint (the target) a new horizon starts when one runs out. Position-only MPC
+is the same loop with a single waypoint.
+
+The plant is the MJX simulator (:class:`SimPlant`, the benchmark) or the learned model
+itself (:class:`ModelPlant`, :func:`model_loop`): with no model error left, whatever
+stalls there stalls from the optimisation alone. Both run the one loop,
+:func:`episode_segment`.
 
 Hyperparameters are arrays, so ``jax.vmap(run, in_axes=...)`` maps an episode over
 tasks and hyperparameter grids in one program.
@@ -13,13 +19,15 @@ tasks and hyperparameter grids in one program.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from dlom_jax.control.mpc import optimise_actions, warm_start
+from dlom_jax.control.mpc import check_horizon, optimise_actions, warm_start
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
@@ -39,6 +47,80 @@ class Hyper:
   # () in [0, 1]: the planner's end-point correction of F2PT (planner.plan_waypoints);
   # read when the waypoints are planned, not by the loop.
   anchor: jax.Array | float = 0.0
+  # () int32: which of the program's optimizers (its static ``optimizer`` tuple) this
+  # setting uses; 0 when the program has one.
+  optimizer: jax.Array | int = 0
+
+
+@struct.dataclass
+class Observation:
+  """What the controller measures after a control step."""
+
+  keypoints: jax.Array  # (K, 2)
+  ee_pose: jax.Array  # (3,)
+  wrench: jax.Array  # (3,) the clamp's [Fx, Fy, Mz]
+  applied_u: jax.Array  # (3,) the velocity the last command actually moved the gripper by
+
+
+@dataclasses.dataclass(frozen=True)
+class SimPlant:
+  """The MJX simulator as the plant; its state is a :class:`dlom_jax.sim.env.State`."""
+
+  env: DLOEnv
+
+  @property
+  def u_max(self) -> jax.Array:
+    return jnp.asarray(self.env.cfg.u_max)
+
+  def observe(self, state: State) -> Observation:
+    return Observation(state.keypoints, state.ee_pose, state.wrench, state.applied_u)
+
+  def step(self, state: State, u: jax.Array) -> tuple[State, Observation]:
+    state = self.env.step(state, u)
+    return state, self.observe(state)
+
+  def unstable(self, state: State) -> jax.Array:
+    return state.unstable
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelPlant:
+  """The learned dynamics model as the plant; its state is (history, past actions, pose).
+
+  It senses no wrench (zeros), so the tension guard never acts on it.
+  """
+
+  model: DynamicsModel
+  params: Any
+  u_max_: tuple[float, float, float]
+
+  @property
+  def u_max(self) -> jax.Array:
+    return jnp.asarray(self.u_max_)
+
+  def observe(self, state: tuple) -> Observation:
+    history, past, pose = state
+    return Observation(history[-1], pose, jnp.zeros(3, history.dtype), past[-1])
+
+  def step(self, state: tuple, u: jax.Array) -> tuple[tuple, Observation]:
+    state, _ = self.model.advance(self.params, state, u)
+    return state, self.observe(state)
+
+  def unstable(self, state: tuple) -> jax.Array:
+    return ~jnp.isfinite(state[0]).all()
+
+
+@struct.dataclass
+class LoopCarry:
+  """The closed loop's state between control steps (every field may be batched)."""
+
+  plant: Any  # the plant's own state
+  obs: Observation  # its last measurement
+  history: jax.Array  # (H, K, 2) the measured keypoints, the current ones last
+  past_actions: jax.Array  # (H - 1, 3) the applied velocities between them
+  actions: jax.Array  # (T_max, 3) the warm-started plan
+  waypoint: jax.Array  # () int32, the waypoint in use
+  on_waypoint: jax.Array  # () int32, control steps spent on it
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
@@ -63,68 +145,111 @@ def tension_guard(u: jax.Array, ee_pose: jax.Array, wrench: jax.Array,
   return jnp.concatenate([xy, u[2:]])
 
 
-def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
-                waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
-                max_grad_steps: int, optimizer: str = "sgd", max_tension: float = 0.0) -> dict:
-  """Runs ``n_steps`` control steps from ``start`` through ``waypoints`` (W, K, 2).
-
-  Waypoint ``hyper.n_waypoints - 1`` is the target (and so are any after it). Returns
-  per-step arrays: ``rmse`` (T,) to the target, ``keypoints`` (T, K, 2), ``actions``
-  (T, 3) as applied, ``waypoint`` (T,) in use during the step, ``predicted`` (T,) the
-  model's final shape error (m²) for the optimised sequence, and ``unstable``, the
-  simulator's flag at the end. ``max_tension`` > 0 turns on :func:`tension_guard`.
-  """
-  carry = episode_init(model, start, max_horizon)
-  carry, out = episode_segment(env, model, params, carry, waypoints, hyper, n_steps=n_steps,
-                               max_horizon=max_horizon, max_grad_steps=max_grad_steps,
-                               optimizer=optimizer, max_tension=max_tension)
-  out["unstable"] = carry[0].unstable
-  return out
-
-
-def episode_init(model: DynamicsModel, start: State, max_horizon: int) -> tuple:
-  """The closed loop's carry at the start: (sim, history, past actions, action
-  sequence, waypoint index, steps on this waypoint). The rod is at rest."""
-  h = model.history
-  history = jnp.repeat(start.keypoints[None], h, axis=0)
-  return (start, history, jnp.zeros((h - 1, 3)), jnp.zeros((max_horizon, 3)),
-          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
+                 max_horizon: int, *, history: jax.Array | None = None,
+                 past_actions: jax.Array | None = None,
+                 actions: jax.Array | None = None) -> LoopCarry:
+  """The loop's carry at ``start`` (the plant's state). By default the rod has been at
+  rest (the history repeats the current shape, no past actions) and the plan is zero."""
+  obs = plant.observe(start)
+  if history is None:
+    history = jnp.repeat(obs.keypoints[None], history_length, axis=0)
+  if past_actions is None:
+    past_actions = jnp.zeros((history_length - 1, 3), obs.keypoints.dtype)
+  if actions is None:
+    actions = jnp.zeros((max_horizon, 3), obs.keypoints.dtype)
+  if actions.shape[-2] != max_horizon:
+    raise ValueError(f"actions of shape {actions.shape}: the plan buffer holds max_horizon="
+                     f"{max_horizon} steps")
+  zero = jnp.zeros((), jnp.int32)
+  return LoopCarry(start, obs, history, past_actions, actions, zero, zero)
 
 
-def episode_segment(env: DLOEnv, model: DynamicsModel, params: Any, carry: tuple,
-                    waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
-                    max_grad_steps: int, optimizer: str = "sgd",
-                    max_tension: float = 0.0) -> tuple[tuple, dict]:
+def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: Any,
+                    carry: LoopCarry, waypoints: jax.Array, hyper: Hyper, *, n_steps: int,
+                    max_grad_steps: int, optimizer: str | tuple[str, ...] = "sgd",
+                    max_tension: float = 0.0, remat: bool = True) -> tuple[LoopCarry, dict]:
   """``n_steps`` more control steps from ``carry``; returns (carry, per-step arrays).
 
-  Splitting an episode into segments changes nothing in it; it lets a long run
-  report progress and save its carry between segments (see run_episode's outputs).
+  ``waypoints`` (W, K, 2): waypoint ``hyper.n_waypoints - 1`` is the target (and so are
+  any after it). The per-step arrays: ``rmse`` (T,) to the target, ``keypoints``
+  (T, K, 2), ``actions`` (T, 3) as applied, ``waypoint`` (T,) in use during the step and
+  ``predicted`` (T,) the model's final shape error (m²) for the optimised plan.
+  Splitting an episode into segments changes nothing in it; it lets a long run report
+  progress and save its carry between segments. ``max_tension`` > 0 turns on
+  :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.optimise_actions`.
   """
-  u_max = jnp.asarray(env.cfg.u_max)
+  max_horizon = carry.actions.shape[-2]
+  check_horizon(hyper.steps_per_waypoint, max_horizon)
+  u_max = plant.u_max
   last = hyper.n_waypoints - 1
   target = waypoints[last]
 
-  def step(carry, _):
-    sim, history, past, actions, way, on_way = carry
-    goal = waypoints[way]
-    horizon = jnp.clip(hyper.steps_per_waypoint - on_way, 1, max_horizon)
+  def step(c: LoopCarry, _):
+    goal = waypoints[c.waypoint]
+    horizon = jnp.clip(hyper.steps_per_waypoint - c.on_waypoint, 1, max_horizon)
     actions, predicted = optimise_actions(
-        model, params, history, past, sim.ee_pose, actions, goal, horizon, hyper.learning_rate,
-        hyper.grad_steps, u_max, max_grad_steps, optimizer)
-    u = actions[0] if not max_tension else tension_guard(actions[0], sim.ee_pose, sim.wrench,
-                                                           max_tension)
-    sim = env.step(sim, u)
-    history = jnp.concatenate([history[1:], sim.keypoints[None]])
-    past = jnp.concatenate([past[1:], sim.applied_u[None]])
-    timed_out = on_way + 1 >= hyper.steps_per_waypoint
-    switch = ((shape_rmse(sim.keypoints, goal) < hyper.switch_tol) | timed_out) & (way < last)
-    renew = timed_out & (way >= last)  # the target's horizon ran out: start another
-    way_next = jnp.where(switch, way + 1, way)
-    on_next = jnp.where(switch | renew, 0, on_way + 1)
+        model, params, c.history, c.past_actions, c.obs.ee_pose, c.actions, goal, horizon,
+        hyper.learning_rate, hyper.grad_steps, u_max, max_grad_steps, optimizer, remat=remat,
+        optimizer_index=hyper.optimizer)
+    u = (actions[0] if not max_tension
+         else tension_guard(actions[0], c.obs.ee_pose, c.obs.wrench, max_tension))
+    state, obs = plant.step(c.plant, u)
+    history = jnp.concatenate([c.history[1:], obs.keypoints[None]])
+    past = jnp.concatenate([c.past_actions[1:], obs.applied_u[None]])
+    timed_out = c.on_waypoint + 1 >= hyper.steps_per_waypoint
+    switch = ((shape_rmse(obs.keypoints, goal) < hyper.switch_tol) | timed_out) & (
+        c.waypoint < last)
+    renew = timed_out & (c.waypoint >= last)  # the target's horizon ran out: start another
     # A new waypoint starts from a fresh sequence; otherwise warm-start the rest.
     actions = jnp.where(switch, jnp.zeros_like(actions), warm_start(actions))
-    out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
-           "actions": sim.applied_u, "waypoint": way, "predicted": predicted}
-    return (sim, history, past, actions, way_next, on_next), out
+    nxt = LoopCarry(state, obs, history, past, actions,
+                    jnp.where(switch, c.waypoint + 1, c.waypoint),
+                    jnp.where(switch | renew, 0, c.on_waypoint + 1))
+    out = {"rmse": shape_rmse(obs.keypoints, target), "keypoints": obs.keypoints,
+           "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted}
+    return nxt, out
 
   return jax.lax.scan(step, carry, None, length=n_steps)
+
+
+def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
+                waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
+                max_grad_steps: int, optimizer: str | tuple[str, ...] = "sgd",
+                max_tension: float = 0.0) -> dict:
+  """``n_steps`` control steps in the simulator from ``start`` through ``waypoints``
+  (W, K, 2); the per-step arrays of :func:`episode_segment` and ``unstable``, the
+  simulator's flag at the end. The model plans with the simulator's command limits."""
+  plant = SimPlant(env)
+  model = model.for_plant(env.workspace)
+  carry = episode_init(plant, start, model.history, max_horizon)
+  carry, out = episode_segment(plant, model, params, carry, waypoints, hyper, n_steps=n_steps,
+                               max_grad_steps=max_grad_steps, optimizer=optimizer,
+                               max_tension=max_tension)
+  out["unstable"] = plant.unstable(carry.plant)
+  return out
+
+
+def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
+               ee_pose: jax.Array, actions: jax.Array, target: jax.Array, horizon: int,
+               learning_rate: jax.Array, n_steps: int, u_max: jax.Array, n_control: int,
+               optimizer: str = "sgd", remat: bool = True) -> jax.Array:
+  """The MPC's loop with the learned model as the plant: the shape error (m²) after each
+  of ``n_control`` control steps, (n_control,).
+
+  The closed loop of :func:`episode_segment` with one waypoint, the target, and
+  ``n_steps`` gradient steps per control step, the horizon shrinking from ``horizon`` to 1
+  and starting again; ``actions`` (T, 3), T >= horizon, is the plan to warm-start from.
+  The first control step has the full ``horizon``, wherever the given state was in its
+  own. With no model error left, whatever stalls here is the optimisation's.
+  """
+  plant = ModelPlant(model, params, tuple(float(v) for v in np.asarray(u_max)))
+  start = (history, past_actions, ee_pose)
+  carry = episode_init(plant, start, model.history, actions.shape[-2], history=history,
+                       past_actions=past_actions, actions=jnp.clip(actions, -u_max, u_max))
+  hyper = Hyper(learning_rate=jnp.asarray(learning_rate), grad_steps=jnp.asarray(n_steps),
+                steps_per_waypoint=jnp.asarray(horizon), switch_tol=jnp.asarray(0.0),
+                n_waypoints=jnp.asarray(1))
+  _, out = episode_segment(plant, model, params, carry, target[None], hyper, n_steps=n_control,
+                           max_grad_steps=n_steps, optimizer=optimizer, remat=remat)
+  return jnp.square(out["rmse"]) * target.shape[-2]

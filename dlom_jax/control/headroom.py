@@ -15,7 +15,7 @@ for a few episodes.
 
 With ``--loop K`` it runs, from the same states, K control steps of the MPC itself
 (``control.grad_steps`` gradient steps each, warm-started, the horizon shrinking) with
-the learned model standing in for the simulator (``dlom_jax.control.mpc.model_loop``),
+the learned model standing in for the simulator (``dlom_jax.control.closed_loop.model_loop``),
 and writes ``DIR/model_loop.json`` and ``.png``. That is the closed loop without model
 error: a solver that stalls there stalls from the optimisation alone. ``starts`` writes
 a states file of the tasks' starts instead (the rod at rest, the target as the goal), so
@@ -34,7 +34,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
 from dlom_jax.control.benchmark import default_model_dirs
-from dlom_jax.sim import DLOEnv
+from dlom_jax.sim.env import Workspace
 from dlom_jax.utils import atomic_file, display_path, provenance, save_figure, write_json
 
 
@@ -46,10 +46,13 @@ RECORD_STEPS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500)
 
 
 def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None):
-  """(model, params) of the EA-PE-GAT that the MPC of ``cfg``'s Table I run used."""
+  """(model, params) of the EA-PE-GAT that the MPC of ``cfg``'s Table I run used, with the
+  simulator's command limits in its rollouts, as the closed loop plans."""
   from dlom_jax.models import dynamics
 
-  return dynamics.load_model(Path(dynamics_dir or default_model_dirs(cfg.name)[1]) / "ea_pe_gat")
+  model, params = dynamics.load_model(
+      Path(dynamics_dir or default_model_dirs(cfg.name)[1]) / "ea_pe_gat")
+  return model.for_plant(Workspace.of(cfg.sim)), params
 
 
 def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,
@@ -63,7 +66,6 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   """
   from dlom_jax.control import metrics
 
-  env = DLOEnv(cfg.sim)
   suites = tasks_lib.load_suites(tasks_path, cfg)
   if suite not in suites:
     raise ValueError(f"--suite {suite!r}: the task file holds {sorted(suites)}")
@@ -71,20 +73,21 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   if int(z["done"]) < cfg.control.n_steps:
     raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
                      f"{cfg.control.n_steps} control steps; extract from a finished one")
-  # The carry's structure, traced and never run: (state, history, past, actions, way, on).
-  model, _ = load_dynamics(cfg)
-  template = jax.eval_shape(lambda: closed_loop.episode_init(model, env.reset(),
-                                                             z["carry_93"].shape[-2]))
-  leaves, treedef = jax.tree_util.tree_flatten(template)
-  if len(leaves) != sum(k.startswith("carry_") for k in z):
-    raise ValueError(f"{resume}: its carry does not match this code's closed loop")
-  sim, history, past, actions, way, _ = jax.tree_util.tree_unflatten(
-      treedef, [z[f"carry_{i}"][setting] for i in range(len(leaves))])
+  # The carry's leaves are saved by name (strategies.carry_key): read the ones needed.
+  names = {"history": "carry/history", "past": "carry/past_actions",
+           "pose": "carry/obs.ee_pose", "keypoints": "carry/obs.keypoints",
+           "actions": "carry/actions", "way": "carry/waypoint"}
+  missing = [key for key in names.values() if key not in z]
+  if missing:
+    raise ValueError(f"{resume}: no {missing[0]} in it; not a resume file of this closed loop "
+                     "(or one from before its carry was saved by name)")
+  history, past, pose, keypoints, actions, way = (z[names[k]][setting] for k in (
+      "history", "past", "pose", "keypoints", "actions", "way"))
   sl = tasks_lib.suite_slices(suites)[suite]
   target = suites[suite].target_keypoints
   rmse = 1e3 * np.asarray(z["out/rmse"][setting, sl, -1], np.float64)
   # The file must be this task file's run: its last shapes are these distances away.
-  check = 1e3 * np.asarray(jax.vmap(closed_loop.shape_rmse)(sim.keypoints[sl], target))
+  check = 1e3 * np.asarray(jax.vmap(closed_loop.shape_rmse)(keypoints[sl], target))
   if not np.allclose(check, rmse, atol=1e-2):
     raise ValueError(f"{resume} and {tasks_path}: the saved final shapes are not the recorded "
                      f"distances from these targets (largest gap {np.abs(check - rmse).max():.3g}"
@@ -94,7 +97,7 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   failed = np.nonzero((rmse >= 1e3 * cfg.control.success_tol)
                       & (np.asarray(way[sl]) == last_way))[0]
   pick = lambda x: np.asarray(x[sl][failed])  # noqa: E731
-  return {"history": pick(history), "past_actions": pick(past), "ee_pose": pick(sim.ee_pose),
+  return {"history": pick(history), "past_actions": pick(past), "ee_pose": pick(pose),
           "actions": pick(actions), "goal": target[failed], "final_rmse_mm": rmse[failed],
           "plan_rmse_mm": plan[failed], "task": failed}
 
@@ -157,9 +160,10 @@ def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, floa
 def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
                 n_control: int, dynamics_dir: str | Path | None = None) -> dict:
   """Per solver: the RMSE (mm) after each of ``n_control`` control steps of the MPC with
-  the learned model as the plant (``mpc.model_loop``), at ``control.grad_steps``, per episode."""
+  the learned model as the plant (``closed_loop.model_loop``), at ``control.grad_steps``, per
+  episode."""
   def loop(model, params, horizon, name, lr):  # (E, n_control) m²
-    return lambda h, p, e, u, g: mpc.model_loop(
+    return lambda h, p, e, u, g: closed_loop.model_loop(
         model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
         jnp.asarray(cfg.sim.u_max), n_control, name)
   return _rmse_per_solver(cfg, states, solvers, dynamics_dir, loop)

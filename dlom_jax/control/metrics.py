@@ -7,8 +7,9 @@
   meets its goal at the ends of its horizons and can drift between them, so a success
   read at one step can depend on where that step falls in the horizon.
 * **final RMSE** (mm) and **RMSE over time**.
-* **steps to success**: the first control step after which the RMSE is below the
-  threshold (NaN for an episode that never gets there).
+* **steps to success**: for a successful episode, the first control step after which
+  the RMSE is below the threshold (NaN for an episode that fails, even one that passed
+  through the band on its way).
 * **abrupt shape change** (the paper's Fig. 11): in one control step some keypoint
   moves more than ``control.abrupt_factor`` times the most that a rigid motion of the
   whole rod by the applied end-effector command could move it,
@@ -47,7 +48,6 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
   rmse = np.where(bad[..., None], np.nan, rmse)
   below = rmse < cc.success_tol
   first = np.argmax(below, axis=-1).astype(np.float64) + 1
-  steps = np.where(below.any(axis=-1), first, np.nan)
   start = np.broadcast_to(np.expand_dims(start_keypoints, -3), keypoints[..., :1, :, :].shape)
   prev = np.concatenate([start, keypoints[..., :-1, :, :]], axis=-3)
   moved = np.max(np.linalg.norm(keypoints - prev, axis=-1), axis=-1)  # (..., T)
@@ -57,6 +57,7 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
   with np.errstate(invalid="ignore"):
     success = (rmse[..., -1] < cc.success_tol) & ~bad
     held = below[..., -cc.success_hold_steps:].all(axis=-1) & ~bad
+  steps = np.where(success, first, np.nan)
   out = {"success": success, "held_success": held, "final_rmse_mm": 1e3 * rmse[..., -1],
          "steps_to_success": steps, "abrupt_steps": np.where(bad, 0, (ratio > cc.abrupt_factor)
                                                             .sum(axis=-1)),

@@ -6,8 +6,9 @@ At each control step the action sequence over the remaining horizon is improved 
 projection onto |u| <= u_max per component. The action buffer has a fixed length
 (the longest horizon) and the live horizon is a traced integer, so one compiled
 program serves every step of a shrinking horizon and every horizon of a sweep.
-Learning rate, step count and horizon are traced too: ``jax.vmap`` with ``in_axes``
-maps the solver over hyperparameter grids as well as tasks.
+Learning rate, step count, horizon and the choice among a static tuple of optimizers
+are traced too: ``jax.vmap`` with ``in_axes`` maps the solver over hyperparameter grids
+as well as tasks.
 """
 
 from __future__ import annotations
@@ -16,11 +17,28 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from dlom_jax.models.dynamics import DynamicsModel
 
 OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax.sgd(lr, 0.9)}
+
+
+def check_horizon(horizon: Any, buffer: int) -> None:
+  """Refuses a concrete horizon longer than the action buffer (``buffer`` steps) or below 1.
+
+  Under ``jit`` the horizon is traced and cannot be read; the programs that trace it size
+  their buffers from the settings' longest horizon (``episodes_program``).
+  """
+  try:
+    values = np.asarray(horizon)
+  except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+    return
+  if values.size and (values.max() > buffer or values.min() < 1):
+    raise ValueError(f"horizon {values.tolist()}: the action buffer holds {buffer} steps; "
+                     f"a horizon must lie in 1..{buffer} (it would otherwise be cut short "
+                     "silently)")
 
 
 def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
@@ -30,45 +48,68 @@ def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_acti
 
   Actions after the horizon do not reach the state it reads, so their gradient is zero.
   """
+  check_horizon(horizon, actions.shape[-2])
   traj = model.rollout(params, history, past_actions, ee_pose, actions, remat=remat)
   final = jax.lax.dynamic_index_in_dim(traj, horizon - 1, keepdims=False)
   return jnp.sum(jnp.square(final - target))
 
 
+def _optimizer_names(optimizer: str | tuple[str, ...]) -> tuple[str, ...]:
+  names = (optimizer,) if isinstance(optimizer, str) else tuple(optimizer)
+  for name in names:
+    if name not in OPTIMIZERS:
+      raise ValueError(f"optimizer {name!r}: choose one of {sorted(OPTIMIZERS)}")
+  if not names:
+    raise ValueError("optimizer: need at least one")
+  return names
+
+
 def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
                       past_actions: jax.Array, ee_pose: jax.Array, target: jax.Array,
                       horizon: jax.Array, learning_rate: jax.Array, u_max: jax.Array,
-                      optimizer: str, remat: bool):
-  """(optax optimizer, update) where update(u, state) -> (u', state', loss at u) is one
-  gradient step on the shape error followed by the projection onto |u| <= u_max."""
-  if optimizer not in OPTIMIZERS:
-    raise ValueError(f"optimizer {optimizer!r}: choose one of {sorted(OPTIMIZERS)}")
-  opt = OPTIMIZERS[optimizer](learning_rate)
+                      optimizer: str | tuple[str, ...], remat: bool, optimizer_index=0):
+  """(init, update) where init(u) is the optimizer state and update(u, state) ->
+  (u', state', loss at u) is one gradient step on the shape error followed by the
+  projection onto |u| <= u_max.
+
+  With several optimizers, every one's state advances on the same gradient and the
+  traced ``optimizer_index`` picks whose step is taken: one gradient, a few elementwise
+  updates, so settings with different optimizers share one program.
+  """
+  opts = [OPTIMIZERS[name](learning_rate) for name in _optimizer_names(optimizer)]
   loss_and_grad = jax.value_and_grad(
       lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon,
                             remat))
 
-  def update(u, state):
-    loss, grad = loss_and_grad(u)
-    updates, state = opt.update(grad, state, u)
-    return jnp.clip(optax.apply_updates(u, updates), -u_max, u_max), state, loss
+  def init(u):
+    return tuple(opt.init(u) for opt in opts)
 
-  return opt, update
+  def update(u, states):
+    loss, grad = loss_and_grad(u)
+    steps, states = zip(*(opt.update(grad, s, u) for opt, s in zip(opts, states)))
+    step = steps[0] if len(opts) == 1 else jnp.stack(steps)[optimizer_index]
+    return jnp.clip(optax.apply_updates(u, step), -u_max, u_max), tuple(states), loss
+
+  return init, update
 
 
 def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
                      past_actions: jax.Array, ee_pose: jax.Array, actions: jax.Array,
                      target: jax.Array, horizon: jax.Array, learning_rate: jax.Array,
                      n_steps: jax.Array, u_max: jax.Array, max_steps: int,
-                     optimizer: str = "sgd", remat: bool = True) -> tuple[jax.Array, jax.Array]:
+                     optimizer: str | tuple[str, ...] = "sgd", remat: bool = True,
+                     optimizer_index: jax.Array | int = 0) -> tuple[jax.Array, jax.Array]:
   """Improves ``actions`` (T_max, 3) by ``n_steps`` (<= max_steps) projected gradient steps.
 
   Returns (actions, the shape error before the last update). ``optimizer`` names an
-  optax optimizer in OPTIMIZERS; the paper uses SGD. ``remat``: see
+  optax optimizer in OPTIMIZERS (the paper uses SGD), or is a tuple of names of which
+  the traced ``optimizer_index`` chooses one. ``remat``: see
   :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
+  A concrete horizon longer than the buffer is refused (:func:`check_horizon`).
   """
-  opt, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
-                                  horizon, learning_rate, u_max, optimizer, remat)
+  init, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                   horizon, learning_rate, u_max, optimizer, remat,
+                                   optimizer_index)
 
   def body(i, carry):
     u, state, _ = carry
@@ -79,8 +120,8 @@ def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
     return u, state, jnp.where(live, loss, carry[2])
 
   actions = jnp.clip(actions, -u_max, u_max)
-  init = (actions, opt.init(actions), jnp.asarray(jnp.inf, actions.dtype))
-  actions, _, loss = jax.lax.fori_loop(0, max_steps, body, init)
+  carry = (actions, init(actions), jnp.asarray(jnp.inf, actions.dtype))
+  actions, _, loss = jax.lax.fori_loop(0, max_steps, body, carry)
   return actions, loss
 
 
@@ -91,45 +132,18 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   """The shape error (m²) of the plan before each of ``n_steps`` steps of
   :func:`optimise_actions`'s solve and after the last: (n_steps + 1,). Shows how far
   more gradient steps, or another optimizer, would take one control step's plan."""
-  opt, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
-                                  horizon, learning_rate, u_max, optimizer, remat)
+  init, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                   horizon, learning_rate, u_max, optimizer, remat)
 
   def body(carry, _):
     u, state, loss = update(*carry)
     return (u, state), loss
 
   actions = jnp.clip(actions, -u_max, u_max)
-  (actions, _), losses = jax.lax.scan(body, (actions, opt.init(actions)), None, length=n_steps)
+  (actions, _), losses = jax.lax.scan(body, (actions, init(actions)), None, length=n_steps)
   final = shape_error(model, params, history, past_actions, ee_pose, actions, target, horizon,
                       remat)
   return jnp.concatenate([losses, final[None]])
-
-
-def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
-               ee_pose: jax.Array, actions: jax.Array, target: jax.Array, horizon: int,
-               learning_rate: jax.Array, n_steps: int, u_max: jax.Array, n_control: int,
-               optimizer: str = "sgd", remat: bool = True) -> jax.Array:
-  """The MPC's loop with the learned model as the plant: the shape error (m²) after each
-  of ``n_control`` control steps, (n_control,).
-
-  Each control step solves with :func:`optimise_actions` (``n_steps`` gradient steps,
-  the horizon shrinking from ``horizon`` to 1 and starting again), executes the first
-  action in the model and warm-starts the rest, as the closed loop does in the simulator.
-  The first control step has the full ``horizon``, wherever the given state was in its
-  own. With no model error left, whatever stalls here is the optimisation's.
-  """
-  def control_step(carry, t):
-    plant, acts = carry
-    h = horizon - t % horizon
-    acts, _ = optimise_actions(model, params, *plant, acts, target, h, learning_rate,
-                               n_steps, u_max, n_steps, optimizer, remat)
-    plant, nxt = model.advance(params, plant, acts[0])
-    return (plant, warm_start(acts)), jnp.sum(jnp.square(nxt - target))
-
-  actions = jnp.clip(actions, -u_max, u_max)
-  _, errors = jax.lax.scan(control_step, ((history, past_actions, ee_pose), actions),
-                           jnp.arange(n_control))
-  return errors
 
 
 def warm_start(actions: jax.Array) -> jax.Array:

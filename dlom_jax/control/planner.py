@@ -13,20 +13,45 @@ interpolation of those two residuals, so the waypoints run from the measured sha
 the target instead of from F2PT's images of them. Without it, a small task whose start
 is already within F2PT's error of the target (F2PT is off by ~30 mm on the paper
 preset) is first pulled toward waypoints that are farther from the goal than the start.
+
+``feasible`` (ours, off in the paper's planner) repairs a path with waypoints the gripper
+cannot hold. Linear interpolation in force space can cross wrenches whose equilibrium
+puts the grasped end outside the workspace, crosses itself or is unstable (8% of the
+committed suites' interior waypoints, by the exact map). Such a waypoint is dropped:
+its place (and its time) goes to the next feasible one, ultimately the target. Dropping
+keeps every remaining waypoint on the same force-space path, and needs no search for a
+replacement that a learned map could not verify (:func:`waypoint_feasibility` says what
+each planner can check).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
-from dlom_jax.models.representation import RepresentationModel
+from dlom_jax.config import SimConfig
+from dlom_jax.sim import statics
+
+# The planners' representation maps: the paper's P2FT/F2PT trained on moving rods, the
+# pair trained on static equilibria, and the exact static map (an oracle).
+PLANNERS = ("moving", "static", "exact")
+
+
+def _check_count(n: int | jax.Array) -> None:
+  """Refuses a concrete waypoint count below 1 (it would divide by zero)."""
+  try:
+    bad = int(n) < 1
+  except (jax.errors.ConcretizationTypeError, TypeError):
+    return  # traced: the settings that fill it are validated on the host
+  if bad:
+    raise ValueError(f"n_waypoints={int(n)}: need at least one waypoint (the target)")
 
 
 def _fractions(n: int | jax.Array, size: int, dtype) -> jax.Array:
   """(size, 1): k/n for waypoint k = 1..size, held at 1 past the n-th."""
+  _check_count(n)
   return jnp.minimum(jnp.arange(1, size + 1), n).astype(dtype)[:, None] / n
 
 
@@ -41,17 +66,51 @@ def force_waypoints(wrench: jax.Array, target_wrench: jax.Array, n: int | jax.Ar
   return wrench + _fractions(n, size, wrench.dtype) * (target_wrench - wrench)
 
 
-def plan_waypoints(p2ft: RepresentationModel, p2ft_params: Any, f2pt: RepresentationModel,
-                   f2pt_params: Any, target: jax.Array, wrench: jax.Array,
-                   n_waypoints: int | jax.Array, max_waypoints: int | None = None,
-                   start: jax.Array | None = None, anchor: float | jax.Array = 0.0) -> jax.Array:
+def waypoint_feasibility(sim: SimConfig, planner: str, wrenches: jax.Array,
+                         shapes: jax.Array) -> jax.Array:
+  """(W,) whether each planned waypoint can be held: wrenches (W, 3), their shapes (W, K, 2).
+
+  The exact planner checks the equilibrium itself (:func:`dlom_jax.sim.statics.check_wrench`:
+  workspace, end angle, self-crossing, stability). A learned planner can only check the
+  shape its F2PT gives: the grasped end inside the workspace radius, no keypoint chord
+  longer than the rod allows, no self-crossing of the keypoint polyline.
+  """
+  if planner == "exact":
+    return statics.check_wrench(sim, wrenches).feasible
+  from dlom_jax.sim.env import workspace_radius
+
+  spacing = sim.length / (sim.n_keypoints - 1)
+  chords = jnp.linalg.norm(jnp.diff(shapes, axis=-2), axis=-1)
+  return ((jnp.linalg.norm(shapes[..., -1, :], axis=-1) <= workspace_radius(sim))
+          & jnp.all(chords <= 1.05 * spacing, axis=-1) & ~statics.self_intersects(shapes))
+
+
+def drop_infeasible(shapes: jax.Array, ok: jax.Array, n_waypoints: int | jax.Array) -> jax.Array:
+  """``shapes`` (W, K, 2) with each infeasible waypoint before the target replaced by the
+  next feasible one (the target, waypoint ``n_waypoints - 1``, is always kept)."""
+  idx = jnp.arange(shapes.shape[0])
+  keep = ok | (idx >= n_waypoints - 1)
+  nxt = jax.lax.cummin(jnp.where(keep, idx, shapes.shape[0] - 1), reverse=True)
+  return shapes[nxt]
+
+
+def plan_waypoints(p2ft: Any, p2ft_params: Any, f2pt: Any, f2pt_params: Any, target: jax.Array,
+                   wrench: jax.Array, n_waypoints: int | jax.Array,
+                   max_waypoints: int | None = None, start: jax.Array | None = None,
+                   anchor: float | jax.Array = 0.0,
+                   feasible: Callable[[jax.Array, jax.Array], jax.Array] | None = None
+                   ) -> jax.Array:
   """(n_waypoints, K, 2) shape waypoints from the current wrench (3,) to ``target`` (K, 2).
 
-  With ``max_waypoints`` the result is (max_waypoints, K, 2) and the waypoints from the
-  n-th on are all the target (see :func:`force_waypoints`). With the measured shape
-  ``start`` (K, 2), ``anchor`` in [0, 1] (may be traced) blends in the end-point
-  correction of F2PT's error described above; 0 is the paper's planner. Pure, so it
-  jits and vmaps over tasks, waypoint counts and anchors.
+  ``p2ft`` and ``f2pt`` are anything with ``predict(params, x)`` on flat keypoints and
+  wrenches: the learned transformers or the exact map
+  (:class:`dlom_jax.sim.statics.ExactRepresentation`). With ``max_waypoints`` the result
+  is (max_waypoints, K, 2) and the waypoints from the n-th on are all the target (see
+  :func:`force_waypoints`). With the measured shape ``start`` (K, 2), ``anchor`` in
+  [0, 1] (may be traced) blends in the end-point correction of F2PT's error described
+  above; 0 is the paper's planner. ``feasible(wrenches (W, 3), shapes (W, K, 2)) -> (W,)``
+  turns on the repair (:func:`drop_infeasible`). Pure, so it jits and vmaps over tasks,
+  waypoint counts and anchors.
   """
   k = target.shape[-2]
   target_wrench = p2ft.predict(p2ft_params, target.reshape(-1))
@@ -63,4 +122,7 @@ def plan_waypoints(p2ft: RepresentationModel, p2ft_params: Any, f2pt: Representa
     frac = _fractions(n_waypoints, size, shapes.dtype)[:, :, None]
     shapes = shapes + anchor * ((1 - frac) * (start - ends[0]) + frac * (target - ends[1]))
   last = jnp.arange(size)[:, None, None] >= n_waypoints - 1
-  return jnp.where(last, target, shapes)
+  shapes = jnp.where(last, target, shapes)
+  if feasible is not None:
+    shapes = drop_infeasible(shapes, feasible(forces, shapes), n_waypoints)
+  return shapes

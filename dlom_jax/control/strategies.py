@@ -3,22 +3,32 @@
 * ``hybrid``: the paper's hybrid force-position strategy. P2FT maps the target to a
   wrench, waypoints are interpolated in force space from the sensed wrench and F2PT
   maps them back to shapes (:func:`dlom_jax.control.planner.plan_waypoints`); the
-  gradient MPC tracks them in turn, ``steps_per_waypoint`` steps each at most.
+  gradient MPC tracks them in turn, ``steps_per_waypoint`` steps each at most. Its
+  P2FT and F2PT are the committed ones, trained on moving rods.
 * ``hybrid_anchored`` (ours): ``hybrid`` with the planner's end-point correction of
   F2PT's error (``anchor``; see :mod:`dlom_jax.control.planner`).
+* ``hybrid_static`` (ours): ``hybrid`` whose P2FT and F2PT were trained on static
+  equilibria, with the planner's feasibility repair (infeasible waypoints dropped).
+* ``hybrid_exact`` (ours): ``hybrid`` planning with the exact static map
+  (:mod:`dlom_jax.sim.statics`) and the repair: an oracle that isolates the idea of
+  force-space planning from the learned maps' error. ``hybrid_exact_linear`` is the same
+  without the repair, the paper's plain linear interpolation.
 * ``p_mpc``: position-only MPC. The target is the only waypoint and the horizon is
-  ``p_mpc_horizon`` (200 steps) from the start, shrinking.
+  ``p_mpc_horizon`` (200 steps) from the start, shrinking. ``p_mpc_short``: the same over
+  Hybrid's ``steps_per_waypoint``, started again when it runs out.
 
-Both are the same closed loop (:func:`dlom_jax.control.closed_loop.run_episode`) under
-different :class:`Setting` rows, so :func:`episodes_program` runs any mix of strategies
-and hyperparameter settings over a batch of tasks as one jitted program, vmapped over
-settings and over tasks through ``in_axes``. A learned policy (the PPO baseline) plugs
-in through :func:`run_policy_episode`, which returns the same per-step arrays.
+All are the same closed loop (:func:`dlom_jax.control.closed_loop.episode_segment`) under
+different :class:`Setting` rows, so :func:`episodes_program` runs any mix of strategies,
+optimizers and hyperparameter settings over a batch of tasks as one jitted program,
+vmapped over settings and over tasks through ``in_axes``. A learned policy (the PPO
+baseline) plugs in through :func:`run_policy_episode`, which returns the same per-step
+arrays.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -29,18 +39,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import STRATEGY_NAMES, ControlConfig
-from dlom_jax.control.closed_loop import Hyper, episode_init, episode_segment, shape_rmse
-from dlom_jax.control.planner import plan_waypoints
+from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
+                                          episode_segment, shape_rmse)
+from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
 from dlom_jax.sim import DLOEnv, SimulationError
 from dlom_jax.sim.env import State
+from dlom_jax.sim.statics import ExactRepresentation
 from dlom_jax.utils import atomic_file
 
 
 @dataclasses.dataclass(frozen=True)
 class Setting:
-  """One row of MPC hyperparameters (host-side); see :class:`Hyper`."""
+  """One row of MPC hyperparameters (host-side); see :class:`Hyper`.
+
+  ``planner`` names the representation maps the force-space planner uses (one of
+  :data:`dlom_jax.control.planner.PLANNERS`); ``repair`` drops the waypoints that the
+  planner's check finds infeasible.
+  """
 
   label: str
   learning_rate: float
@@ -48,40 +65,106 @@ class Setting:
   n_waypoints: int
   steps_per_waypoint: int
   switch_tol: float
+  optimizer: str
   anchor: float = 0.0  # the planner's end-point correction (0: the paper's planner)
+  planner: str = "moving"
+  repair: bool = False
+
+  def __post_init__(self):
+    for name in ("grad_steps", "n_waypoints", "steps_per_waypoint"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"setting {self.label!r}: {name}={getattr(self, name)} must be >= 1")
+    if not self.learning_rate > 0:
+      raise ValueError(f"setting {self.label!r}: learning_rate={self.learning_rate} must be > 0")
+    if self.planner not in PLANNERS:
+      raise ValueError(f"setting {self.label!r}: planner {self.planner!r}, choose one of "
+                       f"{PLANNERS}")
 
 
-def strategy_setting(name: str, cc: ControlConfig) -> Setting:
+# name -> (waypoints from the config?, planner, repair, anchor); the position-only ones
+# have a single waypoint.
+_HYBRIDS = {"hybrid": ("moving", False, 0.0), "hybrid_anchored": ("moving", False, 1.0),
+            "hybrid_static": ("static", True, 0.0), "hybrid_exact": ("exact", True, 0.0),
+            "hybrid_exact_linear": ("exact", False, 0.0)}
+
+
+def parse_solver(text: str) -> tuple[str, float]:
+  """``"adam:0.01"`` -> ("adam", 0.01)."""
+  name, _, lr = text.partition(":")
+  try:
+    return name, float(lr)
+  except ValueError:
+    raise ValueError(f"solver {text!r}: write optimizer:learning_rate, e.g. adam:0.01") from None
+
+
+def strategy_setting(name: str, cc: ControlConfig, solver: str | None = None) -> Setting:
   """The named strategy's setting under ``cc`` (one of config.STRATEGY_NAMES).
 
-  ``p_mpc_short`` is position-only MPC over Hybrid's horizon ``steps_per_waypoint``,
-  which starts again when it runs out, where ``p_mpc`` plans over ``p_mpc_horizon``.
+  ``solver`` (``"optimizer:learning_rate"``) replaces ``cc.optimizer`` and
+  ``cc.learning_rate``. ``p_mpc_short`` is position-only MPC over Hybrid's horizon
+  ``steps_per_waypoint``, which starts again when it runs out, where ``p_mpc`` plans
+  over ``p_mpc_horizon``.
   """
-  if name in ("hybrid", "hybrid_anchored"):
-    return Setting(name, cc.learning_rate, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
-                   cc.switch_tol, anchor=float(name == "hybrid_anchored"))
+  opt, lr = parse_solver(solver) if solver else (cc.optimizer, cc.learning_rate)
+  if name in _HYBRIDS:
+    planner, repair, anchor = _HYBRIDS[name]
+    return Setting(name, lr, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
+                   cc.switch_tol, opt, anchor=anchor, planner=planner, repair=repair)
   if name == "p_mpc":
-    return Setting(name, cc.learning_rate, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0)
+    return Setting(name, lr, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0, opt)
   if name == "p_mpc_short":
-    return Setting(name, cc.learning_rate, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0)
+    return Setting(name, lr, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0, opt)
   raise ValueError(f"strategy {name!r}: choose one of {STRATEGY_NAMES}; "
                    "learned policies run through run_policy_episode")
 
 
+def strategy_settings(cc: ControlConfig) -> list[Setting]:
+  """``cc.strategies`` under each of ``cc.solvers`` (or ``cc.optimizer`` alone).
+
+  With several solvers the first keeps the strategy's name and the others are labelled
+  ``<strategy>@<solver>``, e.g. ``hybrid@adam:0.01``.
+  """
+  solvers = cc.solvers or (None,)
+  return [dataclasses.replace(strategy_setting(name, cc, solver),
+                              label=name if i == 0 else f"{name}@{solver}")
+          for i, solver in enumerate(solvers) for name in cc.strategies]
+
+
+def optimizer_names(settings: list[Setting]) -> tuple[str, ...]:
+  """The optimizers of ``settings`` in order of first use: a program's static tuple."""
+  return tuple(dict.fromkeys(s.optimizer for s in settings))
+
+
 def stack_settings(settings: list[Setting]) -> Hyper:
   """The settings as one Hyper with a leading axis (S,)."""
+  names = optimizer_names(settings)
   return Hyper(
       learning_rate=jnp.asarray([s.learning_rate for s in settings], jnp.float32),
       grad_steps=jnp.asarray([s.grad_steps for s in settings], jnp.int32),
       steps_per_waypoint=jnp.asarray([s.steps_per_waypoint for s in settings], jnp.int32),
       switch_tol=jnp.asarray([s.switch_tol for s in settings], jnp.float32),
       n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32),
-      anchor=jnp.asarray([s.anchor for s in settings], jnp.float32))
+      anchor=jnp.asarray([s.anchor for s in settings], jnp.float32),
+      optimizer=jnp.asarray([names.index(s.optimizer) for s in settings], jnp.int32))
+
+
+@dataclasses.dataclass(frozen=True)
+class RepresentationPair:
+  """A P2FT and an F2PT with their parameters: what the force-space planner maps with."""
+
+  p2ft: Any  # RepresentationModel or ExactRepresentation
+  p2ft_params: Any
+  f2pt: Any
+  f2pt_params: Any
 
 
 @dataclasses.dataclass(frozen=True)
 class Models:
-  """The learned models a strategy needs, with their parameters."""
+  """The learned models a strategy needs, with their parameters.
+
+  ``p2ft``/``f2pt`` are the paper's planner models (trained on moving rods, the
+  ``moving`` planner); ``static`` holds the equilibrium-trained pair, if loaded.
+  """
 
   dynamics: DynamicsModel
   dynamics_params: Any
@@ -89,52 +172,91 @@ class Models:
   p2ft_params: Any
   f2pt: RepresentationModel
   f2pt_params: Any
+  static: RepresentationPair | None = None
+
+  def planner(self, name: str, env: DLOEnv) -> RepresentationPair:
+    """The maps of the planner ``name`` (``moving``, ``static`` or ``exact``)."""
+    if name == "moving":
+      return RepresentationPair(self.p2ft, self.p2ft_params, self.f2pt, self.f2pt_params)
+    if name == "static":
+      if self.static is None:
+        raise ValueError("the static planner needs the equilibrium-trained P2FT and F2PT: "
+                         "load them (--static-transformers DIR)")
+      return self.static
+    if name == "exact":
+      return RepresentationPair(ExactRepresentation("exact_p2ft", env.cfg), None,
+                                ExactRepresentation("exact_f2pt", env.cfg), None)
+    raise ValueError(f"planner {name!r}: choose one of {PLANNERS}")
 
 
 @dataclasses.dataclass(frozen=True)
 class EpisodesProgram:
   """Jitted closed-loop programs over S settings x B tasks, run in segments.
 
-  ``init(starts, targets, hyper) -> (carry, waypoints)`` plans the waypoints;
-  ``segment(carry, waypoints, hyper) -> (carry, out)`` advances every episode by
-  ``segment_steps`` control steps. ``starts`` is a State with a leading (B,) axis,
-  ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`; every output gains
-  leading axes (S, B). One compiled segment serves the whole episode.
+  ``init(starts, targets, hyper) -> (carry, waypoints)`` plans each setting's waypoints
+  with its own planner; ``segment(carry, waypoints, hyper) -> (carry, out)`` advances
+  every episode by ``segment_steps`` control steps. ``starts`` is a State with a leading
+  (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`; every output
+  gains leading axes (S, B). One compiled segment serves the whole episode.
   """
 
   init: Callable
   segment: Callable
   segment_steps: int
   n_steps: int
+  max_horizon: int
+  settings: tuple[Setting, ...] = ()
 
 
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
-                     segment_steps: int | None = None, optimizer: str = "sgd",
+                     segment_steps: int | None = None,
                      max_tension: float = 0.0) -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
-  waypoints) are the maxima over ``settings``. ``segment_steps`` must divide ``n_steps``;
-  ``max_tension`` > 0 turns on the closed loop's tension guard."""
+  waypoints, the optimizers) come from ``settings``. ``segment_steps`` must divide
+  ``n_steps``; ``max_tension`` > 0 turns on the closed loop's tension guard."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
+  settings = tuple(settings)
   max_horizon = max(s.steps_per_waypoint for s in settings)
   max_steps = max(s.grad_steps for s in settings)
   max_way = max(s.n_waypoints for s in settings)
+  optimizers = optimizer_names(list(settings))
+  plant = SimPlant(env)
+  model = models.dynamics.for_plant(env.workspace)
 
-  def init(start: State, target: jax.Array, hyper: Hyper):
-    way = plan_waypoints(models.p2ft, models.p2ft_params, models.f2pt, models.f2pt_params,
-                         target, start.wrench, hyper.n_waypoints, max_way,
-                         start=start.keypoints, anchor=hyper.anchor)
-    return episode_init(models.dynamics, start, max_horizon), way
+  @functools.lru_cache(maxsize=None)
+  def planning(planner: str, repair: bool):
+    maps = models.planner(planner, env)
+    feasible = (functools.partial(waypoint_feasibility, env.cfg, planner) if repair else None)
+
+    def plan(start: State, target: jax.Array, hyper: Hyper):
+      return plan_waypoints(maps.p2ft, maps.p2ft_params, maps.f2pt, maps.f2pt_params, target,
+                            start.wrench, hyper.n_waypoints, max_way, start=start.keypoints,
+                            anchor=hyper.anchor, feasible=feasible)
+    return jax.jit(jax.vmap(plan, in_axes=(0, 0, None)))
+
+  n_settings = len(settings)
+
+  @jax.jit
+  def start_carry(starts: State) -> LoopCarry:
+    one = jax.vmap(lambda s: episode_init(plant, s, model.history, max_horizon))(starts)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
+
+  def init(starts: State, targets: jax.Array, hyper: Hyper):
+    ways = [planning(s.planner, s.repair)(starts, targets,
+                                           jax.tree_util.tree_map(lambda x: x[i], hyper))
+            for i, s in enumerate(settings)]
+    return start_carry(starts), jnp.stack(ways)
 
   def segment(carry, way: jax.Array, hyper: Hyper):
-    return episode_segment(env, models.dynamics, models.dynamics_params, carry, way, hyper,
-                           n_steps=seg, max_horizon=max_horizon, max_grad_steps=max_steps,
-                           optimizer=optimizer, max_tension=max_tension)
+    return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
+                           n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
+                           max_tension=max_tension)
 
-  init_b = jax.vmap(jax.vmap(init, in_axes=(0, 0, None)), in_axes=(None, None, 0))
   seg_b = jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
-  return EpisodesProgram(jax.jit(init_b), jax.jit(seg_b, donate_argnums=0), seg, n_steps)
+  return EpisodesProgram(init, jax.jit(seg_b, donate_argnums=0), seg, n_steps, max_horizon,
+                         settings)
 
 
 def shard_tasks(tree: Any, devices: list | None) -> Any:
@@ -173,9 +295,13 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   file with another fingerprint is refused. The caller deletes the file once it has
   kept the results.
   """
+  from dlom_jax.control.mpc import check_horizon
+  check_horizon(hyper.steps_per_waypoint, program.max_horizon)
   starts, targets = shard_tasks((starts, targets), devices)
   carry, way = program.init(starts, targets, hyper)
-  leaves, treedef = jax.tree_util.tree_flatten(carry)
+  paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
+  names = [carry_key(p) for p, _ in paths]
+  leaves = [x for _, x in paths]
   # A fresh carry and one read back from the file are both committed to the init's
   # placement: otherwise the segment's signature would differ on resuming, compiling it
   # again (and missing the persistent cache).
@@ -195,8 +321,12 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
         raise ValueError(f"{resume}: saved by a different run (fingerprint {saved[:12]} != "
                          f"{fingerprint[:12]}); delete it to start again")
       done = int(z["done"])
+      missing = [n for n in names if n not in z.files]
+      if missing:
+        raise ValueError(f"{resume}: its carry lacks {missing[:3]} (written by another version "
+                         "of the closed loop); delete it to start again")
       carry = jax.tree_util.tree_unflatten(
-          treedef, [jax.device_put(z[f"carry_{i}"], s) for i, s in enumerate(shardings)])
+          treedef, [jax.device_put(z[n], s) for n, s in zip(names, shardings)])
       keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
       invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
@@ -214,8 +344,7 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     if resume is not None:
       joined = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
       outs = [joined]
-      arrays = {f"carry_{i}": np.asarray(x)
-                for i, x in enumerate(jax.tree_util.tree_leaves(carry))}
+      arrays = {n: np.asarray(x) for n, x in zip(names, jax.tree_util.tree_leaves(carry))}
       arrays.update({f"out/{k}": v for k, v in joined.items()})
       with atomic_file(resume, "wb") as f:
         np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done),
@@ -226,9 +355,14 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   if seconds:
     invocations.append(seconds)
   result = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
-  result["unstable"] = np.asarray(carry[0].unstable)
+  result["unstable"] = np.asarray(carry.plant.unstable)
   result["waypoints"] = np.asarray(way)
   return result, invocations
+
+
+def carry_key(path) -> str:
+  """The resume file's name of one carry leaf, e.g. ``carry/plant.ee_pose``."""
+  return "carry/" + jax.tree_util.keystr(path).lstrip(".")
 
 
 def _device_kind(devices) -> str:
@@ -261,8 +395,16 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
   from dlom_jax.control.tasks import check_target
 
   target = jnp.asarray(check_target(env.cfg, target))
+  check_models(models, env.cfg.n_keypoints)
+  if not isinstance(start, State):
+    raise TypeError(f"start is a {type(start).__name__}: pass one simulator State (env.reset(), "
+                    "env.equilibrium(pose) or a suite's start_states(env) indexed by task)")
+  if np.shape(start.ee_pose) != (3,):
+    raise ValueError(f"start holds a batch of states (ee_pose of shape "
+                     f"{np.shape(start.ee_pose)}); run_task runs one task: index the batch, "
+                     "or run batches through episodes_program")
   setting = strategy_setting(strategy, cc)
-  program = episodes_program(env, models, [setting], n_steps=cc.n_steps, optimizer=cc.optimizer,
+  program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
                              max_tension=cc.max_tension)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
@@ -273,6 +415,20 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
            else f"non-finite state from control step {int(np.argmin(finite)) + 1}")
     raise SimulationError(f"{strategy}: the simulator became unstable during the episode ({why})")
   return out
+
+
+def check_models(models: Models, n_keypoints: int) -> None:
+  """Refuses models whose keypoint count is not the simulator's ``n_keypoints``."""
+  pairs = [("dynamics model", models.dynamics.n_keypoints)]
+  for name, m in (("P2FT", models.p2ft), ("F2PT", models.f2pt)):
+    pairs.append((name, m.in_dim // 2 if name == "P2FT" else int(m.y_stats.mean.size) // 2))
+  if models.static is not None:
+    pairs.append(("static P2FT", models.static.p2ft.in_dim // 2))
+    pairs.append(("static F2PT", int(models.static.f2pt.y_stats.mean.size) // 2))
+  for name, k in pairs:
+    if k != n_keypoints:
+      raise ValueError(f"the {name} has {k} keypoints; the simulator's rod has sim.n_keypoints="
+                       f"{n_keypoints}: load models trained on this preset's data")
 
 
 def policy_observation(sim: State, target: jax.Array, include_wrench: bool = True) -> jax.Array:

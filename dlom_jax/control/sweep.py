@@ -35,7 +35,8 @@ def grid(cc: config_lib.ControlConfig) -> list[Setting]:
     if key in seen:
       continue
     seen.add(key)
-    settings.append(Setting(f"lr={lr:g} N={n} W={w} tol={tol:g} H={h}", lr, n, w, h, tol))
+    settings.append(Setting(f"lr={lr:g} N={n} W={w} tol={tol:g} H={h}", lr, n, w, h, tol,
+                            cc.optimizer))
   return settings
 
 

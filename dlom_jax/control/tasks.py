@@ -215,6 +215,9 @@ def save_suites(path: str | Path, suites: dict[str, TaskSuite], cfg: Config) -> 
 def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
   """Reads suites written by :func:`save_suites`; refuses a file drawn for another config."""
   path = Path(path)
+  if not path.exists():
+    raise TaskError(f"{path}: no such task file; draw the suites by leaving --tasks out (they "
+                    "are saved to WORKDIR/tasks.npz), or pass an existing file")
   try:
     with np.load(path) as z:
       meta = json.loads(bytes(z["meta"]).decode())

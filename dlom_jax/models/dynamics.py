@@ -38,6 +38,7 @@ import numpy as np
 
 from dlom_jax.config import DynamicsConfig
 from dlom_jax.models.layers import GRU, MLP, TransformerBlock
+from dlom_jax.sim.env import Workspace, project_command
 
 NAMES = ("ea_pe_gat", "ea_gat", "pe_gat", "ga_net", "mlp")
 VARIANTS = {  # name -> (explicit action encoder, property extractor)
@@ -158,6 +159,12 @@ class DynamicsModel:
   # lax.scan unroll of ``rollout``: fewer loop iterations per solve, at more compile time.
   # How the rollout runs, not what it computes, so it is not part of the card.
   unroll: int = 1
+  # The plant's command limits (dlom_jax.sim.env.Workspace), applied to every action of
+  # ``advance`` and ``rollout`` as the simulator applies them: the MPC then plans with the
+  # velocities the robot will actually execute, also at the workspace's rim. None for
+  # recorded actions, which the simulator already applied. A property of the plant, not of
+  # the learned model, so it is not part of the card either (see :meth:`for_plant`).
+  workspace: Workspace | None = None
 
   @property
   def history(self) -> int:
@@ -232,20 +239,37 @@ class DynamicsModel:
     pred = self.predict(params, kp, batch["actions"], batch["ee_pose"][:, self.history - 1])
     return jnp.mean(jnp.square((pred - target)[:, 1:] / self.stats.step_std))
 
+  def for_plant(self, workspace: Workspace) -> "DynamicsModel":
+    """This model with the plant's command limits applied in its rollouts."""
+    if abs(workspace.control_dt - self.dt) > 1e-9:
+      raise ValueError(f"the plant's control step {workspace.control_dt} s is not the model's "
+                       f"{self.dt} s: the model was trained on another sim.control_dt")
+    return dataclasses.replace(self, workspace=workspace)
+
   def advance(self, params: Any, state: tuple, u: jax.Array) -> tuple[tuple, jax.Array]:
     """One predicted control step: ``state`` (history (H, K, 2), past actions (H - 1, 3),
-    ee pose (3,)) under action ``u`` (3,) -> (the next state, its keypoints (K, 2))."""
+    ee pose (3,)) under action ``u`` (3,) -> (the next state, its keypoints (K, 2)).
+
+    With a ``workspace`` the command is first clipped and projected as the simulator
+    does (:func:`dlom_jax.sim.env.project_command`), and the applied velocity is what the
+    model sees, as in the data.
+    """
     kp, past, pose = state
+    if self.workspace is None:
+      next_pose = pose + u * self.dt
+    else:
+      next_pose, u, _ = project_command(self.workspace, pose, u)
     acts = jnp.concatenate([past, u[None]])
     nxt = self._apply_one(params, kp, acts, pose)
-    return (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], pose + u * self.dt), nxt
+    return (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], next_pose), nxt
 
   def rollout(self, params: Any, keypoints: jax.Array, past_actions: jax.Array,
               ee_pose: jax.Array, actions: jax.Array, remat: bool = True) -> jax.Array:
     """Open-loop prediction (T, K, 2) under ``actions`` (T, 3), in ``lax.scan``.
 
     keypoints (H, K, 2) the history, past_actions (H - 1, 3) the actions between them,
-    ee_pose (3,) now. The end-effector pose advances by u * dt. Differentiable in
+    ee_pose (3,) now. The end-effector pose advances by the applied u * dt (see
+    :meth:`advance`). Differentiable in
     ``actions`` (the MPC's decision variable). With ``remat`` each step is
     rematerialised in the backward pass: the graph network's edge activations would
     otherwise take about 1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step
@@ -266,6 +290,9 @@ class DynamicsModel:
 def build(name: str, cfg: DynamicsConfig, stats: DynamicsStats, n_keypoints: int,
           dt: float) -> DynamicsModel:
   """The named dynamics model (one of NAMES) with the training split's scales."""
+  if not 0 <= cfg.rigid_neighbours <= n_keypoints - 2:
+    raise ValueError(f"dynamics.rigid_neighbours={cfg.rigid_neighbours}: need 0..{n_keypoints - 2} "
+                     f"for {n_keypoints} keypoints (the clamped node never moves with the gripper)")
   if name == "mlp":
     net = MLP(cfg.mlp_hidden, 2 * n_keypoints)
   elif name in VARIANTS:
@@ -289,4 +316,4 @@ def load_model(workdir) -> tuple[DynamicsModel, Any]:
   """(model, best params) rebuilt from a model directory alone (see dlom_jax.train)."""
   from dlom_jax.train.trainer import load_model as load
 
-  return load(workdir, from_card)
+  return load(workdir, from_card, "dynamics")

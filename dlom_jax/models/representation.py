@@ -192,4 +192,4 @@ def load_model(workdir) -> tuple[RepresentationModel, Any]:
   """(model, best params) rebuilt from a model directory alone (see dlom_jax.train)."""
   from dlom_jax.train.trainer import load_model as load
 
-  return load(workdir, from_card)
+  return load(workdir, from_card, "representation")

@@ -21,6 +21,7 @@ Conventions (world frame, SI units):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Any, Optional
@@ -123,12 +124,77 @@ def check_pose(cfg: SimConfig, pose: Any) -> np.ndarray:
   return pose
 
 
-def _check_action(u: jax.Array) -> None:
+@dataclasses.dataclass(frozen=True)
+class Workspace:
+  """The end-effector's limits: what a command may do in one control step."""
+
+  u_max: tuple[float, float, float]  # m/s, m/s, rad/s
+  control_dt: float  # s
+  radius: float  # m, the largest distance of the end-effector from the clamp
+  max_angle: float  # rad, the largest |theta|
+
+  @classmethod
+  def of(cls, cfg: SimConfig) -> "Workspace":
+    return cls(tuple(float(v) for v in cfg.u_max), float(cfg.control_dt),
+               float(workspace_radius(cfg)), float(cfg.max_ee_angle))
+
+
+def project_command(ws: Workspace, pose: jax.Array, u: jax.Array
+                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """The pose a command reaches in one control step: (next pose, applied u, projected?).
+
+  ``u`` (3,) is clipped to ±u_max; if the pose it reaches leaves the workspace, the next
+  pose is the reachable one nearest to it, i.e. the nearest point of the disc of radius
+  ``ws.radius`` within one step of ±u_max·dt of ``pose`` (and theta is clipped to
+  ±``ws.max_angle``). So the applied velocity never exceeds u_max on any axis, as a
+  plain radial projection (which can ask 1.14 × u_max near the rim) would. ``pose`` must
+  itself be in the workspace, which every pose this returns is. Pure and traceable;
+  the dynamics model's rollout applies the same function, so plant and model agree.
+  """
+  dt = ws.control_dt
+  step = jnp.asarray(ws.u_max, pose.dtype) * dt
+  d = jnp.clip(u * dt, -step, step)
+  start, want = pose[:2], pose[:2] + d[:2]
+  r = ws.radius
+  box = step[:2]
+  # The nearest point of disc ∩ box to a point of the box outside the disc lies on the
+  # circle: where the radial projection lands, if that is in the box, or else where the
+  # circle crosses one of the box's four edges (up to eight points).
+  radial = want * (r / jnp.sqrt(jnp.sum(jnp.square(want)) + 1e-24))
+  cands, valid = [radial], [jnp.ones((), bool)]
+  for axis in (0, 1):
+    for sign in (-1.0, 1.0):
+      c = start[axis] + sign * box[axis]
+      gap = r * r - c * c
+      # A double where: the square root's gradient stays finite where the line misses.
+      h = jnp.where(gap > 0, jnp.sqrt(jnp.where(gap > 0, gap, 1.0)), 0.0)
+      for root in (-h, h):
+        cands.append(jnp.stack([c, root] if axis == 0 else [root, c]))
+        valid.append(gap >= 0)
+  cands, valid = jnp.stack(cands), jnp.stack(valid)  # (9, 2), (9,)
+  tol = 1e-6 * box + 1e-9
+  valid = valid & jnp.all(jnp.abs(cands - start) <= box + tol, axis=-1)
+  dist = jnp.where(valid, jnp.sum(jnp.square(cands - want), axis=-1), jnp.inf)
+  nearest = cands[jnp.argmin(dist)]
+  outside = jnp.sum(jnp.square(want)) > r * r
+  xy = jnp.where(outside & jnp.isfinite(jnp.min(dist)), nearest, want)
+  xy = start + jnp.clip(xy - start, -box, box)  # exact bounds despite rounding
+  theta = jnp.clip(pose[2] + d[2], -ws.max_angle, ws.max_angle)
+  nxt = jnp.concatenate([xy, theta[None]])
+  moved = outside | (theta != pose[2] + d[2])
+  return nxt, (nxt - pose) / dt, moved
+
+
+def _check_action(u: Any) -> jax.Array:
+  if not hasattr(u, "shape"):
+    raise TypeError(f"action u={u!r} is a {type(u).__name__}: pass an array of shape (3,) "
+                    "= [dx, dy, dtheta], e.g. jnp.asarray(u)")
   if u.shape != (3,):
     raise ValueError(f"action u of shape {u.shape}: expected (3,) = [dx, dy, dtheta]; "
                      "vmap over batches")
   if not jnp.issubdtype(u.dtype, jnp.floating):
     raise ValueError(f"action u of dtype {u.dtype}: expected a floating-point array")
+  return u
 
 
 class DLOEnv:
@@ -148,6 +214,7 @@ class DLOEnv:
     # The end-effector's slide joints count from its body position at the straight rod's tip.
     self._ee_offset = np.array([cfg.length, 0.0, 0.0], np.float32)
     self._u_max = np.asarray(cfg.u_max, np.float32)
+    self.workspace = Workspace.of(cfg)
 
   # ----------------------------------------------------------------- parameters
   def with_params(self, stiffness: Optional[jax.Array] = None,
@@ -257,14 +324,11 @@ class DLOEnv:
 
   def step(self, state: State, u: jax.Array, model: Optional[mjx.Model] = None) -> State:
     """Advances one control step (cfg.control_dt) under the end-effector velocity ``u`` (3,)."""
-    _check_action(u)
+    u = _check_action(u)
     model = self.model if model is None else model
     cfg = self.cfg
-    u = jnp.clip(u.astype(state.ee_pose.dtype), -self._u_max, self._u_max)
-    start = state.ee_pose
-    target, clipped = self.project_pose(start + u * cfg.control_dt)
-    applied_u = (target - start) / cfg.control_dt
-
+    target, applied_u, clipped = project_command(self.workspace, state.ee_pose,
+                                                 u.astype(state.ee_pose.dtype))
     data = _substeps(model, state.data.replace(ctrl=applied_u), cfg.n_substeps)
     return self._observe(data, target, state.time + cfg.control_dt, state.unstable, clipped,
                          applied_u)

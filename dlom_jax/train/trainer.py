@@ -140,10 +140,20 @@ def restore_best(workdir: str | Path, abstract_params: Any) -> Any:
   return params
 
 
-def load_model(workdir: str | Path, from_card: Callable[[dict], Any]) -> tuple[Any, Any]:
+def load_model(workdir: str | Path, from_card: Callable[[dict], Any],
+               kind: str | None = None) -> tuple[Any, Any]:
   """(model, best params) from a model directory alone: ``from_card`` rebuilds the model
-  from its card.json, whose ``init(key)`` gives the parameters' structure."""
-  model = from_card(read_card(workdir))
+  from its card.json, whose ``init(key)`` gives the parameters' structure. A card of
+  another ``kind`` (``representation``, ``dynamics``) raises CheckpointError."""
+  card = read_card(workdir)
+  if kind is not None and card.get("kind") != kind:
+    raise CheckpointError(f"{workdir}: holds a {card.get('kind')!r} model "
+                          f"({card.get('name')!r}), not a {kind} model")
+  try:
+    model = from_card(card)
+  except (KeyError, TypeError, ValueError) as e:
+    raise CheckpointError(f"{workdir}: its {CARD} does not describe a model this version "
+                          f"builds ({type(e).__name__}: {e})") from None
   return model, restore_best(workdir, model.init(jax.random.PRNGKey(0)))
 
 
