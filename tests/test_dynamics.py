@@ -154,7 +154,13 @@ def test_shapes_training_and_gradients(name, windows, test_cfg, tmp_path):
   value, grad = jax.jit(jax.value_and_grad(final_error))(actions)
   assert grad.shape == (200, 3)
   assert np.isfinite(float(value)) and np.isfinite(np.asarray(grad)).all()
-  assert np.abs(np.asarray(grad)).max() > 0
+  # The reverse-mode gradient through the rematerialised scan is the derivative that
+  # forward mode computes (finite differences are no reference: the radius graph's edges
+  # switch on and off, and the ReLUs kink).
+  direction = jnp.asarray(np.random.default_rng(1).normal(size=(200, 3)), jnp.float32)
+  _, forward = jax.jit(lambda u, d: jax.jvp(final_error, (u,), (d,)))(actions, direction)
+  reverse = float(jnp.vdot(grad, direction))
+  assert abs(reverse) > 1e-6 and reverse == pytest.approx(float(forward), rel=1e-3), name
   if name == "ea_pe_gat":  # keeping the activations (the MPC's remat=False), or unrolling
     # the scan, changes no gradient
     def grad_of(remat, unroll=1):
@@ -190,7 +196,22 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   results = evaluate_prediction(cfg, tmp_path, progress=False)
   assert set(results["models"]) == {"ea_pe_gat", "mlp"}
   assert len(results["models"]["mlp"]["rmse_mm"]) == cfg.dynamics.eval_horizon
-  assert results["ratios"]["mlp_over_ea_pe_gat"]["ours"] > 0
+  rmse = {n: r["rmse_mm"] for n, r in results["models"].items()}
+  assert results["ratios"]["mlp_over_ea_pe_gat"]["ours"] == pytest.approx(
+      np.mean(rmse["mlp"]) / np.mean(rmse["ea_pe_gat"]))
+  # Step 1 of the rollout is one prediction of the saved model on the test windows.
+  from dlom_jax.data import load_dataset
+  from dlom_jax.train.dynamics import test_windows
+  ds = load_dataset(tmp_path / "dataset")
+  h = cfg.dynamics.history
+  batch = test_windows(ds, ds.splits()["test"], h, cfg.dynamics.eval_horizon)
+  for name in ("ea_pe_gat", "mlp"):
+    model, params = dynamics.load_model(tmp_path / name)
+    pred = np.asarray(model.predict(params, jnp.asarray(batch["keypoints"][:, :h]),
+                                    jnp.asarray(batch["actions"][:, :h]),
+                                    jnp.asarray(batch["ee_pose"][:, h - 1])))
+    err = np.sum((pred - batch["keypoints"][:, h]) ** 2, axis=-1)
+    assert rmse[name][0] == pytest.approx(1e3 * np.sqrt(err.mean()), rel=1e-3), name
   assert (tmp_path / "dynamics_rmse.png").exists() and (tmp_path / "dynamics_time.png").exists()
 
 

@@ -10,30 +10,34 @@ from dlom_jax.models import load_model
 from dlom_jax.sim import DLOEnv
 
 ROOT = Path(__file__).resolve().parent.parent / "pretrained" / "transformers"
-# On settled arcs of the paper rod (shapes like the training data's, but at rest) the
-# checkpoints measured 9-35 mm (F2PT) and moments within 10% (P2FT); a broken or
-# mismatched checkpoint is far off.
-F2PT_ARC_ERROR_M = 0.06
-P2FT_MOMENT_RTOL = 0.3
+# Settled arcs of the paper rod (shapes like the training data's, but at rest), held by a
+# pure moment: Fx = Fy = 0. The committed moving-data checkpoints measured, per arc,
+# F2PT errors of 9.9, 21.0 and 35.1 mm, P2FT moments within 8-21% and forces of at most
+# 1.2e-3 N (their test MAE is 1.6e-3 N); a broken or mismatched checkpoint is far off.
+BENDS = (1.5, -2.5, 3.0)
+F2PT_ARC_ERROR_M = (0.012, 0.025, 0.040)
+P2FT_MOMENT_RTOL = 0.25
+P2FT_FORCE_ATOL_N = 2e-3
 
 
 @pytest.fixture(scope="module")
 def arcs():
   env = DLOEnv(get_preset("paper").sim)
-  return [env.reset(bend=b, forward=False) for b in (1.5, -2.5, 3.0)]
+  return [env.reset(bend=b, forward=False) for b in BENDS]
 
 
 def test_pretrained_p2ft_and_f2pt(arcs):
   p2ft, p_params = load_model(ROOT / "p2ft")
   f2pt, f_params = load_model(ROOT / "f2pt")
   assert p2ft.in_dim == 22 and f2pt.in_dim == 3
-  for s in arcs:
+  for s, bound in zip(arcs, F2PT_ARC_ERROR_M):
     keypoints, wrench = np.asarray(s.keypoints), np.asarray(s.wrench)
     predicted = np.asarray(p2ft.predict(p_params, keypoints.reshape(-1)))
     assert predicted.shape == (3,)
     np.testing.assert_allclose(predicted[2], wrench[2], rtol=P2FT_MOMENT_RTOL)
+    np.testing.assert_allclose(predicted[:2], 0.0, atol=P2FT_FORCE_ATOL_N)
     shape = np.asarray(f2pt.predict(f_params, wrench)).reshape(-1, 2)
-    assert np.linalg.norm(shape - keypoints, axis=-1).mean() < F2PT_ARC_ERROR_M
+    assert np.linalg.norm(shape - keypoints, axis=-1).mean() < bound
 
 
 # A held arc stays put: the pretrained EA-PE-GAT's one-step error on those was ~0.1 mm;

@@ -28,7 +28,16 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   state = jax.jit(rl_env.reset)(jax.random.PRNGKey(0))
   assert state.obs.shape == (rl_env.observation_size,) == (4 * test_cfg.sim.n_keypoints + 3,)
   stepped = jax.jit(rl_env.step)(state, jnp.ones(3))
-  assert float(stepped.reward) < 0 and np.isfinite(np.asarray(stepped.obs)).all()
+  # The reward is the negative keypoint RMSE to the target, as in the paper, and the
+  # action in [-1, 1] was scaled to u_max before the simulator clipped it.
+  kp, target = np.asarray(stepped.pipeline_state.keypoints), np.asarray(stepped.info["target"])
+  rmse = np.sqrt(np.mean(np.sum((kp - target) ** 2, axis=-1)))
+  assert float(stepped.reward) == pytest.approx(-rmse, rel=1e-5)
+  if not bool(stepped.pipeline_state.ee_clipped):
+    np.testing.assert_allclose(np.asarray(stepped.pipeline_state.applied_u),
+                               np.asarray(test_cfg.sim.u_max), rtol=1e-4)
+  np.testing.assert_allclose(np.asarray(stepped.obs[2 * kp.shape[0]:4 * kp.shape[0]]),
+                             target.reshape(-1))
 
   summary = ppo.train(test_cfg, tmp_path, rl_env)
   steps = summary["env_steps"]
@@ -59,3 +68,13 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   out = jax.jit(lambda s, t: run_policy_episode(env, policy, s, t, n_steps=3))(
       state.pipeline_state, state.info["target"])
   assert out["rmse"].shape == (3,) and np.isfinite(np.asarray(out["rmse"])).all()
+
+
+def test_the_brax_shim_is_scoped_to_brax_calls():
+  code = ("import jax; had = 'device_put_replicated' in vars(jax); "
+          "import dlom_jax.rl, dlom_jax.rl.ppo, dlom_jax.rl.evaluate; "
+          "assert ('device_put_replicated' in vars(jax)) == had, 'patched at import'; "
+          "cm = dlom_jax.rl.brax_compat(); cm.__enter__(); "
+          "assert hasattr(jax, 'device_put_replicated'); cm.__exit__(None, None, None); "
+          "assert ('device_put_replicated' in vars(jax)) == had, 'left patched'")
+  subprocess.run([sys.executable, "-c", code], check=True)

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,13 +39,25 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   results = json.loads((tmp_path / "control" / "shape_control.json").read_text())
   tc = cfg.control.tasks
   for name in ("hybrid", "p_mpc", "hybrid_anchored"):
-    paper = results["suites"]["paper"]["strategies"][name]
-    assert paper["all"]["n"] == tc.n_large + tc.n_small
-    assert len(paper["tasks"]) == tc.n_large + tc.n_small
-    assert 0.0 <= paper["all"]["success_rate"] <= 1.0
-    assert results["suites"]["extended"]["strategies"][name]["all"]["n"] == tc.n_extended
-    assert (results["table"][name]["paper"] is not None) == (name != "hybrid_anchored")
-  assert results["mpc_step_ms"]["hybrid_h3_b1"] > 0
+    for suite, n in (("paper", tc.n_large + tc.n_small), ("extended", tc.n_extended)):
+      entry = results["suites"][suite]["strategies"][name]
+      rows = entry["tasks"]
+      assert entry["all"]["n"] == len(rows) == n
+      # The summaries are the per-task rows', and a row's success is its final RMSE's.
+      for row in rows:
+        assert row["success"] == (row["final_rmse_mm"] < 1e3 * cfg.control.success_tol)
+        assert row["final_rmse_mm"] == pytest.approx(row["rmse_mm_curve"][-1], abs=0.01)
+      assert entry["all"]["success_rate"] == pytest.approx(np.mean([r["success"] for r in rows]))
+      large = [r for r in rows if r["large"]]
+      if large:
+        assert entry["large"]["success_rate"] == pytest.approx(
+            np.mean([r["success"] for r in large]))
+    table = results["table"][name]
+    paper_rows = results["suites"]["paper"]["strategies"][name]["tasks"]
+    assert table["ours"]["rmse_mm"] == pytest.approx(
+        np.mean([r["final_rmse_mm"] for r in paper_rows]))
+    assert (table["paper"] is not None) == (name != "hybrid_anchored")
+  assert set(results["mpc_step_ms"]) == {"hybrid_h3_b1", "hybrid_h3_b1_no_remat", "hybrid_h3_b4"}
   assert results["success_hold_steps"] == cfg.control.success_hold_steps
   for f in ("shape_control.json", "shape_control_errors.png", "shape_control_snapshots.png",
             "shape_control_hybrid.gif", "shape_control_p_mpc.gif", "tasks.npz", "config.json"):
@@ -82,8 +95,23 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   assert set(lat["mpc_step_ms"]) == {"hybrid_h3_b1", "hybrid_h3_b1_no_remat",
                                      "hybrid_h3_b1_unroll2", "hybrid_h3_b1_no_remat_unroll2",
                                      *(f"hybrid_h3_b{n}" for n in b if n != 1)}
-  assert min(lat["mpc_step_ms"].values()) > 0
   assert (tmp_path / "bench" / "shape_control_latency.json").exists()
+  # From the command line: the latency alone compiles no MJX program, so XLA keeps its
+  # GEMM autotuning there (runs with episodes turn it off for MJX's compile time).
+  import os
+  import subprocess
+  import sys
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  env["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
+  subprocess.run([sys.executable, "-m", "experiments.shape_control", "--preset=test",
+                  f"--workdir={tmp_path / 'cli'}", "--bench-only", "--control.bench_calls=1",
+                  "--control.bench_batch_sizes=1", f"--transformers={tmp_path / 'transformers'}",
+                  f"--dynamics={tmp_path / 'dynamics'}",
+                  f"--tasks={tmp_path / 'control' / 'tasks.npz'}"],
+                 check=True, env=env, cwd=Path(__file__).resolve().parent.parent)
+  cli_lat = json.loads((tmp_path / "cli" / "shape_control_latency.json").read_text())
+  assert "xla_gpu_autotune_level" not in cli_lat["xla_flags"]
+  assert set(cli_lat["mpc_step_ms"]) == {"hybrid_h3_b1", "hybrid_h3_b1_no_remat"}
   # results/ keeps each run's files side by side; the report reads that layout too.
   flat = tmp_path / "flat"
   flat.mkdir()

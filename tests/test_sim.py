@@ -64,16 +64,17 @@ def test_segment_lengths_preserved(env, jit_reset, jit_rollout):
 
 
 def test_reset_arc_is_an_equilibrium(env, jit_reset, jit_step):
+  from dlom_jax.sim import statics
   s0 = jit_reset()
-  cfg = env.cfg
-  # A circular arc is held by a pure end moment: every hinge carries k * bend / N.
-  moment = -cfg.bending_stiffness * cfg.reset_bend / cfg.n_capsules
-  np.testing.assert_allclose(np.asarray(s0.wrench), [0.0, 0.0, moment], rtol=1e-5, atol=1e-9)
-  # Held still, the rod stays put and the sensor settles on the same wrench.
+  # Held still, the rod stays put, and the simulator's sensor reads the wrench that reset
+  # gives in closed form (0.17% in Mz and 1.2e-5 N of force measured on this rod).
   settled, _ = env.settle(s0, 30)
   assert np.abs(np.asarray(settled.keypoints - s0.keypoints)).max() < 1e-5
-  np.testing.assert_allclose(float(settled.wrench[2]), moment, rtol=1e-2)
-  assert np.abs(np.asarray(settled.wrench[:2])).max() < 0.05 * abs(moment)
+  np.testing.assert_allclose(float(settled.wrench[2]), float(s0.wrench[2]), rtol=5e-3)
+  assert np.abs(np.asarray(settled.wrench[:2])).max() < 3e-5
+  # And the arc is the equilibrium that wrench holds, by the static recursion.
+  np.testing.assert_allclose(np.asarray(statics.keypoints_from_wrench(env.cfg, s0.wrench)),
+                             np.asarray(s0.keypoints), atol=1e-6)
   # Without the forward pass the state steps identically.
   lazy = jax.jit(lambda: env.reset(forward=False))()
   np.testing.assert_array_equal(np.asarray(lazy.keypoints), np.asarray(s0.keypoints))
@@ -102,6 +103,16 @@ def test_wrench_consistent_with_static_equilibrium(env, settled):
   np.testing.assert_allclose(predicted, bending_moment, atol=0.02 * scale)
   # And it is at rest.
   assert np.abs(np.asarray(state.data.qvel)).max() < 1e-3
+
+
+def test_the_static_map_reproduces_a_settled_state(env, settled):
+  from dlom_jax.sim import statics
+  _, state = settled
+  exact = statics.static_chain(env.cfg, state.wrench)
+  assert np.abs(np.asarray(exact.keypoints - state.keypoints)).max() < 1e-4
+  np.testing.assert_allclose(np.asarray(exact.ee_pose), np.asarray(state.ee_pose), atol=1e-4)
+  np.testing.assert_allclose(np.asarray(statics.wrench_from_keypoints(env.cfg, state.keypoints)),
+                             np.asarray(state.wrench), atol=1e-5)
 
 
 def test_equilibrium_is_reproducible_and_batched(env, settled):

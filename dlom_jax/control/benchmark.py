@@ -71,6 +71,8 @@ DEFINITIONS = {
                     "the target's at u_max (a lower bound for any strategy); every task has at "
                     "most tasks.max_travel_steps",
     "ci95": "Wilson score interval for success rates, percentile bootstrap for mean RMSE",
+    "rmse_mm_curve": "per task: the RMSE (mm) after every curve_every(control.n_steps)-th "
+                     "control step (every 10th of 200), ending with the last",
     "plan_rmse_mm": "the RMSE that the MPC's optimised plans predict for themselves (the "
                     "learned model's final shape against the waypoint in use) over the "
                     "episode's last tenth; failed_*_median: medians over the failed episodes, "
@@ -81,6 +83,15 @@ DEFINITIONS = {
                    "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
                    "in the backward pass; _unroll<k>: the rollout's lax.scan unrolled k steps",
 }
+
+
+def curve_every(n_steps: int) -> int:
+  """The per-task RMSE curves keep every this-many control steps (10 of 200), the last
+  step always among them."""
+  every = max(1, n_steps // 20)
+  while n_steps % every:
+    every -= 1
+  return every
 
 
 def default_model_dirs(preset: str) -> tuple[Path, Path]:
@@ -407,6 +418,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
     n = len(suite)
     entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
     travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
+    every = curve_every(cfg.control.n_steps)
     for s, label in enumerate(labels):
       ms = {k: v[s, sl] for k, v in m.items()}
       entry["strategies"][label] = metrics.summarise(ms, suite.large)
@@ -416,7 +428,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
            "travel_steps": int(travel[b]),
            **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
               else v[b].item() for k, v in ms.items()},
-           "rmse_mm_every_10_steps": (1e3 * out["rmse"][s, sl][b, 9::10]).round(2).tolist()}
+           "rmse_mm_curve": (1e3 * out["rmse"][s, sl][b, every - 1::every]).round(2).tolist()}
           for b in range(n)]
     results["suites"][name] = entry
   paper = results["suites"].get("paper", {}).get("strategies", {})

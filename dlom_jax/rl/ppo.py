@@ -22,6 +22,7 @@ import numpy as np
 
 from dlom_jax.config import Config
 from dlom_jax.control.tasks import draw_equilibria, feasible
+from dlom_jax.rl import brax_compat
 from dlom_jax.rl.env import ShapeControlEnv, observation_size
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import atomic_write_text, display_path
@@ -103,17 +104,18 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
 
     # The evaluations keep their spacing: a leg with half the steps to do gets half.
     num_evals = max(2, 1 + round((pc.num_evals - 1) * remaining / pc.num_timesteps))
-    _, params, _ = ppo_train.train(
-        environment=env, num_timesteps=remaining, episode_length=pc.episode_length,
-        num_envs=pc.num_envs, unroll_length=pc.unroll_length, batch_size=pc.batch_size,
-        num_minibatches=pc.num_minibatches, num_updates_per_batch=pc.num_updates_per_batch,
-        learning_rate=pc.learning_rate, entropy_cost=pc.entropy_cost,
-        discounting=pc.discounting, reward_scaling=pc.reward_scaling,
-        max_grad_norm=pc.max_grad_norm or None, normalize_observations=True,
-        network_factory=factory, num_evals=num_evals, num_eval_envs=pc.num_eval_envs,
-        seed=pc.seed + leg - 1,  # a new leg does not replay the last one's episodes
-        progress_fn=progress, policy_params_fn=save,
-        restore_checkpoint_path=str(restore) if restore else None)
+    with brax_compat():
+      _, params, _ = ppo_train.train(
+          environment=env, num_timesteps=remaining, episode_length=pc.episode_length,
+          num_envs=pc.num_envs, unroll_length=pc.unroll_length, batch_size=pc.batch_size,
+          num_minibatches=pc.num_minibatches, num_updates_per_batch=pc.num_updates_per_batch,
+          learning_rate=pc.learning_rate, entropy_cost=pc.entropy_cost,
+          discounting=pc.discounting, reward_scaling=pc.reward_scaling,
+          max_grad_norm=pc.max_grad_norm or None, normalize_observations=True,
+          network_factory=factory, num_evals=num_evals, num_eval_envs=pc.num_eval_envs,
+          seed=pc.seed + leg - 1,  # a new leg does not replay the last one's episodes
+          progress_fn=progress, policy_params_fn=save,
+          restore_checkpoint_path=str(restore) if restore else None)
   summary = _summary(curve, time.perf_counter() - t0, restore, params)
   # Kept beside the checkpoints, so an evaluation-only run still reports the training.
   atomic_write_text(workdir / "summary.json", json.dumps(summary, indent=1) + "\n")

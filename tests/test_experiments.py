@@ -1,0 +1,29 @@
+"""Every experiment is a thin command line: it starts, parses its flags and refuses bad ones."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "experiments").glob("*.py") if p.stem != "__init__")
+
+
+def test_every_experiment_module_is_listed_here():
+  assert len(EXPERIMENTS) >= 14 and "reproduce" in EXPERIMENTS
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_experiment_prints_its_usage(name):
+  out = subprocess.run([sys.executable, "-m", f"experiments.{name}", "--help"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert "--preset" in out.stdout
+
+
+def test_a_mistyped_flag_of_an_experiment_is_an_error_that_names_it():
+  out = subprocess.run([sys.executable, "-m", "experiments.shape_control", "--preset=test",
+                        "--bench-onyl"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+  assert out.returncode == 2
+  assert "unrecognized flag '--bench-onyl'" in out.stderr and "--bench-only" in out.stderr
