@@ -401,3 +401,34 @@ def test_run_task_refuses_a_batch_and_models_of_another_rod(env, controllers, te
                  controllers.f2pt_params)
   with pytest.raises(ValueError, match="dynamics model has 6 keypoints; .*sim.n_keypoints=5"):
     run_task(env, wrong, test_cfg.control, start, np.asarray(targets[0]))
+
+
+def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
+  from dlom_jax.control import episodes_program, force_waypoints, run_episodes, stack_settings
+  from dlom_jax.control.strategies import strategy_settings
+  from dlom_jax.sim import statics
+  cc = dataclasses.replace(test_cfg.control, strategies=("hybrid_exact", "hybrid_exact_linear",
+                                                         "p_mpc_short"),
+                           solvers=("sgd:0.5", "adam:0.01"))
+  settings = strategy_settings(cc)
+  assert [s.label for s in settings] == [
+      "hybrid_exact", "hybrid_exact_linear", "p_mpc_short", "hybrid_exact@adam:0.01",
+      "hybrid_exact_linear@adam:0.01", "p_mpc_short@adam:0.01"]
+  assert [s.optimizer for s in settings] == ["sgd"] * 3 + ["adam"] * 3
+  start, starts, targets = _tasks(env, 2)
+  program = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)
+  out, _ = run_episodes(program, starts, targets, stack_settings(settings))
+  assert out["rmse"].shape == (6, 2, cc.n_steps) and np.isfinite(out["rmse"]).all()
+  # The exact planner's waypoints are the static map's equilibria at the interpolated
+  # wrenches, from the start's wrench to the wrench that holds the target's shape.
+  target_wrench = statics.wrench_from_keypoints(env.cfg, targets[0])
+  forces = force_waypoints(start.wrench, target_wrench, cc.n_waypoints)
+  expected = np.asarray(statics.keypoints_from_wrench(env.cfg, forces))
+  np.testing.assert_allclose(out["waypoints"][1, 0, :cc.n_waypoints - 1], expected[:-1], atol=1e-5)
+  np.testing.assert_allclose(out["waypoints"][1, 0, cc.n_waypoints - 1], np.asarray(targets[0]))
+  # A setting in the mixed program is the same episode as that setting alone: the traced
+  # optimizer index picks Adam's steps.
+  alone = episodes_program(env, controllers, [settings[5]], n_steps=cc.n_steps, segment_steps=3)
+  ref, _ = run_episodes(alone, starts, targets, stack_settings([settings[5]]))
+  np.testing.assert_allclose(out["rmse"][5], ref["rmse"][0], atol=1e-5)
+  assert not np.allclose(out["rmse"][2], out["rmse"][5])  # SGD and Adam differ

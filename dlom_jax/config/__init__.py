@@ -14,13 +14,15 @@ from dlom_jax.config.overrides import (apply_overrides, from_dict, override, to_
                                        to_json)
 from dlom_jax.config.presets import PRESETS, get_preset
 from dlom_jax.config.schema import (DYNAMICS_MODELS, REPRESENTATION_MODELS, STRATEGIES,
-                                    STRATEGY_NAMES, BenchConfig, Config, ConfigError,
-                                    ControlConfig, DataConfig, DynamicsConfig, PPOConfig,
-                                    SimConfig, TasksConfig, TrainConfig, TransformersConfig)
+                                    STATIC_MODELS, STRATEGY_NAMES, BenchConfig, Config,
+                                    ConfigError, ControlConfig, DataConfig, DynamicsConfig,
+                                    EquilibriaConfig, PPOConfig, SimConfig, StaticsConfig,
+                                    TasksConfig, TrainConfig, TransformersConfig)
 
 __all__ = [
-    "DYNAMICS_MODELS", "PRESETS", "REPRESENTATION_MODELS", "STRATEGIES", "STRATEGY_NAMES",
-    "BenchConfig", "Config", "ConfigError", "ControlConfig", "DataConfig", "DynamicsConfig",
-    "PPOConfig", "SimConfig", "TasksConfig", "TrainConfig", "TransformersConfig",
+    "DYNAMICS_MODELS", "PRESETS", "REPRESENTATION_MODELS", "STATIC_MODELS", "STRATEGIES",
+    "STRATEGY_NAMES", "BenchConfig", "Config", "ConfigError", "ControlConfig", "DataConfig",
+    "DynamicsConfig", "EquilibriaConfig", "PPOConfig", "SimConfig", "StaticsConfig",
+    "TasksConfig", "TrainConfig", "TransformersConfig",
     "apply_overrides", "from_dict", "get_preset", "override", "to_dict", "to_json",
 ]

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from dlom_jax.config.schema import (BenchConfig, Config, ConfigError, ControlConfig, DataConfig,
-                                    DynamicsConfig, PPOConfig, SimConfig, TasksConfig,
-                                    TrainConfig, TransformersConfig)
+                                    DynamicsConfig, EquilibriaConfig, PPOConfig, SimConfig,
+                                    StaticsConfig, TasksConfig, TrainConfig, TransformersConfig)
 
 def _paper() -> Config:
   return Config(name="paper")
@@ -43,6 +43,9 @@ def _quick() -> Config:
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=8, task_pool=4),
+      equilibria=EquilibriaConfig(n_equilibria=256, chunk_equilibria=128, settle_steps=60),
+      statics=StaticsConfig(wide_hidden=(128, 128, 128),
+                            train=TrainConfig(steps=2_000, eval_every=500, val_samples=4_096)),
       bench=BenchConfig(batch_sizes=(1, 64), n_control_steps=5, repeats=2, cpu_batch_sizes=(1, 64),
                         paper_trajectories=64, paper_steps=20),
   )
@@ -75,6 +78,9 @@ def _test() -> Config:
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
                     hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),
+      equilibria=EquilibriaConfig(n_equilibria=24, chunk_equilibria=12),
+      statics=StaticsConfig(wide_hidden=(32, 32), train=TrainConfig(
+          steps=300, batch_size=16, eval_every=100, val_samples=64)),
       bench=BenchConfig(batch_sizes=(1, 8), n_control_steps=2, repeats=1, cpu_batch_sizes=(1, 8),
                         paper_trajectories=8, paper_steps=2),
   )

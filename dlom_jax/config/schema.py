@@ -429,6 +429,62 @@ class ControlConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class EquilibriaConfig:
+  """The equilibrium dataset: settled states for the static P2FT/F2PT (dlom_jax.data.equilibria)."""
+
+  # Some paths pull the rod taut and tear its weld, and some end unsettled: those are kept
+  # with their flags and left out of the splits, so more are drawn than the 50,000 needed.
+  n_equilibria: int = 60_000
+  chunk_equilibria: int = 15_000  # per compiled call and per file on disk
+  # Its own seed: the task suites draw their poses from control.tasks.seed (0) and PPO's
+  # training pool from ppo.task_seed (1000).
+  seed: int = 2_000
+  # Pairs of items that share an end pose but start from different arcs: how often one
+  # pose holds more than one equilibrium.
+  shared_pose_fraction: float = 0.25
+  # Gripper travel from the start arc at u_max (control steps, one program shape for every
+  # chunk: start arcs are redrawn until the path fits), then holding still.
+  move_steps: int = 150
+  settle_steps: int = 100
+  split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train, val, held-out test
+  split_seed: int = 0
+
+  def validate(self) -> None:
+    for name in ("n_equilibria", "chunk_equilibria", "move_steps", "settle_steps"):
+      _check(getattr(self, name) >= 1, f"equilibria.{name}", getattr(self, name),
+             "must be positive")
+    _check(0.0 <= self.shared_pose_fraction <= 1.0, "equilibria.shared_pose_fraction",
+           self.shared_pose_fraction, "must lie in [0, 1]")
+    _check(len(self.split) == 3 and all(f >= 0 for f in self.split)
+           and abs(sum(self.split) - 1.0) < 1e-6, "equilibria.split", self.split,
+           "need three non-negative fractions (train, val, test) that sum to 1")
+
+
+# The static representation models (dlom_jax.train.static): the paper's two MLPs, and a wider
+# F2PT as an extra row.
+STATIC_MODELS = ("p2ft", "f2pt", "f2pt_wide")
+
+
+@dataclasses.dataclass(frozen=True)
+class StaticsConfig:
+  """P2FT and F2PT trained on the equilibrium dataset (dlom_jax.train.static)."""
+
+  models: tuple[str, ...] = STATIC_MODELS
+  # p2ft and f2pt take the paper's sizes (transformers.p2ft_hidden, f2pt_hidden); the
+  # extra row is wider.
+  wide_hidden: tuple[int, ...] = (256, 256, 256, 256)
+  train: TrainConfig = TrainConfig(steps=100_000, eval_every=5_000)
+
+  def validate(self) -> None:
+    for m in self.models:
+      _check(m in STATIC_MODELS, "statics.models", self.models,
+             f"{m!r} is not one of {STATIC_MODELS}")
+    _check(all(w >= 1 for w in self.wide_hidden), "statics.wide_hidden", self.wide_hidden,
+           "widths must be positive")
+    self.train.validate("statics.train")
+
+
+@dataclasses.dataclass(frozen=True)
 class PPOConfig:
   """The RL baseline: brax's PPO on the MJX environment (dlom_jax.rl)."""
 
@@ -509,6 +565,8 @@ class Config:
   dynamics: DynamicsConfig = DynamicsConfig()
   control: ControlConfig = ControlConfig()
   ppo: PPOConfig = PPOConfig()
+  equilibria: EquilibriaConfig = EquilibriaConfig()
+  statics: StaticsConfig = StaticsConfig()
   bench: BenchConfig = BenchConfig()
 
   def validate(self) -> "Config":
@@ -522,6 +580,12 @@ class Config:
     self.dynamics.validate()
     self.control.validate()
     self.ppo.validate()
+    self.equilibria.validate()
+    self.statics.validate()
+    _check(self.equilibria.seed not in (self.control.tasks.seed, self.ppo.task_seed),
+           "equilibria.seed", self.equilibria.seed,
+           "must differ from control.tasks.seed and ppo.task_seed: the equilibria are held "
+           "apart from the task suites and PPO's training pool")
     self.bench.validate()
     return self
 

@@ -34,7 +34,7 @@ from dlom_jax.control.strategies import (Models, RepresentationPair, Setting, ep
                                          strategy_settings)
 from dlom_jax.control.strategies import check_models as check_model_keypoints
 from dlom_jax.models import dynamics, representation
-from dlom_jax.train.trainer import CheckpointError, read_card
+from dlom_jax.train.trainer import CheckpointError
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import Workspace
 from dlom_jax.utils import call_times_ms, display_path, provenance, save_figure, write_json
@@ -110,10 +110,9 @@ def load_pair(directory: str | Path, trained_on: str = "moving") -> Representati
     model, params = representation.load_model(directory / name)
     if not model.name.endswith(name):
       raise CheckpointError(f"{directory / name}: holds a {model.name} model, not a {name}")
-    source = read_card(directory / name).get("trained_on", "moving")
-    if source != trained_on:
-      raise CheckpointError(f"{directory / name}: a {name} trained on {source} data; this "
-                            f"planner needs one trained on {trained_on} data")
+    if model.trained_on != trained_on:
+      raise CheckpointError(f"{directory / name}: a {name} trained on {model.trained_on} data; "
+                            f"this planner needs one trained on {trained_on} data")
     out += [model, params]
   return RepresentationPair(*out)
 

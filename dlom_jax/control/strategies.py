@@ -404,6 +404,11 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
                      f"{np.shape(start.ee_pose)}); run_task runs one task: index the batch, "
                      "or run batches through episodes_program")
   setting = strategy_setting(strategy, cc)
+  if setting.n_waypoints > 1 and setting.planner != "exact":
+    # Planned inside jit, where a learned map cannot check its input: check here.
+    maps = models.planner(setting.planner, env)
+    maps.f2pt.check_input(np.asarray(start.wrench))
+    maps.p2ft.check_input(np.asarray(target).reshape(-1))
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
                              max_tension=cc.max_tension)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)

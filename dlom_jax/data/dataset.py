@@ -45,9 +45,27 @@ class DatasetError(ValueError):
   """A missing, corrupt, truncated or mismatched dataset file."""
 
 
-def field_specs(cfg: config_lib.Config) -> dict[str, tuple[tuple[int, ...], str]]:
-  """Per-trajectory shape and dtype of every stored array."""
+KINDS = ("trajectories", "equilibria")
+
+
+def field_specs(cfg: config_lib.Config, kind: str = "trajectories"
+                ) -> dict[str, tuple[tuple[int, ...], str]]:
+  """Per-item shape and dtype of every stored array of a dataset of ``kind``: a trajectory
+  of the random-destination policy, or one settled state (dlom_jax.data.equilibria)."""
   t, k = cfg.data.n_steps, cfg.sim.n_keypoints
+  if kind == "equilibria":
+    return {
+        "keypoints": ((k, 2), "float32"),
+        "wrench": ((3,), "float32"),
+        "ee_pose": ((3,), "float32"),
+        "qpos": ((cfg.sim.n_capsules,), "float32"),
+        "start_bend": ((), "float32"),
+        "partner": ((), "int32"),
+        "settled": ((), "bool"),
+        "unstable": ((), "bool"),
+    }
+  if kind != "trajectories":
+    raise DatasetError(f"dataset kind {kind!r}: choose one of {KINDS}")
   return {
       "keypoints": ((t + 1, k, 2), "float32"),
       "wrench": ((t + 1, 3), "float32"),
@@ -61,17 +79,26 @@ def field_specs(cfg: config_lib.Config) -> dict[str, tuple[tuple[int, ...], str]
   }
 
 
-def dataset_id(cfg: config_lib.Config) -> str:
-  """Hash of everything that determines the data: the sim and data sections and the seed.
+def dataset_id(cfg: config_lib.Config, kind: str = "trajectories") -> str:
+  """Hash of everything that determines the data: the sim and data sections and the seed
+  (and, for equilibria, the equilibria section).
 
-  The split fractions and seed are left out: they choose among trajectories at load
-  time and do not change what is stored.
+  The split fractions and seeds are left out: they choose among the items at load time
+  and do not change what is stored.
   """
   data = config_lib.to_dict(cfg.data)
   data.pop("split"), data.pop("split_seed")
   key = {"sim": config_lib.to_dict(cfg.sim), "data": data, "seed": cfg.seed,
          "schema_version": SCHEMA_VERSION}
+  if kind != "trajectories":
+    eq = config_lib.to_dict(cfg.equilibria)
+    eq.pop("split"), eq.pop("split_seed")
+    key.update(kind=kind, equilibria=eq)
   return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _count(cfg: config_lib.Config, kind: str) -> int:
+  return cfg.equilibria.n_equilibria if kind == "equilibria" else cfg.data.n_trajectories
 
 
 def _sha256(path: Path) -> str:
@@ -109,11 +136,12 @@ def _read_manifest(path: Path) -> dict:
 class DatasetWriter:
   """Writes chunks of one dataset; resumes a partial dataset of the same id."""
 
-  def __init__(self, path: str | Path, cfg: config_lib.Config):
+  def __init__(self, path: str | Path, cfg: config_lib.Config, kind: str = "trajectories"):
     self.path = Path(path)
     self.cfg = cfg
-    self.specs = field_specs(cfg)
-    self.id = dataset_id(cfg)
+    self.kind = kind
+    self.specs = field_specs(cfg, kind)
+    self.id = dataset_id(cfg, kind)
     self.path.mkdir(parents=True, exist_ok=True)
     if (self.path / MANIFEST).exists():
       manifest = _read_manifest(self.path)
@@ -128,8 +156,9 @@ class DatasetWriter:
       self.manifest = {
           "format": FORMAT, "schema_version": SCHEMA_VERSION, "dataset_id": self.id,
           "created": utc_now(), "commit": git_commit(), "seed": cfg.seed,
-          "config": config_lib.to_dict(cfg), "n_trajectories": cfg.data.n_trajectories,
-          "n_steps": cfg.data.n_steps,
+          "config": config_lib.to_dict(cfg), "kind": kind,
+          "n_trajectories": _count(cfg, kind),
+          "n_steps": cfg.data.n_steps if kind == "trajectories" else 0,
           "fields": {k: {"shape": list(s), "dtype": d} for k, (s, d) in self.specs.items()},
           "chunks": [], "complete": False,
       }
@@ -164,9 +193,9 @@ class DatasetWriter:
 
   def finalize(self, extra: Optional[dict] = None) -> None:
     total = sum(c["count"] for c in self.manifest["chunks"])
-    if total != self.cfg.data.n_trajectories:
-      raise DatasetError(f"{self.path}: {total} trajectories written, expected "
-                         f"{self.cfg.data.n_trajectories}")
+    if total != _count(self.cfg, self.kind):
+      raise DatasetError(f"{self.path}: {total} items written, expected "
+                         f"{_count(self.cfg, self.kind)}")
     self.manifest["complete"] = True
     if extra:
       self.manifest.update(extra)
@@ -224,7 +253,13 @@ class Dataset:
     return config_lib.from_dict(config_lib.Config, self.manifest["config"])
 
   @property
+  def kind(self) -> str:
+    """``trajectories`` or ``equilibria`` (see :func:`field_specs`)."""
+    return self.manifest.get("kind", "trajectories")
+
+  @property
   def n_trajectories(self) -> int:
+    """The number of items: trajectories, or equilibria for that kind."""
     return int(self.arrays["keypoints"].shape[0])
 
   @property
@@ -235,16 +270,20 @@ class Dataset:
     return self.arrays[name]
 
   def valid_trajectories(self) -> np.ndarray:
-    """Indices of the trajectories that stayed stable."""
-    return np.nonzero(~self.arrays["unstable"])[0]
+    """Indices of the items that stayed stable (and, for equilibria, settled)."""
+    ok = ~self.arrays["unstable"]
+    if "settled" in self.arrays:
+      ok = ok & self.arrays["settled"]
+    return np.nonzero(ok)[0]
 
   def splits(self, fractions: Optional[tuple[float, float, float]] = None,
              seed: Optional[int] = None) -> dict[str, np.ndarray]:
-    """Disjoint, sorted trajectory indices {"train", "val", "test"} of the stable ones.
+    """Disjoint, sorted item indices {"train", "val", "test"} of the valid ones.
 
-    Defaults to the collection config's ``data.split`` and ``data.split_seed``.
+    Defaults to the collection config's ``data.split`` and ``data.split_seed`` (for
+    equilibria, ``equilibria.split`` and ``equilibria.split_seed``).
     """
-    cfg = self.config.data
+    cfg = self.config.equilibria if self.kind == "equilibria" else self.config.data
     fractions = cfg.split if fractions is None else fractions
     seed = cfg.split_seed if seed is None else seed
     return split_indices(self.valid_trajectories(), fractions, seed)
@@ -259,8 +298,11 @@ class Dataset:
       raise DatasetError("stats of an empty set of trajectories")
     out = {}
     for name in ("keypoints", "wrench", "ee_pose", "actions"):
+      if name not in self.arrays:  # equilibria have no actions
+        continue
       x = self.arrays[name][indices].astype(np.float64)
-      x = x.reshape((-1,) + x.shape[2:])
+      if self.kind == "trajectories":  # over trajectories and time
+        x = x.reshape((-1,) + x.shape[2:])
       std = x.std(axis=0)
       std = np.where(std < 1e-9, 1.0, std)
       out[name] = FieldStats(x.mean(axis=0).astype(np.float32), std.astype(np.float32))
@@ -327,7 +369,7 @@ def load_dataset(path: str | Path) -> Dataset:
         f"{path}: incomplete ({len(manifest['chunks'])} chunk(s) written); rerun the same "
         "collection command to resume it")
   cfg = config_lib.from_dict(config_lib.Config, manifest["config"])
-  specs = field_specs(cfg)
+  specs = field_specs(cfg, manifest.get("kind", "trajectories"))
   stored = {k: (tuple(v["shape"]), v["dtype"]) for k, v in manifest["fields"].items()}
   if stored != specs:
     raise DatasetError(f"{path}: field shapes {stored} do not match its config's {specs}")

@@ -19,6 +19,7 @@ from typing import Any, Optional
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dlom_jax.config import REPRESENTATION_MODELS, TransformersConfig
 from dlom_jax.data.dataset import FieldStats
@@ -101,6 +102,11 @@ class RepresentationModel:
   x_stats: FieldStats
   y_stats: FieldStats
   diffusion: Optional[Diffusion] = None
+  # The per-feature (min, max) of the training inputs, if recorded: a concrete input
+  # outside it (by more than a tenth of the range) is refused rather than extrapolated.
+  x_range: Optional[tuple] = None
+  # What the model was trained on: "moving" (the trajectory dataset) or "equilibria".
+  trained_on: str = "moving"
 
   @property
   def in_dim(self) -> int:
@@ -113,8 +119,33 @@ class RepresentationModel:
     y = jnp.zeros((1, self.y_stats.mean.size))
     return self.net.init(key, y, jnp.zeros((1,), jnp.int32), x)
 
+  def check_input(self, x: Any) -> None:
+    """Raises ValueError if a concrete ``x`` (..., in) lies outside the trained range.
+
+    Traced inputs (inside ``jit``) cannot be read and pass; the planner's host-side
+    entry points call this on the wrenches they plan from.
+    """
+    if self.x_range is None:
+      return
+    try:
+      values = np.asarray(x, np.float64).reshape(-1, self.in_dim)
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+      return
+    lo, hi = (np.asarray(v, np.float64) for v in self.x_range)
+    margin = 0.1 * (hi - lo)
+    bad = np.nonzero((values < lo - margin) | (values > hi + margin))
+    if bad[0].size:
+      row, col = int(bad[0][0]), int(bad[1][0])
+      what = "wrench" if self.in_dim == 3 else "keypoint coordinate"
+      raise ValueError(f"{self.name}: input {values[row].round(6).tolist()} has {what} "
+                       f"component {col} = {values[row, col]:.6g}, outside the trained range "
+                       f"[{lo[col]:.6g}, {hi[col]:.6g}] (with a 10% margin); the model "
+                       f"would extrapolate")
+
   def predict(self, params: Any, x: jax.Array, key: Optional[jax.Array] = None) -> jax.Array:
-    """(..., in) -> (..., out). The DiT draws one sample (``key`` defaults to a fixed one)."""
+    """(..., in) -> (..., out). The DiT draws one sample (``key`` defaults to a fixed one).
+    A concrete input outside the trained range is refused (:meth:`check_input`)."""
+    self.check_input(x)
     xn = self.x_stats.normalize(x)
     if self.diffusion is None:
       return self.y_stats.denormalize(self.net.apply(params, xn))
@@ -151,11 +182,16 @@ class RepresentationModel:
 
   def card(self) -> dict:
     """What :func:`from_card` needs to rebuild this model (stored beside its checkpoint)."""
-    return {"kind": "representation", "name": self.name,
+    card = {"kind": "representation", "name": self.name,
             "net": {f.name: getattr(self.net, f.name) for f in dataclasses.fields(self.net)
                     if f.name not in ("parent", "name")},
             "x_stats": self.x_stats.to_dict(), "y_stats": self.y_stats.to_dict(),
             "diffusion": dataclasses.asdict(self.diffusion) if self.diffusion else None}
+    if self.x_range is not None:  # left out otherwise: older cards stay equal
+      card["x_range"] = [list(v) for v in self.x_range]
+    if self.trained_on != "moving":
+      card["trained_on"] = self.trained_on
+    return card
 
 
 def build(name: str, cfg: TransformersConfig, keypoint_stats: FieldStats,
@@ -183,9 +219,12 @@ def from_card(card: dict) -> RepresentationModel:
   """Rebuilds a model from :meth:`RepresentationModel.card`."""
   net_kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in card["net"].items()}
   diffusion = Diffusion(**card["diffusion"]) if card.get("diffusion") else None
+  x_range = card.get("x_range")
   return RepresentationModel(card["name"], _NETS[card["name"]](**net_kwargs),
                              FieldStats.from_dict(card["x_stats"]),
-                             FieldStats.from_dict(card["y_stats"]), diffusion)
+                             FieldStats.from_dict(card["y_stats"]), diffusion,
+                             x_range=None if x_range is None else tuple(map(tuple, x_range)),
+                             trained_on=card.get("trained_on", "moving"))
 
 
 def load_model(workdir) -> tuple[RepresentationModel, Any]:
