@@ -82,9 +82,14 @@ def build_static(name: str, cfg: config_lib.Config, keypoint_stats: FieldStats,
 
 
 def _evaluate(kind: str, predict, x: np.ndarray, y: np.ndarray) -> dict:
-  entry = metrics(kind, predict(x), y)
+  pred = predict(x)
+  entry = metrics(kind, pred, y)
   if kind == "p2ft":
     entry["mae_over_mean_abs"] = (np.asarray(entry["mae"]) / np.abs(y).mean(0)).tolist()
+  else:  # a few shapes near a fold can dominate the mean: the median and tail beside it
+    per = 1e3 * np.linalg.norm((pred - y).reshape(len(y), -1, 2), axis=-1).mean(-1)
+    entry["keypoint_error_mm_median"] = float(np.median(per))
+    entry["keypoint_error_mm_p90"] = float(np.percentile(per, 90))
   return {**entry, "n": int(len(x))}
 
 
