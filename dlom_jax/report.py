@@ -57,7 +57,8 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
                          heading: str) -> list[str]:
   """The report's Table I section for one shape_control.json (its files in ``d``)."""
   lines = [heading, "", _prov(sc), "",
-           f"MPC optimizer: {sc.get('optimizer', 'sgd')}.", "",
+           "MPC solvers: " + ", ".join(sc.get("solvers") or [sc.get("optimizer", "sgd")]) + ".",
+           "",
            "| strategy | success large | success small | RMSE (mm) | paper large | "
            "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
   for name, row in sc["table"].items():
@@ -146,6 +147,39 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
                    f"{_fmt(m['inference']['default_device']['median_ms'])} | "
                    f"{_fmt(m['paper']['inference_ms'])} |")
     lines += ["", f"![cases]({d}transformers_cases.png)", ""]
+  eq, d = _load(workdir, "equilibria", f"equilibria_{cfg.name}.json")
+  if eq:
+    t = eq["timing_s"]
+    pairs = eq["shared_pose_pairs"]
+    lines += ["## Equilibrium dataset (ours: the static map's training data)", "", _prov(eq), "",
+              f"{eq['n_valid']} of {eq['n_equilibria']} equilibria settled and stable "
+              f"({eq['n_unsettled']} unsettled, {eq['n_unstable']} unstable) in "
+              f"{t['total_wall_including_compile']:.1f} s, compile {t['compile']:.1f} s. Of "
+              f"{pairs['n']} pairs sharing an end pose, "
+              f"{_fmt(pairs['fraction_on_different_equilibria'], '.0%')} ended on different "
+              "equilibria. The exact static map reproduces the stored shapes to a median "
+              f"{_fmt(eq['exact_map_check']['mean_keypoint_error_mm']['p50'])} mm.", ""]
+    cov = eq.get("task_wrench_coverage")
+    if cov:
+      lines += [f"Of the {cov['n_visited']} wrenches the planner visits on the task suites, "
+                f"{_fmt(cov['fraction_inside_the_datasets_p0.5_p99.5_box'], '.0%')} lie inside "
+                "the dataset's 0.5–99.5 percentile box.", ""]
+    lines += [f"![equilibria]({d}equilibria_{cfg.name}.png)", ""]
+  st, d = _load(workdir, "static", "transformers_static.json")
+  if st:
+    sets = [k for k in ("heldout_equilibria", "task_equilibria", "moving_test_split")
+            if k in st["sets"]]
+    lines += ["## Static P2FT and F2PT (ours: trained on equilibria)", "", _prov(st), "",
+              "| model | " + " | ".join(s.replace("_", " ") for s in sets) + " |",
+              "| --- |" + " --- |" * len(sets)]
+    for name, m in st["models"].items():
+      cells = [_fmt(m[s].get("keypoint_error_mm", m[s].get("mae"))) if s in m else "–"
+               for s in sets]
+      lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "F2PT: mean keypoint error (mm); P2FT: MAE of [Fx, Fy, Mz] (N, N, N m). "
+              f"The paper: F2PT {st['paper']['f2pt']['keypoint_error_mm']} mm, P2FT "
+              f"{_fmt(st['paper']['p2ft']['mae'])}, on its moving data.", "",
+              f"![static cases]({d}transformers_static_cases.png)", ""]
   dy, d = _load(workdir, "dynamics", "dynamics.json")
   if dy:
     lines += ["## Dynamics models (paper: Fig. 6 and 7)", "", _prov(dy), "",
