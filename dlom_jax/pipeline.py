@@ -1,10 +1,10 @@
 """The whole pipeline, stage by stage, resumable, with a generated report.
 
 Stages, in order: ``collect`` (the dataset), ``transformers`` (P2FT, F2PT and the
-alternatives), ``dynamics`` (the five dynamics models), ``prediction`` (their multi-step
-errors), ``shape_control`` (Hybrid and P-MPC on the task suites), ``sweep`` (the MPC
-grid), ``ppo`` (the RL baseline; skipped with a message without the ``rl`` extra) and
-``report``. :func:`reproduce` runs each under its work directory and records it in
+alternatives), ``equilibria`` (the equilibrium dataset), ``statics`` (P2FT and F2PT trained
+on it), ``dynamics`` (the five dynamics models), ``prediction`` (their multi-step errors),
+``shape_control`` (the strategies on the task suites), ``sweep`` (the MPC grid), ``ppo``
+(the RL baseline; skipped with a message without the ``rl`` extra) and ``report``. :func:`reproduce` runs each under its work directory and records it in
 ``stages.json`` once done. A stage that fails stops the run with its error, and the same
 call resumes: finished stages are skipped, and the unfinished one picks up from its own
 checkpoints (dataset chunks, training checkpoints, closed-loop segments). The report
@@ -22,8 +22,8 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.report import report
 from dlom_jax.utils import atomic_write_text, utc_now
 
-STAGES = ("collect", "transformers", "dynamics", "prediction", "shape_control", "sweep", "ppo",
-          "report")
+STAGES = ("collect", "transformers", "equilibria", "statics", "dynamics", "prediction",
+          "shape_control", "sweep", "ppo", "report")
 
 
 class StageError(RuntimeError):
@@ -41,13 +41,22 @@ def _run_stage(stage: str, cfg: config_lib.Config, workdir: Path, progress: bool
     summary.collect_and_summarise(cfg, workdir, data, progress=progress)
   elif stage == "transformers":
     representation.train_and_evaluate(cfg, workdir / "transformers", data, progress=progress)
+  elif stage == "equilibria":
+    summary.collect_equilibria_and_summarise(cfg, workdir / "equilibria", progress=progress)
+  elif stage == "statics":
+    from dlom_jax.train import static
+    static.train_static(cfg, workdir / "static", workdir / "equilibria" / "equilibria",
+                        moving_dataset=data, moving_models=workdir / "transformers",
+                        progress=progress)
   elif stage == "dynamics":
     dynamics.train_all(cfg, workdir / "dynamics", data, progress=progress)
   elif stage == "prediction":
     dynamics.evaluate_prediction(cfg, workdir / "dynamics", data, progress=progress)
   elif stage == "shape_control":
+    static = workdir / "static"  # the equilibrium-trained pair, once its stage has run
     benchmark.shape_control(cfg, workdir / "control", workdir / "transformers",
-                            workdir / "dynamics")
+                            workdir / "dynamics",
+                            static_dir=static if (static / "f2pt" / "card.json").exists() else None)
   elif stage == "sweep":
     sweep.sweep(cfg, workdir / "control", workdir / "transformers", workdir / "dynamics")
   elif stage == "ppo":

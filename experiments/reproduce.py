@@ -4,8 +4,8 @@
         [--stages collect,transformers,...] [any --section.field=value]
     python -m experiments.reproduce --preset paper --workdir results --stages report
 
-Stages, in order: collect, transformers, dynamics, prediction, shape_control, sweep, ppo
-and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
+Stages, in order: collect, transformers, equilibria, statics, dynamics, prediction,
+shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
 ``DIR/stages.json`` once done; after a failure or a time limit the same command resumes.
 ``DIR/REPORT.md`` sets every result beside the paper's. The second form draws the report
 alone over a folder that holds the result files of separate runs side by side, such as

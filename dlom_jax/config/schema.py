@@ -446,6 +446,10 @@ class EquilibriaConfig:
   # chunk: start arcs are redrawn until the path fits), then holding still.
   move_steps: int = 150
   settle_steps: int = 100
+  # Who finds the equilibria: "mjx", the simulator settling (a GPU's work at this size), or
+  # "exact", the static map's continuation along the same paths (minutes on a CPU; where a
+  # path crosses a fold, the simulator's rod would snap and the item is dropped).
+  source: str = "mjx"
   split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train, val, held-out test
   split_seed: int = 0
 
@@ -453,6 +457,8 @@ class EquilibriaConfig:
     for name in ("n_equilibria", "chunk_equilibria", "move_steps", "settle_steps"):
       _check(getattr(self, name) >= 1, f"equilibria.{name}", getattr(self, name),
              "must be positive")
+    _check(self.source in ("mjx", "exact"), "equilibria.source", self.source,
+           "choose mjx (the simulator) or exact (the static map's continuation)")
     _check(0.0 <= self.shared_pose_fraction <= 1.0, "equilibria.shared_pose_fraction",
            self.shared_pose_fraction, "must lie in [0, 1]")
     _check(len(self.split) == 3 and all(f >= 0 for f in self.split)

@@ -21,6 +21,11 @@ which the equilibrium helper settles: the rest shape does not depend on damping)
 * Item i's randomness comes from ``equilibria.seed`` and i alone, so a resumed or
   re-chunked collection gives the same data. The seed is its own: the task suites and
   PPO's training pool draw their poses from other seeds.
+* Without a GPU, ``equilibria.source = "exact"`` finds the same paths' equilibria by the
+  static map's continuation (:func:`dlom_jax.sim.statics.follow_path`) in minutes on a
+  CPU. It reaches the committed suites' MJX equilibria to 0.01 mm (median) where the path
+  does not cross a fold; where it does, the simulator's rod snaps to another branch that
+  the continuation cannot follow, and the item is dropped.
 
 The dataset is the trajectory dataset's format (:mod:`dlom_jax.data.dataset`: a manifest
 with the config and each chunk's SHA-256, atomic chunk writes, resume, seeded splits) of
@@ -94,6 +99,26 @@ def sample_targets(env: DLOEnv, cfg: Config) -> dict[str, np.ndarray]:
   return {"ee_pose": poses, "start_bend": bends, "partner": partner}
 
 
+def exact_program(env: DLOEnv, cfg: Config):
+  """:func:`equilibrium_program`'s outputs by the static map's continuation along the same
+  paths (``equilibria.source = "exact"``): no simulator, no settling. An item is
+  ``settled`` when every step of the continuation converged and the end is stable;
+  ``unstable`` when it diverged (a path across a fold)."""
+  from dlom_jax.sim import statics
+
+  sim = env.cfg
+
+  def fn(poses, bends):
+    wrench, ok = statics.follow_path(sim, bends, poses, cfg.equilibria.move_steps)
+    shape = statics.static_chain(sim, wrench)
+    q = jnp.diff(shape.headings, axis=-1, prepend=jnp.zeros_like(shape.headings[..., :1]))
+    finite = jnp.isfinite(wrench).all(-1)
+    return {"keypoints": shape.keypoints, "wrench": wrench, "ee_pose": shape.ee_pose,
+            "qpos": q, "settled": ok & finite, "unstable": ~finite}
+
+  return jax.jit(fn)
+
+
 def equilibrium_program(env: DLOEnv, cfg: Config, mesh=None):
   """``jit((poses (B, 3), bends (B,)) -> dict of arrays)``, the batch sharded over ``mesh``."""
   ec = cfg.equilibria
@@ -164,7 +189,9 @@ def collect_equilibria(cfg: Config, path: str | Path, *, progress: bool = True,
     return stats
   sharding = NamedSharding(mesh, PartitionSpec(TRAJ_AXIS))
   t0 = time.perf_counter()
-  compiled = equilibrium_program(env, cfg, mesh).lower(
+  program = (equilibrium_program(env, cfg, mesh) if ec.source == "mjx"
+             else exact_program(env, cfg))
+  compiled = program.lower(
       jax.ShapeDtypeStruct((size, 3), jnp.float32, sharding=sharding),
       jax.ShapeDtypeStruct((size,), jnp.float32, sharding=sharding)).compile()
   stats.compile_s = time.perf_counter() - t0

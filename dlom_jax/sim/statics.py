@@ -291,3 +291,56 @@ class ExactRepresentation:
     if x.shape[-1] != 2 * k:
       raise ValueError(f"keypoints of shape {x.shape}: expected (..., {2 * k}) flat")
     return wrench_from_keypoints(self.sim, x.reshape(x.shape[:-1] + (k, 2)))
+
+
+def _tip_one(wrench, cfg: SimConfig, stiffness):
+  ends, headings = _chain_one(wrench, cfg, stiffness)
+  return jnp.concatenate([ends[-1], headings[-1:]])
+
+
+def follow_path(cfg: SimConfig, start_bend: Any, ee_pose: Any, n_steps: int,
+                iterations: int = 6, stiffness=None, tol: float = 1e-4):
+  """The quasi-static equilibrium reached by moving the gripper from the arc that turns by
+  ``start_bend`` straight to ``ee_pose`` (3,) in pose space, in ``n_steps`` equal steps.
+
+  At each step Newton's method solves tip_pose(W) = the step's pose for the wrench W,
+  from the last step's wrench: numerical continuation along the path that
+  :meth:`dlom_jax.sim.DLOEnv.equilibrium` drives the simulator (with near-critical
+  damping) along. Where the path passes a fold the simulator's rod snaps to another
+  branch; the continuation cannot follow and reports it. Returns (wrench (3,), ok): ok
+  when every step converged (pose residual below ``tol``, m and rad) and the end is stable.
+  Batched over leading axes of ``start_bend`` (...) and ``ee_pose`` (..., 3).
+  """
+  k = cfg.bending_stiffness if stiffness is None else stiffness
+  scale = jnp.asarray(_WRENCH_SCALE)
+
+  def one(bend, pose):
+    q = bend / cfg.n_capsules
+    start = jnp.stack([jnp.sum(cfg.segment_length * jnp.cos(q * jnp.arange(1, cfg.n_capsules + 1))),
+                       jnp.sum(cfg.segment_length * jnp.sin(q * jnp.arange(1, cfg.n_capsules + 1))),
+                       bend])
+    z0 = jnp.stack([0.0, 0.0, -k * q]).astype(pose.dtype) / scale
+
+    def newton(z, goal):
+      def body(z, _):
+        r = _tip_one(z * scale, cfg, k) - goal
+        jac = jax.jacfwd(lambda v: _tip_one(v * scale, cfg, k))(z)
+        return z - jnp.linalg.solve(jac, r), None
+      z, _ = jax.lax.scan(body, z, None, length=iterations)
+      return z, jnp.max(jnp.abs(_tip_one(z * scale, cfg, k) - goal))
+
+    def step(carry, t):
+      z, worst = carry
+      z, res = newton(z, start + t * (pose - start))
+      return (z, jnp.maximum(worst, jnp.where(jnp.isfinite(res), res, jnp.inf))), None
+
+    ts = jnp.arange(1, n_steps + 1, dtype=pose.dtype) / n_steps
+    (z, worst), _ = jax.lax.scan(step, (z0, jnp.zeros((), pose.dtype)), ts)
+    wrench = z * scale
+    return wrench, (worst < tol) & (_margin_one(wrench, cfg, k) > 1e-3)
+
+  bend = jnp.asarray(start_bend, float)
+  pose = _check_last(ee_pose, 3, "ee_pose")
+  lead = pose.shape[:-1]
+  w, ok = jax.vmap(one)(jnp.broadcast_to(bend, lead).reshape(-1), pose.reshape(-1, 3))
+  return w.reshape(lead + (3,)), ok.reshape(lead)
