@@ -196,3 +196,28 @@ def test_named_strategies_map_to_settings_of_the_loop():
     apply_overrides(get_preset("paper"), ["--control.strategies=ppo"]).validate()
   with pytest.raises(ValueError, match="strategy 'ppo'"):
     strategy_setting("ppo", cc)
+
+
+def test_runs_of_other_strategies_merge_into_one_table():
+  from dlom_jax.control.benchmark import PAPER_TABLE, merge_results
+
+  def part(labels, n_paper=10):
+    return {"provenance": {"commit": "x"}, "preset": "paper", "definitions": {},
+            "success_hold_steps": 25, "max_tension": 0.0, "models": {}, "control_period_ms": 100,
+            "solvers": ["sgd:0.1"], "settings": {k: {} for k in labels}, "timing": {"wall_s": 1},
+            "mpc_step_ms": {},
+            "suites": {"paper": {"n_tasks": n_paper, "n_large": 8,
+                                 "strategies": {k: {"all": {"n": n_paper}} for k in labels}}},
+            "table": {**{k: {"ours": {"large": 0.5}} for k in labels},
+                      "rl": {"ours": None}}}
+  merged = merge_results([part(["hybrid", "hybrid_exact"]), part(["p_mpc"])],
+                         rl={"table": {"rl": {"ours": {"large": 0.9}, "paper": PAPER_TABLE["rl"]}},
+                             "suites": {"paper": {"all": {"n": 10}}}})
+  assert list(merged["table"]) == ["hybrid", "hybrid_exact", "p_mpc", "rl"]
+  assert merged["table"]["rl"]["ours"]["large"] == 0.9
+  assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid", "hybrid_exact", "p_mpc", "rl"]
+  assert len(merged["provenance"]["parts"]) == 2 and len(merged["timing"]["parts"]) == 2
+  with pytest.raises(ValueError, match=r"strategies \['hybrid'\] are in more than one part"):
+    merge_results([part(["hybrid"]), part(["hybrid"])])
+  with pytest.raises(ValueError, match="different paper suites"):
+    merge_results([part(["hybrid"]), part(["p_mpc"], n_paper=11)])

@@ -247,6 +247,49 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   return table
 
 
+def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
+  """One ``shape_control.json`` from runs of the same tasks with different strategies.
+
+  A long benchmark may have to run its programs in separate calls (a time limit, or one
+  machine per horizon): each part keeps its own provenance and timing under ``parts``,
+  and the strategies, suites and table are their union, in the parts' order. Refuses
+  parts of other tasks, presets or success definitions, and a strategy in two parts.
+  ``rl`` (a ``ppo.json``) adds the RL row.
+  """
+  if not parts:
+    raise ValueError("nothing to merge")
+  first = parts[0]
+  for p in parts[1:]:
+    for key in ("preset", "success_hold_steps", "max_tension"):
+      if p.get(key) != first.get(key):
+        raise ValueError(f"parts differ in {key}: {first.get(key)!r} and {p.get(key)!r}")
+    for suite, entry in p["suites"].items():
+      if entry["n_tasks"] != first["suites"][suite]["n_tasks"]:
+        raise ValueError(f"parts ran different {suite} suites")
+  labels = [label for p in parts for label in p["settings"]]
+  twice = sorted({label for label in labels if labels.count(label) > 1})
+  if twice:
+    raise ValueError(f"strategies {twice} are in more than one part")
+  merged = {k: first[k] for k in ("preset", "definitions", "success_hold_steps", "max_tension",
+                                  "models", "control_period_ms")}
+  merged["provenance"] = {"merged": True, "parts": [p["provenance"] for p in parts]}
+  merged["solvers"] = sorted({s for p in parts for s in p.get("solvers", [])})
+  merged["settings"] = {k: v for p in parts for k, v in p["settings"].items()}
+  merged["timing"] = {"parts": [p["timing"] for p in parts]}
+  merged["mpc_step_ms"] = {k: v for p in parts for k, v in p.get("mpc_step_ms", {}).items()}
+  merged["suites"] = {}
+  for suite, entry in first["suites"].items():
+    merged["suites"][suite] = {
+        "n_tasks": entry["n_tasks"], "n_large": entry["n_large"],
+        "strategies": {k: v for p in parts for k, v in p["suites"][suite]["strategies"].items()
+                       if k != "rl"}}
+  merged["table"] = {k: v for p in parts for k, v in p["table"].items() if k != "rl"}
+  merged["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"], "note": "no ppo.json given"}
+  if rl is not None:
+    merge_rl_row(merged, rl)
+  return merged
+
+
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
                 setting: Setting, batch: int, remat: bool = True, unroll: int = 1) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks,

@@ -1,0 +1,48 @@
+"""Merges shape-control runs of the same tasks with different strategies into one table.
+
+    python -m experiments.merge_shape_control --workdir DIR RUN_A/shape_control.json \\
+        RUN_B/shape_control.json [--rl results/ppo.json]
+
+A benchmark too long for one call runs its programs separately (one per horizon, say,
+with ``--control.strategies`` split between them); this writes ``DIR/shape_control.json``
+with their union, each part's provenance and timing kept
+(:func:`dlom_jax.control.benchmark.merge_results`), and copies the parts' figures to
+``DIR/<part>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+from dlom_jax.control.benchmark import merge_results
+from dlom_jax.utils import provenance, write_json
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("parts", nargs="+", help="shape_control.json files to merge, in order")
+  parser.add_argument("--workdir", required=True, help="where the merged table goes")
+  parser.add_argument("--rl", default=None, help="a ppo.json whose RL row joins the table")
+  args = parser.parse_args(argv)
+  paths = [Path(p) for p in args.parts]
+  for p in paths:
+    if not p.exists():
+      raise SystemExit(f"{p}: no such file")
+  merged = merge_results([json.loads(p.read_text()) for p in paths],
+                         json.loads(Path(args.rl).read_text()) if args.rl else None)
+  merged["provenance"]["command"] = provenance()["command"]
+  merged["provenance"]["date"] = provenance()["date"]
+  out = Path(args.workdir)
+  for i, p in enumerate(paths):
+    for fig in p.parent.glob("shape_control_*.png"):
+      (out / f"part{i}").mkdir(parents=True, exist_ok=True)
+      shutil.copy(fig, out / f"part{i}" / fig.name)
+  write_json(out / "shape_control.json", merged)
+  print(f"wrote {out / 'shape_control.json'}: {', '.join(merged['table'])}")
+
+
+if __name__ == "__main__":
+  main()
