@@ -24,7 +24,8 @@ demo: $(STAMP)
 # Whole files go to one worker, so a module's compiled fixtures are built once.
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
-	cd notebooks && ../$(PY) -m pytest -q -n 2 --nbmake -p no:cacheprovider .
+	# The notebooks keep the paper preset's outputs; CI executes them on the test preset.
+	cd notebooks && DLOM_JAX_PRESET=test ../$(PY) -m pytest -q -n 2 --nbmake -p no:cacheprovider .
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_sim --preset quick

@@ -55,3 +55,25 @@ def test_pretrained_ea_pe_gat_predicts_a_held_rod(arcs):
     nxt = np.asarray(model.predict(params, history, jnp.zeros((model.history, 3)), s.ee_pose))
     assert nxt.shape == (11, 2)
     assert np.linalg.norm(nxt - np.asarray(s.keypoints), axis=-1).max() < HELD_ARC_STEP_M
+
+
+def test_pretrained_static_pair_maps_the_suites_equilibria():
+  """The committed equilibrium-trained P2FT and F2PT on the committed suites' MJX equilibria
+  (drawn from other seeds than their training data): F2PT measured 2.3 mm median (28 mm
+  mean, a few shapes near a fold dominating it), P2FT within 1e-3 N. A broken or
+  moving-data checkpoint is centimetres off (the moving F2PT: 52 mm median)."""
+  from dlom_jax.control.benchmark import load_pair
+  pair = load_pair(ROOT.parent / "static", "equilibria")
+  with np.load(ROOT.parent.parent / "results" / "tasks_paper.npz") as z:
+    kp = np.concatenate([z["paper/start_keypoints"], z["extended/start_keypoints"]])
+    wrench = np.concatenate([z["paper/start_wrench"], z["extended/start_wrench"]])
+  import jax
+  shape = np.asarray(jax.jit(lambda w: pair.f2pt.predict(pair.f2pt_params, w))(wrench))
+  err = np.linalg.norm(shape.reshape(kp.shape) - kp, axis=-1).mean(-1)
+  assert np.median(err) < 0.005, np.median(err)
+  predicted = np.asarray(jax.jit(lambda x: pair.p2ft.predict(pair.p2ft_params, x))(
+      kp.reshape(len(kp), -1)))
+  assert np.median(np.abs(predicted - wrench), axis=0).max() < 1e-3
+  # Outside its training range it refuses to extrapolate.
+  with pytest.raises(ValueError, match="outside the trained range"):
+    pair.f2pt.predict(pair.f2pt_params, np.array([1.0, 0.0, 0.0]))

@@ -21,8 +21,10 @@ Conventions (world frame, SI units):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import math
 from typing import Any, Optional
 
@@ -31,7 +33,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+
+# MJX prints "Failed to import warp" at import when its optional Warp backend is absent,
+# which it is on every machine this package targets: keep the message out of every run.
+with contextlib.redirect_stdout(io.StringIO()):
+  from mujoco import mjx
 
 from dlom_jax.config import SimConfig
 from dlom_jax.sim import scene
