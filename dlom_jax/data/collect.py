@@ -197,24 +197,31 @@ def collect(cfg: Config, path: str | Path, *, devices: Optional[Sequence[jax.Dev
 
   counts = {c: min(per_file, n_total - c * per_file) for c in todo}
   bar = _progress(sum(counts.values()), progress, desc=f"collect {Path(path).name}")
-  pending = None
   t_loop = time.perf_counter()
-  for chunk in todo:
-    out = compiled(keys_of(chunk))  # asynchronous: the device works while we write
-    if pending is not None:
-      write(*pending)
-      bar.update(counts[pending[0]])
-    pending = (chunk, out)
-  if pending is not None:
-    jax.block_until_ready(pending[1])
-    write(*pending)
-    bar.update(counts[pending[0]])
+  stream_chunks(todo, lambda c: compiled(keys_of(c)), write, lambda c: bar.update(counts[c]))
   bar.close()
   stats.simulate_write_s = time.perf_counter() - t_loop
   if writer.chunks_done == n_chunks:
     writer.finalize()
   stats.total_s = time.perf_counter() - t_start
   return stats
+
+
+def stream_chunks(chunks, run: Callable, write: Callable, done: Callable = lambda chunk: None):
+  """``run(chunk)`` for every chunk, writing each one's output (``write(chunk, out)``, then
+  ``done(chunk)``) while the device already runs the next: JAX dispatches asynchronously, so
+  the host's conversion and disk writes overlap the simulation."""
+  pending = None
+  for chunk in chunks:
+    out = run(chunk)
+    if pending is not None:
+      write(*pending)
+      done(pending[0])
+    pending = (chunk, out)
+  if pending is not None:
+    jax.block_until_ready(pending[1])
+    write(*pending)
+    done(pending[0])
 
 
 def _progress(total: int, enabled: bool, desc: str):

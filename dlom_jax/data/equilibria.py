@@ -47,7 +47,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from dlom_jax.config import Config
-from dlom_jax.data.collect import TRAJ_AXIS, trajectory_keys, trajectory_mesh
+from dlom_jax.data.collect import TRAJ_AXIS, stream_chunks, trajectory_keys, trajectory_mesh
 from dlom_jax.data.dataset import DatasetWriter, field_specs
 from dlom_jax.data.policy import sample_destination
 from dlom_jax.sim import DLOEnv, arc_tip_pose, travel_steps
@@ -168,7 +168,8 @@ def collect_equilibria(cfg: Config, path: str | Path, *, progress: bool = True,
   stats = EquilibriaStats()
   ec = cfg.equilibria
   writer = DatasetWriter(path, cfg, kind=KIND)
-  stats.physics_steps_per_item = (ec.move_steps + 1 + ec.settle_steps) * cfg.sim.n_substeps
+  if ec.source == "mjx":  # the continuation simulates nothing
+    stats.physics_steps_per_item = (ec.move_steps + 1 + ec.settle_steps) * cfg.sim.n_substeps
   if writer.complete:
     stats.total_s = time.perf_counter() - t_start
     return stats
@@ -216,16 +217,7 @@ def collect_equilibria(cfg: Config, path: str | Path, *, progress: bool = True,
   bar = tqdm(total=len(todo), disable=not progress, desc=f"equilibria {Path(path).name}",
              unit="chunk", dynamic_ncols=True)
   t_loop = time.perf_counter()
-  pending = None
-  for chunk in todo:
-    out = compiled(*inputs(chunk))  # asynchronous: the device works while we write
-    if pending is not None:
-      write(*pending)
-      bar.update(1)
-    pending = (chunk, out)
-  jax.block_until_ready(pending[1])
-  write(*pending)
-  bar.update(1)
+  stream_chunks(todo, lambda c: compiled(*inputs(c)), write, lambda c: bar.update(1))
   bar.close()
   stats.simulate_write_s = time.perf_counter() - t_loop
   if writer.chunks_done == n_chunks:
