@@ -2,6 +2,7 @@
 
     python -m experiments.shape_control --preset paper|quick|test [--workdir DIR]
         [--transformers DIR] [--dynamics DIR] [--tasks FILE] [--no-bench | --bench-only]
+        [--no-animation]
         [--control.strategies=hybrid,p_mpc] [--control.optimizer=adam] ...
 
 Runs every strategy of ``control.strategies`` on both task suites in the MJX simulator
@@ -27,6 +28,8 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   cli.tasks_flag(parser)
   parser.add_argument("--no-bench", action="store_true",
                       help="skip the MPC latency benchmark (an earlier call's result is kept)")
+  parser.add_argument("--no-animation", action="store_true",
+                      help="draw no shape_control_<strategy>.gif (the figures are drawn)")
   parser.add_argument("--bench-only", action="store_true",
                       help="measure the MPC latency only, without running the episodes "
                       "(and with XLA's GEMM autotuning, which runs with episodes turn off "
@@ -45,7 +48,8 @@ def main(argv=None) -> None:
   workdir = Path(args.workdir or f"runs/shape_control_{cfg.name}")
   results = shape_control(cfg, workdir, args.transformers, args.dynamics,
                           args.tasks, bench=not args.no_bench,
-                          episodes=not args.bench_only, static_dir=args.static_transformers)
+                          episodes=not args.bench_only, static_dir=args.static_transformers,
+                          animate=not args.no_animation)
   if args.bench_only:
     print(f"wrote {workdir / 'shape_control_latency.json'}")
     return

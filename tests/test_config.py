@@ -68,6 +68,8 @@ def test_impossible_settings_are_refused(args, needle):
     (["--control.sweep_learning_rates=-0.1"], "control.sweep_learning_rates=(-0.1,)"),
     (["--control.solvers=adam:0.01,lbfgs:1"], "'lbfgs:1': write optimizer:learning_rate"),
     (["--control.solvers=adam:0.01,adam:0.01"], "lists a solver twice"),
+    (["--control.suites=paper,papr"], "control.suites=('paper', 'papr'): must name paper"),
+    (["--control.suites=paper,paper"], "control.suites=('paper', 'paper')"),
 ])
 def test_bad_sweeps_and_solvers_are_refused(args, needle):
   with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):

@@ -9,7 +9,7 @@ from dlom_jax.config import apply_overrides, get_preset
 from dlom_jax.control import metrics
 from dlom_jax.config import ConfigError
 from dlom_jax.control.tasks import (TaskError, check_target, load_suites, make_suites,
-                                    save_suites, travel_steps)
+                                    save_suites, select_suites, travel_steps)
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +73,11 @@ def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   save_suites(path, suites, test_cfg)
   loaded = load_suites(path, test_cfg)
   np.testing.assert_array_equal(loaded["extended"].start_qvel, suites["extended"].start_qvel)
+  picked = select_suites(loaded, ("extended", "paper"))  # control.suites' order, not the file's
+  assert list(picked) == ["extended", "paper"]
+  assert list(select_suites(loaded, ("paper",))) == ["paper"]
+  with pytest.raises(TaskError, match="no extended suite"):
+    select_suites({"paper": loaded["paper"]}, ("paper", "extended"))
   other = apply_overrides(test_cfg, ["--control.tasks.seed=1"])
   with pytest.raises(TaskError, match="different tasks config"):
     load_suites(path, other)

@@ -299,7 +299,9 @@ STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
 # without the planner's feasibility repair.
 STRATEGY_NAMES = STRATEGIES + ("p_mpc_short", "hybrid_static", "hybrid_exact",
                                "hybrid_exact_linear")
-OPTIMIZER_NAMES = ("sgd", "adam", "momentum")
+# dlom_jax.control.mpc.OPTIMIZERS (kept here so that the config imports no JAX code).
+OPTIMIZER_NAMES = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
+                   "levenberg_marquardt", "mppi")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -338,6 +340,9 @@ class ControlConfig:
   """Gradient MPC, the hybrid strategy and the shape-control benchmark (dlom_jax.control)."""
 
   strategies: tuple[str, ...] = STRATEGIES
+  # The task suites the benchmark runs, of the task file's: "paper" alone is Table I's ten
+  # tasks, a tenth of the episodes.
+  suites: tuple[str, ...] = ("paper", "extended")
   n_steps: int = 200  # control steps per episode (the paper's RL step limit)
   success_tol: float = 0.01  # m, final keypoint RMSE of a success
   success_hold_steps: int = 25  # a held success stays below success_tol this many last steps
@@ -351,6 +356,8 @@ class ControlConfig:
   # step costs N x horizon model steps forward and backward (about 1.6 ms each for one
   # task on an H100), so N is kept small; the warm start carries the optimisation on
   # from one control step to the next.
+  # For levenberg_marquardt learning_rate is the starting damping, for mppi the sampling
+  # noise (times u_max), and grad_steps counts their iterations (dlom_jax.control.mpc).
   learning_rate: float = 0.1
   grad_steps: int = 2
   optimizer: str = "sgd"
@@ -385,6 +392,9 @@ class ControlConfig:
     for s in self.strategies:
       _check(s in STRATEGY_NAMES, "control.strategies", self.strategies,
              f"{s!r} is not one of {STRATEGY_NAMES}")
+    _check(len(self.suites) > 0 and len(set(self.suites)) == len(self.suites)
+           and set(self.suites) <= {"paper", "extended"}, "control.suites", self.suites,
+           "must name paper and/or extended, each once")
     _check(self.n_steps >= 1, "control.n_steps", self.n_steps, "must be positive")
     _check(1 <= self.success_hold_steps <= self.n_steps, "control.success_hold_steps",
            self.success_hold_steps, f"need 1 <= success_hold_steps <= n_steps={self.n_steps}")

@@ -2,8 +2,8 @@
 
 :func:`shape_control` draws (or loads) the task suites (:mod:`dlom_jax.control.tasks`),
 loads the planner's P2FT and F2PT and the dynamics model, and runs every strategy of
-``control.strategies`` on every task of both suites in the MJX simulator, as one jitted
-program per MPC horizon (:func:`run_by_horizon`). It writes ``shape_control.json``
+``control.strategies`` on every task of ``control.suites`` (both by default) in the MJX
+simulator, as one jitted program per MPC horizon (:func:`run_by_horizon`). It writes ``shape_control.json``
 (Table I beside the paper's, the extended suite with 95% intervals, per-task rows, wall
 times and the MPC's per-step latency), ``shape_control_errors.png`` (RMSE over time, as
 Fig. 9), ``shape_control_snapshots.png`` (as Fig. 10) and an animation
@@ -386,7 +386,7 @@ def plot_snapshots(out: dict, labels: list[str], suite: tasks_lib.TaskSuite, cfg
 
 def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None,
                   dynamics_dir=None, tasks_path=None, bench: bool = True,
-                  episodes: bool = True, static_dir=None) -> dict:
+                  episodes: bool = True, static_dir=None, animate: bool = True) -> dict:
   """Runs the benchmark and writes ``shape_control.json`` and the figures to ``workdir``.
 
   ``tasks_path`` names a saved task file, which must exist; without it the suites are
@@ -394,6 +394,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   equilibrium-trained P2FT and F2PT (for ``hybrid_static``). ``bench=False`` keeps an
   earlier call's latency; ``episodes=False`` measures only the latency
   (``shape_control_latency.json``), e.g. to compare XLA flags, and returns it.
+  ``animate=False`` draws no animations (matplotlib takes seconds per frame batch).
   """
   if not (bench or episodes):
     raise ValueError("bench=False with episodes=False leaves nothing to run")
@@ -409,12 +410,14 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
   check_models(models, cfg)
   if episodes:
-    suites = (tasks_lib.load_suites(tasks_path, cfg) if tasks_path else
-              tasks_lib.open_or_make_suites(env, cfg, workdir / "tasks.npz"))
+    suites = tasks_lib.select_suites(
+        tasks_lib.load_suites(tasks_path, cfg) if tasks_path else
+        tasks_lib.open_or_make_suites(env, cfg, workdir / "tasks.npz"), cfg.control.suites)
     # Both suites in one batch: one compile, and the GPU sees all episodes at once.
     joined = tasks_lib.join_suites(suites)
   elif tasks_path:  # a saved suite needs no simulation at all
-    joined = tasks_lib.join_suites(tasks_lib.load_suites(tasks_path, cfg))
+    joined = tasks_lib.join_suites(tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg),
+                                                           cfg.control.suites))
   else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
     joined = arc_inputs(env)
   latency = {}
@@ -494,7 +497,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   paper_suite = joined.take(paper_idx)
   plot_snapshots(part, labels, paper_suite, cfg, workdir / "shape_control_snapshots.png")
   b = snapshot_task(paper_suite)
-  for s, label in enumerate(labels):
+  for s, label in enumerate(labels if animate else []):
     if "@" in label:  # the first solver's rows are animated; the others are in the figures
       continue
     animate_episode(part["keypoints"][s, b], paper_suite.target_keypoints[b],

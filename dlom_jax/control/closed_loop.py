@@ -2,8 +2,8 @@
 
 One episode is a ``lax.scan`` over control steps. Each step measures the plant,
 optimises the remaining action sequence toward the current waypoint
-(:func:`dlom_jax.control.mpc.optimise_actions`), executes the first action, warm-starts
-the rest, and moves to the next waypoint once the shape is within ``switch_tol`` of this
+(:func:`dlom_jax.control.mpc.solve_actions`), executes the first action, warm-starts
+the rest (and the solver's state, for the solvers that carry it), and moves to the next waypoint once the shape is within ``switch_tol`` of this
 one or after ``steps_per_waypoint`` steps, which is also the MPC's shrinking horizon; on
 the last waypoint (the target) a new horizon starts when one runs out. Position-only MPC
 is the same loop with a single waypoint.
@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dlom_jax.control.mpc import check_horizon, optimise_actions, warm_start
+from dlom_jax.control.mpc import (check_horizon, init_solver_state, next_solver_state,
+                                  solve_actions, warm_start)
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
@@ -121,6 +122,7 @@ class LoopCarry:
   actions: jax.Array  # (T_max, 3) the warm-started plan
   waypoint: jax.Array  # () int32, the waypoint in use
   on_waypoint: jax.Array  # () int32, control steps spent on it
+  solver: tuple  # the solvers' state (mpc.init_solver_state), one entry per optimizer
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
@@ -148,9 +150,11 @@ def tension_guard(u: jax.Array, ee_pose: jax.Array, wrench: jax.Array,
 def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
                  max_horizon: int, *, history: jax.Array | None = None,
                  past_actions: jax.Array | None = None,
-                 actions: jax.Array | None = None) -> LoopCarry:
+                 actions: jax.Array | None = None,
+                 optimizer: str | tuple[str, ...] = "sgd") -> LoopCarry:
   """The loop's carry at ``start`` (the plant's state). By default the rod has been at
-  rest (the history repeats the current shape, no past actions) and the plan is zero."""
+  rest (the history repeats the current shape, no past actions) and the plan is zero.
+  ``optimizer``: the solver(s) :func:`episode_segment` will run, whose state it starts."""
   obs = plant.observe(start)
   if history is None:
     history = jnp.repeat(obs.keypoints[None], history_length, axis=0)
@@ -162,7 +166,8 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
     raise ValueError(f"actions of shape {actions.shape}: the plan buffer holds max_horizon="
                      f"{max_horizon} steps")
   zero = jnp.zeros((), jnp.int32)
-  return LoopCarry(start, obs, history, past_actions, actions, zero, zero)
+  return LoopCarry(start, obs, history, past_actions, actions, zero, zero,
+                   init_solver_state(optimizer, actions))
 
 
 def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: Any,
@@ -177,7 +182,8 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   ``predicted`` (T,) the model's final shape error (m²) for the optimised plan.
   Splitting an episode into segments changes nothing in it; it lets a long run report
   progress and save its carry between segments. ``max_tension`` > 0 turns on
-  :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.optimise_actions`.
+  :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
+carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)
@@ -188,10 +194,10 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   def step(c: LoopCarry, _):
     goal = waypoints[c.waypoint]
     horizon = jnp.clip(hyper.steps_per_waypoint - c.on_waypoint, 1, max_horizon)
-    actions, predicted = optimise_actions(
+    actions, solver, predicted = solve_actions(
         model, params, c.history, c.past_actions, c.obs.ee_pose, c.actions, goal, horizon,
         hyper.learning_rate, hyper.grad_steps, u_max, max_grad_steps, optimizer, remat=remat,
-        optimizer_index=hyper.optimizer)
+        optimizer_index=hyper.optimizer, state=c.solver)
     u = (actions[0] if not max_tension
          else tension_guard(actions[0], c.obs.ee_pose, c.obs.wrench, max_tension))
     state, obs = plant.step(c.plant, u)
@@ -202,10 +208,11 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
         c.waypoint < last)
     renew = timed_out & (c.waypoint >= last)  # the target's horizon ran out: start another
     # A new waypoint starts from a fresh sequence; otherwise warm-start the rest.
+    solver = next_solver_state(optimizer, solver, actions, switch)
     actions = jnp.where(switch, jnp.zeros_like(actions), warm_start(actions))
     nxt = LoopCarry(state, obs, history, past, actions,
                     jnp.where(switch, c.waypoint + 1, c.waypoint),
-                    jnp.where(switch | renew, 0, c.on_waypoint + 1))
+                    jnp.where(switch | renew, 0, c.on_waypoint + 1), solver)
     out = {"rmse": shape_rmse(obs.keypoints, target), "keypoints": obs.keypoints,
            "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted}
     return nxt, out
@@ -222,7 +229,7 @@ def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
   simulator's flag at the end. The model plans with the simulator's command limits."""
   plant = SimPlant(env)
   model = model.for_plant(env.workspace)
-  carry = episode_init(plant, start, model.history, max_horizon)
+  carry = episode_init(plant, start, model.history, max_horizon, optimizer=optimizer)
   carry, out = episode_segment(plant, model, params, carry, waypoints, hyper, n_steps=n_steps,
                                max_grad_steps=max_grad_steps, optimizer=optimizer,
                                max_tension=max_tension)
@@ -246,7 +253,8 @@ def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actio
   plant = ModelPlant(model, params, tuple(float(v) for v in np.asarray(u_max)))
   start = (history, past_actions, ee_pose)
   carry = episode_init(plant, start, model.history, actions.shape[-2], history=history,
-                       past_actions=past_actions, actions=jnp.clip(actions, -u_max, u_max))
+                       past_actions=past_actions, actions=jnp.clip(actions, -u_max, u_max),
+                       optimizer=optimizer)
   hyper = Hyper(learning_rate=jnp.asarray(learning_rate), grad_steps=jnp.asarray(n_steps),
                 steps_per_waypoint=jnp.asarray(horizon), switch_tol=jnp.asarray(0.0),
                 n_waypoints=jnp.asarray(1))

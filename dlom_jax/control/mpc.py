@@ -8,7 +8,34 @@ projection onto |u| <= u_max per component. The action buffer has a fixed length
 program serves every step of a shrinking horizon and every horizon of a sweep.
 Learning rate, step count, horizon and the choice among a static tuple of optimizers
 are traced too: ``jax.vmap`` with ``in_axes`` maps the solver over hyperparameter grids
-as well as tasks.
+as well as tasks. The step count bounds a ``while`` loop, so fewer steps cost less; the
+horizon does not shorten the rollout, whose reverse-mode derivative needs a scan of static
+length over the whole buffer (actions past the horizon only get a zero gradient).
+
+The solvers (:data:`OPTIMIZERS`; each ``"name:value"`` of ``control.solvers``):
+
+* first-order, on ``jax.grad`` of the shape error: ``sgd``, ``momentum``, ``adam`` (their
+  state restarts at every control step, as in the committed runs) and ``momentum_carried``,
+  ``adam_carried`` (their state is carried from one control step to the next and shifted
+  with the warm start, so Adam's moments build up); the value is the learning rate;
+* ``levenberg_marquardt``: the shape error is a least squares, ``|r(u)|²`` with
+  ``r = X̂_T - X^d`` (2K numbers) in 3T unknowns, so one step solves the damped
+  Gauss-Newton system in the 2K-dimensional residual space,
+  ``du = -Jᵀ (J Jᵀ + λ s I)⁻¹ r`` (J from 2K vector-Jacobian products through the rollout,
+  in units of u_max; s = trace(J Jᵀ) / 2K), and keeps it only if the error falls; λ
+  shrinks after a kept step and grows after a refused one, and is carried across control
+  steps; the value is the starting λ. Written here rather than taken from optimistix,
+  whose least-squares solvers know no bounds on u and run their own stopping loop, where
+  the MPC needs a projected step under a fixed, traced budget;
+* ``mppi``: model-predictive path integral control over the same learned model,
+  :data:`MPPI_SAMPLES` perturbed sequences (Gaussian, the value times u_max, inside the
+  horizon) rolled out at once and averaged with weights ``exp(-(c - c_min) / (τ (c̄ -
+  c_min)))``, τ = :data:`MPPI_TEMPERATURE`; the unperturbed plan is one of the samples. No
+  gradient; its random key is carried.
+
+A program with several solvers runs them all on every setting (``vmap`` turns the traced
+choice into a select): first-order ones share one gradient, but Levenberg-Marquardt and
+MPPI add their own cost, so time a solver in a program of its own.
 """
 
 from __future__ import annotations
@@ -22,7 +49,12 @@ import optax
 
 from dlom_jax.models.dynamics import DynamicsModel
 
-OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax.sgd(lr, 0.9)}
+OPTIMIZERS = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
+              "levenberg_marquardt", "mppi")
+_OPTAX = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax.sgd(lr, 0.9)}
+MPPI_SAMPLES = 64  # sequences per MPPI iteration, the unperturbed one included
+MPPI_TEMPERATURE = 0.1  # of the samples' mean cost above the best one's
+_LM_RANGE = (1e-6, 1e6)  # λ, relative to trace(J Jᵀ) / 2K
 
 
 def check_horizon(horizon: Any, buffer: int) -> None:
@@ -41,6 +73,15 @@ def check_horizon(horizon: Any, buffer: int) -> None:
                      "silently)")
 
 
+def final_shape(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
+                ee_pose: jax.Array, actions: jax.Array, horizon: jax.Array,
+                remat: bool = True) -> jax.Array:
+  """X̂ after the first ``horizon`` of ``actions`` (T_max, 3): (K, 2)."""
+  check_horizon(horizon, actions.shape[-2])
+  traj = model.rollout(params, history, past_actions, ee_pose, actions, remat=remat)
+  return jax.lax.dynamic_index_in_dim(traj, horizon - 1, keepdims=False)
+
+
 def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
                 ee_pose: jax.Array, actions: jax.Array, target: jax.Array,
                 horizon: jax.Array, remat: bool = True) -> jax.Array:
@@ -48,13 +89,12 @@ def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_acti
 
   Actions after the horizon do not reach the state it reads, so their gradient is zero.
   """
-  check_horizon(horizon, actions.shape[-2])
-  traj = model.rollout(params, history, past_actions, ee_pose, actions, remat=remat)
-  final = jax.lax.dynamic_index_in_dim(traj, horizon - 1, keepdims=False)
+  final = final_shape(model, params, history, past_actions, ee_pose, actions, horizon, remat)
   return jnp.sum(jnp.square(final - target))
 
 
-def _optimizer_names(optimizer: str | tuple[str, ...]) -> tuple[str, ...]:
+def solver_names(optimizer: str | tuple[str, ...]) -> tuple[str, ...]:
+  """``optimizer`` as a tuple of solver names, each checked against :data:`OPTIMIZERS`."""
   names = (optimizer,) if isinstance(optimizer, str) else tuple(optimizer)
   for name in names:
     if name not in OPTIMIZERS:
@@ -64,33 +104,158 @@ def _optimizer_names(optimizer: str | tuple[str, ...]) -> tuple[str, ...]:
   return names
 
 
+def _carried(name: str) -> bool:
+  return name.endswith("_carried") or name in ("levenberg_marquardt", "mppi")
+
+
+def _optax(name: str, learning_rate):
+  return _OPTAX[name.removesuffix("_carried")](learning_rate)
+
+
+def init_solver_state(optimizer: str | tuple[str, ...], actions: jax.Array) -> tuple:
+  """The solvers' state for a fresh plan ``actions`` (T_max, 3): one entry per solver.
+
+  A first-order solver's is its optax state; Levenberg-Marquardt's its damping λ (as a
+  factor of the starting value); MPPI's its random key. The learning rate does not enter
+  it, so it can be built before the (traced) settings are known."""
+  out = []
+  for name in solver_names(optimizer):
+    if name == "levenberg_marquardt":
+      out.append(jnp.ones((), actions.dtype))
+    elif name == "mppi":
+      out.append(jax.random.PRNGKey(0))
+    else:
+      out.append(_optax(name, 1.0).init(actions))
+  return tuple(out)
+
+
+def next_solver_state(optimizer: str | tuple[str, ...], state: tuple, actions: jax.Array,
+                      fresh: jax.Array) -> tuple:
+  """The state for the next control step: shifted by one step as :func:`warm_start`
+  shifts the plan (every array shaped like the plan), or, where ``fresh`` (a new waypoint,
+  a new plan of zeros), started again; MPPI's key runs on either way."""
+  names = solver_names(optimizer)
+  init = init_solver_state(names, actions)
+
+  def shift(leaf):
+    return warm_start(leaf) if leaf.shape == actions.shape else leaf
+
+  return tuple(s if n == "mppi" else  # the key runs on: a new plan needs new samples
+               jax.tree_util.tree_map(lambda a, b: jnp.where(fresh, a, shift(b)), i, s)
+               for n, i, s in zip(names, init, state))
+
+
 def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
                       past_actions: jax.Array, ee_pose: jax.Array, target: jax.Array,
                       horizon: jax.Array, learning_rate: jax.Array, u_max: jax.Array,
                       optimizer: str | tuple[str, ...], remat: bool, optimizer_index=0):
-  """(init, update) where init(u) is the optimizer state and update(u, state) ->
-  (u', state', loss at u) is one gradient step on the shape error followed by the
-  projection onto |u| <= u_max.
+  """(start, update): ``start(u, carried)`` is the solve's first state (the carried one for
+  solvers that carry it, a fresh one for the others); ``update(u, state) -> (u', state',
+  loss at u)`` is one step of the chosen solver, projected onto |u| <= u_max.
 
-  With several optimizers, every one's state advances on the same gradient and the
-  traced ``optimizer_index`` picks whose step is taken: one gradient, a few elementwise
-  updates, so settings with different optimizers share one program.
+  With several solvers, every one's state advances and the traced ``optimizer_index``
+  picks whose step is taken; first-order solvers share one gradient, so settings with
+  different optimizers share one program.
   """
-  opts = [OPTIMIZERS[name](learning_rate) for name in _optimizer_names(optimizer)]
-  loss_and_grad = jax.value_and_grad(
-      lambda u: shape_error(model, params, history, past_actions, ee_pose, u, target, horizon,
-                            remat))
+  names = solver_names(optimizer)
+  first_order = [n for n in names if n in _OPTAX or n.removesuffix("_carried") in _OPTAX]
+  opts = {n: _optax(n, learning_rate) for n in first_order}
 
-  def init(u):
-    return tuple(opt.init(u) for opt in opts)
+  def residual(u):
+    return (final_shape(model, params, history, past_actions, ee_pose, u, horizon, remat)
+            - target).reshape(-1)
+
+  def loss_of(u):
+    return jnp.sum(jnp.square(residual(u)))
+
+  loss_and_grad = jax.value_and_grad(loss_of)
+  def lm_step(u, rho):
+    r, vjp = jax.vjp(residual, u)
+    rows = jax.vmap(lambda e: vjp(e)[0])(jnp.eye(r.shape[0], dtype=r.dtype)) * u_max  # (m,T,3)
+    # J Jᵀ is singular once 3 x horizon < 2K (a short horizon moves fewer numbers than
+    # the shape has): solve in its eigenbasis and drop the null directions, which Jᵀ maps
+    # to nothing but float32 noise over λ.
+    gram = jnp.einsum("mtc,ntc->mn", rows, rows)
+    eig, basis = jnp.linalg.eigh(gram)
+    scale = jnp.sum(eig) / r.shape[0] + 1e-30
+    lam = learning_rate * rho * scale
+    coef = jnp.where(eig > 1e-6 * jnp.max(eig), (basis.T @ r) / (eig + lam), 0.0)
+    dz = -jnp.einsum("mtc,m->tc", rows, basis @ coef)
+    candidate = jnp.clip(u + dz * u_max, -u_max, u_max)
+    loss, new_loss = jnp.sum(jnp.square(r)), loss_of(candidate)
+    better = new_loss < loss
+    rho = jnp.clip(jnp.where(better, rho / 3.0, rho * 4.0), *_LM_RANGE)
+    return jnp.where(better, candidate, u), rho, loss
+
+  def mppi_step(u, key):
+    key, sub = jax.random.split(key)
+    steps = jnp.arange(u.shape[0])[:, None] < horizon  # perturb only what the cost reads
+    noise = jax.random.normal(sub, (MPPI_SAMPLES,) + u.shape, u.dtype)
+    noise = (noise * learning_rate * u_max * steps).at[0].set(0.0)
+    samples = jnp.clip(u + noise, -u_max, u_max)
+    costs = jax.vmap(loss_of)(samples)
+    spread = MPPI_TEMPERATURE * (jnp.mean(costs) - jnp.min(costs)) + 1e-30
+    weights = jax.nn.softmax(-(costs - jnp.min(costs)) / spread)
+    return jnp.einsum("s,stc->tc", weights, samples), key, costs[0]
+
+  def start(u, carried):
+    fresh = init_solver_state(names, u)
+    return tuple(c if _carried(n) else f for n, c, f in zip(names, carried, fresh))
 
   def update(u, states):
-    loss, grad = loss_and_grad(u)
-    steps, states = zip(*(opt.update(grad, s, u) for opt, s in zip(opts, states)))
-    step = steps[0] if len(opts) == 1 else jnp.stack(steps)[optimizer_index]
-    return jnp.clip(optax.apply_updates(u, step), -u_max, u_max), tuple(states), loss
+    if first_order:
+      loss, grad = loss_and_grad(u)
+    moves, new_states, losses = [], [], []
+    for name, state in zip(names, states):
+      if name == "levenberg_marquardt":
+        new_u, state, step_loss = lm_step(u, state)
+      elif name == "mppi":
+        new_u, state, step_loss = mppi_step(u, state)
+      else:
+        step, state = opts[name].update(grad, state, u)
+        new_u, step_loss = jnp.clip(optax.apply_updates(u, step), -u_max, u_max), loss
+      moves.append(new_u)
+      new_states.append(state)
+      losses.append(step_loss)
+    if len(names) == 1:
+      return moves[0], tuple(new_states), losses[0]
+    return (jnp.stack(moves)[optimizer_index], tuple(new_states),
+            jnp.stack(losses)[optimizer_index])
 
-  return init, update
+  return start, update
+
+
+def solve_actions(model: DynamicsModel, params: Any, history: jax.Array,
+                  past_actions: jax.Array, ee_pose: jax.Array, actions: jax.Array,
+                  target: jax.Array, horizon: jax.Array, learning_rate: jax.Array,
+                  n_steps: jax.Array, u_max: jax.Array, max_steps: int,
+                  optimizer: str | tuple[str, ...] = "sgd", remat: bool = True,
+                  optimizer_index: jax.Array | int = 0,
+                  state: tuple | None = None) -> tuple[jax.Array, tuple, jax.Array]:
+  """Improves ``actions`` (T_max, 3) by ``n_steps`` (<= max_steps) steps of the solver.
+
+  Returns (actions, the solvers' state after the solve, the shape error before the last
+  step). ``optimizer`` names a solver of :data:`OPTIMIZERS` (the paper uses SGD), or is a
+  tuple of names of which the traced ``optimizer_index`` chooses one. ``state`` is the
+  state a previous control step left (:func:`next_solver_state`); solvers that carry none
+  start afresh whatever it holds, and ``None`` starts them all afresh. ``remat``: see
+  :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
+  A concrete horizon longer than the buffer is refused (:func:`check_horizon`).
+  """
+  start, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                    horizon, learning_rate, u_max, optimizer, remat,
+                                    optimizer_index)
+  actions = jnp.clip(actions, -u_max, u_max)
+  if state is None:
+    state = init_solver_state(optimizer, actions)
+
+  def body(_, carry):
+    u, s, _ = carry
+    return update(u, s)
+
+  carry = (actions, start(actions, state), jnp.asarray(jnp.inf, actions.dtype))
+  # A traced bound: the loop stops after n_steps, so a smaller budget costs less.
+  return jax.lax.fori_loop(0, jnp.minimum(n_steps, max_steps), body, carry)
 
 
 def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
@@ -99,29 +264,11 @@ def optimise_actions(model: DynamicsModel, params: Any, history: jax.Array,
                      n_steps: jax.Array, u_max: jax.Array, max_steps: int,
                      optimizer: str | tuple[str, ...] = "sgd", remat: bool = True,
                      optimizer_index: jax.Array | int = 0) -> tuple[jax.Array, jax.Array]:
-  """Improves ``actions`` (T_max, 3) by ``n_steps`` (<= max_steps) projected gradient steps.
-
-  Returns (actions, the shape error before the last update). ``optimizer`` names an
-  optax optimizer in OPTIMIZERS (the paper uses SGD), or is a tuple of names of which
-  the traced ``optimizer_index`` chooses one. ``remat``: see
-  :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
-  A concrete horizon longer than the buffer is refused (:func:`check_horizon`).
-  """
-  init, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
-                                   horizon, learning_rate, u_max, optimizer, remat,
-                                   optimizer_index)
-
-  def body(i, carry):
-    u, state, _ = carry
-    new_u, new_state, loss = update(u, state)
-    live = i < n_steps  # steps past n_steps leave everything as it is
-    u = jnp.where(live, new_u, u)
-    state = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new_state, state)
-    return u, state, jnp.where(live, loss, carry[2])
-
-  actions = jnp.clip(actions, -u_max, u_max)
-  carry = (actions, init(actions), jnp.asarray(jnp.inf, actions.dtype))
-  actions, _, loss = jax.lax.fori_loop(0, max_steps, body, carry)
+  """:func:`solve_actions` from a fresh solver state: (actions, the shape error before the
+  last step)."""
+  actions, _, loss = solve_actions(model, params, history, past_actions, ee_pose, actions,
+                                   target, horizon, learning_rate, n_steps, u_max, max_steps,
+                                   optimizer, remat, optimizer_index)
   return actions, loss
 
 
@@ -132,15 +279,16 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   """The shape error (m²) of the plan before each of ``n_steps`` steps of
   :func:`optimise_actions`'s solve and after the last: (n_steps + 1,). Shows how far
   more gradient steps, or another optimizer, would take one control step's plan."""
-  init, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
-                                   horizon, learning_rate, u_max, optimizer, remat)
+  start, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                    horizon, learning_rate, u_max, optimizer, remat)
 
   def body(carry, _):
     u, state, loss = update(*carry)
     return (u, state), loss
 
   actions = jnp.clip(actions, -u_max, u_max)
-  (actions, _), losses = jax.lax.scan(body, (actions, init(actions)), None, length=n_steps)
+  state = start(actions, init_solver_state(optimizer, actions))
+  (actions, _), losses = jax.lax.scan(body, (actions, state), None, length=n_steps)
   final = shape_error(model, params, history, past_actions, ee_pose, actions, target, horizon,
                       remat)
   return jnp.concatenate([losses, final[None]])

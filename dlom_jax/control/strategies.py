@@ -240,7 +240,8 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
 
   @jax.jit
   def start_carry(starts: State) -> LoopCarry:
-    one = jax.vmap(lambda s: episode_init(plant, s, model.history, max_horizon))(starts)
+    one = jax.vmap(lambda s: episode_init(plant, s, model.history, max_horizon,
+                                          optimizer=optimizers))(starts)
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
 
   def init(starts: State, targets: jax.Array, hyper: Hyper):

@@ -81,6 +81,15 @@ def join_suites(suites: dict[str, TaskSuite]) -> TaskSuite:
                              for f in ARRAYS})
 
 
+def select_suites(suites: dict[str, TaskSuite], names) -> dict[str, TaskSuite]:
+  """The suites named in ``names`` (e.g. ``control.suites``), in that order; a name the
+  task file does not hold is an error, not skipped."""
+  missing = [n for n in names if n not in suites]
+  if missing:
+    raise TaskError(f"no {', '.join(missing)} suite among the task file's {list(suites)}")
+  return {n: suites[n] for n in names}
+
+
 def suite_slices(suites: dict[str, TaskSuite]) -> dict[str, slice]:
   """Where each suite's tasks lie in :func:`join_suites` (name -> slice of the task axis)."""
   out, start = {}, 0

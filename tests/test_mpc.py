@@ -1,0 +1,151 @@
+"""The MPC's solvers (dlom_jax.control.mpc) on problems whose optimum is known."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dlom_jax.config.schema import OPTIMIZER_NAMES
+from dlom_jax.control import mpc
+
+U_MAX = jnp.array([0.05, 0.05, 0.2])
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearModel:
+  """X_t = X_0 + (u_1 + ... + u_t) B: a rollout linear in the actions, so the shape error
+  is a convex quadratic in them whose minimisers are known."""
+
+  b: np.ndarray  # (3, 2K)
+  history: int = 1
+
+  def rollout(self, params, keypoints, past_actions, ee_pose, actions, remat=True):
+    moves = jnp.cumsum(actions @ jnp.asarray(self.b), axis=0)
+    return keypoints[-1] + moves.reshape(actions.shape[0], -1, 2)
+
+
+# Two keypoints; each action component moves one coordinate (and u_z a second one).
+MODEL = LinearModel(np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0],
+                              [0.0, 0.0, 0.5, 0.25]]))
+START = jnp.zeros((1, 2, 2))
+T, H = 8, 5  # buffer and horizon
+
+
+def _target(total):
+  """The shape after actions that sum to ``total`` (3,) over the horizon."""
+  return (jnp.asarray(total) @ jnp.asarray(MODEL.b)).reshape(2, 2)
+
+
+def _solve(name, value, steps, target, actions=None, state=None, horizon=H):
+  actions = jnp.zeros((T, 3)) if actions is None else actions
+  return jax.jit(lambda a, s: mpc.solve_actions(
+      MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), a, target, jnp.asarray(horizon),
+      jnp.asarray(value), jnp.asarray(steps), U_MAX, 50, name, state=s))(actions, state)
+
+
+def _error(actions, target):
+  return float(mpc.shape_error(MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), actions,
+                               target, jnp.asarray(H)))
+
+
+def test_the_config_and_the_mpc_know_the_same_solvers():
+  assert OPTIMIZER_NAMES == mpc.OPTIMIZERS
+
+
+@pytest.mark.parametrize("name,value,steps,tol", [
+    ("sgd", 0.05, 50, 1e-6), ("adam", 0.003, 50, 1e-2), ("adam_carried", 0.003, 50, 1e-2),
+    ("momentum_carried", 0.05, 50, 1e-2), ("levenberg_marquardt", 1e-6, 2, 1e-10),
+    ("mppi", 0.2, 50, 1e-2)])
+def test_each_solver_reaches_a_known_optimum_inside_the_bounds(name, value, steps, tol):
+  target = _target([0.1, -0.08, 0.3])  # inside the horizon's reach: the optimum is 0
+  before = _error(jnp.zeros((T, 3)), target)
+  actions, _, _ = _solve(name, value, steps, target)
+  assert _error(actions, target) < tol * before, name
+  assert (np.abs(np.asarray(actions)) <= np.asarray(U_MAX) + 1e-7).all()
+  # Past the horizon nothing reaches the cost, and no solver moves those actions.
+  np.testing.assert_array_equal(np.asarray(actions[H:]), 0.0)
+
+
+def test_levenberg_marquardt_solves_a_linear_least_squares_in_one_step():
+  target = _target([0.1, -0.08, 0.3])
+  one, state, _ = _solve("levenberg_marquardt", 1e-6, 1, target)
+  assert _error(one, target) < 1e-10 * _error(jnp.zeros((T, 3)), target)
+  # The step is the minimum-norm one: spread evenly over the horizon's steps.
+  np.testing.assert_allclose(np.asarray(one[:H]), np.tile([0.02, -0.016, 0.06], (H, 1)),
+                             atol=1e-6)
+  assert float(state[0]) == pytest.approx(1 / 3)  # a kept step shrinks the damping
+
+
+def test_levenberg_marquardt_ends_on_the_bound_of_an_unreachable_target():
+  # Twice the horizon's reach in x: the constrained optimum saturates u_x at every step.
+  target = _target([2 * H * 0.05, 0.0, 0.0])
+  actions, _, _ = _solve("levenberg_marquardt", 1e-6, 3, target)
+  np.testing.assert_allclose(np.asarray(actions[:H, 0]), 0.05, rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(actions[:H, 1:]), 0.0, atol=1e-7)
+
+
+def test_carried_state_builds_up_across_control_steps_and_shifts_with_the_plan():
+  target = _target([0.1, -0.08, 0.3])
+  actions, state, _ = _solve("adam_carried", 0.01, 3, target)
+  adam = state[0][0]
+  assert int(adam.count) == 3
+  shifted = mpc.next_solver_state("adam_carried", state, actions, jnp.asarray(False))
+  np.testing.assert_array_equal(np.asarray(shifted[0][0].mu[:-1]), np.asarray(adam.mu[1:]))
+  np.testing.assert_array_equal(np.asarray(shifted[0][0].mu[-1]), 0.0)
+  _, again, _ = _solve("adam_carried", 0.01, 3, target, mpc.warm_start(actions), shifted)
+  assert int(again[0][0].count) == 6  # the moments went on, not from zero
+  # The restarting Adam of the committed runs ignores the state it is given.
+  _, restarted, _ = _solve("adam", 0.01, 3, target, mpc.warm_start(actions), shifted)
+  assert int(restarted[0][0].count) == 3
+  # A new waypoint starts the state again; MPPI's key runs on.
+  fresh = mpc.next_solver_state("adam_carried", state, actions, jnp.asarray(True))
+  assert int(fresh[0][0].count) == 0 and not np.asarray(fresh[0][0].mu).any()
+  _, keyed, _ = _solve("mppi", 0.5, 2, target)
+  kept = mpc.next_solver_state("mppi", keyed, actions, jnp.asarray(True))
+  np.testing.assert_array_equal(np.asarray(kept[0]), np.asarray(keyed[0]))
+  assert not np.array_equal(np.asarray(keyed[0]), np.asarray(jax.random.PRNGKey(0)))
+
+
+def test_a_program_of_several_solvers_takes_the_chosen_ones_step():
+  target = _target([0.1, -0.08, 0.3])
+  names = ("sgd", "levenberg_marquardt", "mppi")
+  state = mpc.init_solver_state(names, jnp.zeros((T, 3)))
+  for i, name in enumerate(names):
+    mixed = jax.jit(lambda idx: mpc.solve_actions(
+        MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)), target,
+        jnp.asarray(H), jnp.asarray(0.5), jnp.asarray(3), U_MAX, 3, names,
+        optimizer_index=idx, state=state))(jnp.asarray(i))
+    alone = _solve(name, 0.5, 3, target)
+    np.testing.assert_allclose(np.asarray(mixed[0]), np.asarray(alone[0]), atol=1e-7)
+
+
+def test_the_step_budget_is_a_traced_bound():
+  target = _target([0.1, -0.08, 0.3])
+  batched = jax.jit(jax.vmap(lambda n: mpc.solve_actions(
+      MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)), target,
+      jnp.asarray(H), jnp.asarray(0.5), n, U_MAX, 10, "sgd")[0]))(jnp.array([0, 3, 10]))
+  np.testing.assert_array_equal(np.asarray(batched[0]), 0.0)  # no steps, no change
+  for i, n in enumerate((3, 10)):
+    np.testing.assert_allclose(np.asarray(batched[i + 1]),
+                               np.asarray(_solve("sgd", 0.5, n, target)[0]), atol=1e-7)
+  with pytest.raises(ValueError, match="optimizer 'lbfgs'"):
+    mpc.init_solver_state("lbfgs", jnp.zeros((T, 3)))
+
+
+def test_levenberg_marquardt_refuses_a_step_that_does_not_lower_the_error():
+  # X = (sum of u B)³ has no first-order effect at u = 0: the Gauss-Newton step is zero,
+  # the error does not fall, and the damping grows instead (with no NaN from J Jᵀ = 0).
+  class Cubic(LinearModel):
+    def rollout(self, *args, **kwargs):
+      return super().rollout(*args, **kwargs) ** 3
+
+  cubic = Cubic(MODEL.b)
+  target = _target([0.1, -0.08, 0.3])
+  actions, state, loss = jax.jit(lambda: mpc.solve_actions(
+      cubic, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)), target,
+      jnp.asarray(H), jnp.asarray(1e-3), jnp.asarray(1), U_MAX, 1, "levenberg_marquardt"))()
+  np.testing.assert_array_equal(np.asarray(actions), 0.0)
+  assert float(state[0]) == pytest.approx(4.0)
+  assert np.isfinite(float(loss))
