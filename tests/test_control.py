@@ -432,3 +432,27 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   ref, _ = run_episodes(alone, starts, targets, stack_settings([settings[5]]))
   np.testing.assert_allclose(out["rmse"][5], ref["rmse"][0], atol=1e-5)
   assert not np.allclose(out["rmse"][2], out["rmse"][5])  # SGD and Adam differ
+
+
+def test_the_mpc_brings_the_simulated_rod_to_its_target(env, controllers, test_cfg):
+  """With the committed tiny EA-PE-GAT (pretrained/test), position-only MPC in the MJX
+  simulator brings the rod from 66 mm to within a tenth of that of a reachable target,
+  with Adam and with Levenberg-Marquardt, in 20 control steps (measured: 0.5 and 1.9 mm)."""
+  from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
+  from dlom_jax.control.closed_loop import shape_rmse
+  root = Path(__file__).resolve().parent.parent / "pretrained" / "test" / "dynamics"
+  model, params = dynamics.load_model(root / "ea_pe_gat")
+  models = dataclasses.replace(controllers, dynamics=model, dynamics_params=params)
+  start = jax.jit(env.reset)()
+  target = jax.jit(env.rollout)(start, jnp.tile(jnp.array([0.0, 0.04, 0.2]), (8, 1)))[0].keypoints
+  initial = float(shape_rmse(start.keypoints, target))
+  assert initial > 0.05
+  cc = dataclasses.replace(test_cfg.control, n_steps=20, steps_per_waypoint=10, grad_steps=3)
+  settings = [strategy_setting("p_mpc_short", cc, solver)
+              for solver in ("adam:0.01", "levenberg_marquardt:0.001")]
+  program = episodes_program(env, models, settings, n_steps=cc.n_steps)
+  out, _ = run_episodes(program, jax.tree_util.tree_map(lambda x: x[None], start),
+                        target[None], stack_settings(settings))
+  final = out["rmse"][:, 0, -1]
+  assert (final < 0.1 * initial).all(), (initial, final)
+  assert not out["unstable"].any()

@@ -187,6 +187,10 @@ carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)
+  want = jax.tree_util.tree_structure(init_solver_state(optimizer, carry.actions))
+  if jax.tree_util.tree_structure(carry.solver) != want:
+    raise ValueError(f"the carry's solver state was started for other solvers than {optimizer!r}: "
+                     "pass the same optimizer= to episode_init")
   u_max = plant.u_max
   last = hyper.n_waypoints - 1
   target = waypoints[last]

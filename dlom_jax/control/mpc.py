@@ -158,7 +158,7 @@ def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
   different optimizers share one program.
   """
   names = solver_names(optimizer)
-  first_order = [n for n in names if n in _OPTAX or n.removesuffix("_carried") in _OPTAX]
+  first_order = [n for n in names if n.removesuffix("_carried") in _OPTAX]
   opts = {n: _optax(n, learning_rate) for n in first_order}
 
   def residual(u):
@@ -169,6 +169,7 @@ def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
     return jnp.sum(jnp.square(residual(u)))
 
   loss_and_grad = jax.value_and_grad(loss_of)
+
   def lm_step(u, rho):
     r, vjp = jax.vjp(residual, u)
     rows = jax.vmap(lambda e: vjp(e)[0])(jnp.eye(r.shape[0], dtype=r.dtype)) * u_max  # (m,T,3)
