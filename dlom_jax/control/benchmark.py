@@ -3,11 +3,11 @@
 :func:`shape_control` draws (or loads) the task suites (:mod:`dlom_jax.control.tasks`),
 loads the planner's P2FT and F2PT and the dynamics model, and runs every strategy of
 ``control.strategies`` on every task of ``control.suites`` (both by default) in the MJX
-simulator, as one jitted program per MPC horizon (:func:`run_by_horizon`). It writes ``shape_control.json``
-(Table I beside the paper's, the extended suite with 95% intervals, per-task rows, wall
-times and the MPC's per-step latency), ``shape_control_errors.png`` (RMSE over time, as
-Fig. 9), ``shape_control_snapshots.png`` (as Fig. 10) and an animation
-``shape_control_<strategy>.gif`` of the snapshot task for each strategy.
+simulator, as one jitted program per MPC horizon (:func:`run_by_horizon`). It writes
+``shape_control.json`` (Table I beside the paper's, the extended suite with 95% intervals,
+per-task rows, wall times and the MPC's per-step latency), ``shape_control_errors.png``
+(RMSE over time, as Fig. 9), ``shape_control_snapshots.png`` (as Fig. 10) and an
+animation ``shape_control_<strategy>.gif`` of the snapshot task for each strategy.
 ``python -m experiments.shape_control`` is its command line.
 """
 

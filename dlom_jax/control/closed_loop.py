@@ -3,9 +3,10 @@
 One episode is a ``lax.scan`` over control steps. Each step measures the plant,
 optimises the remaining action sequence toward the current waypoint
 (:func:`dlom_jax.control.mpc.solve_actions`), executes the first action, warm-starts
-the rest (and the solver's state, for the solvers that carry it), and moves to the next waypoint once the shape is within ``switch_tol`` of this
-one or after ``steps_per_waypoint`` steps, which is also the MPC's shrinking horizon; on
-the last waypoint (the target) a new horizon starts when one runs out. Position-only MPC
+the rest (and the solver's state, for the solvers that carry it), and moves to the next
+waypoint once the shape is within ``switch_tol`` of this one or after
+``steps_per_waypoint`` steps, which is also the MPC's shrinking horizon; on the last
+waypoint (the target) a new horizon starts when one runs out. Position-only MPC
 is the same loop with a single waypoint.
 
 The plant is the MJX simulator (:class:`SimPlant`, the benchmark) or the learned model
@@ -183,14 +184,14 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   Splitting an episode into segments changes nothing in it; it lets a long run report
   progress and save its carry between segments. ``max_tension`` > 0 turns on
   :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
-carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
+  carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)
   want = jax.tree_util.tree_structure(init_solver_state(optimizer, carry.actions))
   if jax.tree_util.tree_structure(carry.solver) != want:
-    raise ValueError(f"the carry's solver state was started for other solvers than {optimizer!r}: "
-                     "pass the same optimizer= to episode_init")
+    raise ValueError(f"the carry's solver state was started for other solvers than "
+                     f"{optimizer!r}: pass the same optimizer= to episode_init")
   u_max = plant.u_max
   last = hyper.n_waypoints - 1
   target = waypoints[last]
