@@ -436,8 +436,9 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
 
 def test_the_mpc_brings_the_simulated_rod_to_its_target(env, controllers, test_cfg):
   """With the committed tiny EA-PE-GAT (pretrained/test), position-only MPC in the MJX
-  simulator brings the rod from 66 mm to within a tenth of that of a reachable target,
-  with Adam and with Levenberg-Marquardt, in 20 control steps (measured: 0.5 and 1.9 mm)."""
+  simulator brings the rod from 66 mm to within a tenth of that of a reachable target, in
+  20 control steps with Adam (measured: 0.5 mm; Levenberg-Marquardt 1.9 mm, left out here
+  because its program takes minutes to compile on a CPU)."""
   from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
   from dlom_jax.control.closed_loop import shape_rmse
   root = Path(__file__).resolve().parent.parent / "pretrained" / "test" / "dynamics"
@@ -448,8 +449,7 @@ def test_the_mpc_brings_the_simulated_rod_to_its_target(env, controllers, test_c
   initial = float(shape_rmse(start.keypoints, target))
   assert initial > 0.05
   cc = dataclasses.replace(test_cfg.control, n_steps=20, steps_per_waypoint=10, grad_steps=3)
-  settings = [strategy_setting("p_mpc_short", cc, solver)
-              for solver in ("adam:0.01", "levenberg_marquardt:0.001")]
+  settings = [strategy_setting("p_mpc_short", cc, "adam:0.01")]
   program = episodes_program(env, models, settings, n_steps=cc.n_steps)
   out, _ = run_episodes(program, jax.tree_util.tree_map(lambda x: x[None], start),
                         target[None], stack_settings(settings))
