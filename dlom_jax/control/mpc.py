@@ -280,15 +280,15 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   """The shape error (m²) of the plan before each of ``n_steps`` steps of
   :func:`optimise_actions`'s solve and after the last: (n_steps + 1,). Shows how far
   more gradient steps, or another optimizer, would take one control step's plan."""
-  start, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
-                                    horizon, learning_rate, u_max, optimizer, remat)
+  _, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
+                                horizon, learning_rate, u_max, optimizer, remat)
 
   def body(carry, _):
     u, state, loss = update(*carry)
     return (u, state), loss
 
   actions = jnp.clip(actions, -u_max, u_max)
-  state = start(actions, init_solver_state(optimizer, actions))
+  state = init_solver_state(optimizer, actions)  # a fresh solve: nothing carried in
   (actions, _), losses = jax.lax.scan(body, (actions, state), None, length=n_steps)
   final = shape_error(model, params, history, past_actions, ee_pose, actions, target, horizon,
                       remat)
