@@ -201,15 +201,23 @@ def test_named_strategies_map_to_settings_of_the_loop():
 def test_runs_of_other_strategies_merge_into_one_table():
   from dlom_jax.control.benchmark import PAPER_TABLE, merge_results
 
-  def part(labels, n_paper=10):
+  def setting(label):
+    name, _, solver = label.partition("@")
+    opt, _, lr = (solver or "sgd:0.1").partition(":")
+    return {"label": label, "strategy": name, "optimizer": opt, "learning_rate": float(lr)}
+
+  def part(labels, n_paper=10, suites=("paper",), named=None):
+    named = named or {}
+    settings = {k: {**setting(named.get(k, k)), "label": k} for k in labels}
     return {"provenance": {"commit": "x"}, "preset": "paper", "definitions": {},
             "success_hold_steps": 25, "max_tension": 0.0, "models": {}, "control_period_ms": 100,
-            "solvers": ["sgd:0.1"], "settings": {k: {} for k in labels}, "timing": {"wall_s": 1},
+            "solvers": ["sgd:0.1"], "settings": settings, "timing": {"wall_s": 1},
             "mpc_step_ms": {},
-            "suites": {"paper": {"n_tasks": n_paper, "n_large": 8,
-                                 "strategies": {k: {"all": {"n": n_paper}} for k in labels}}},
-            "table": {**{k: {"ours": {"large": 0.5}} for k in labels},
-                      "rl": {"ours": None}}}
+            "suites": {suite: {"n_tasks": n_paper if suite == "paper" else 100, "n_large": 8,
+                               "strategies": {k: {"all": {"n": 1}, "from": suite} for k in labels}}
+                       for suite in suites},
+            "table": ({**{k: {"ours": {"large": 0.5}} for k in labels}, "rl": {"ours": None}}
+                      if "paper" in suites else {"rl": {"ours": None}})}
   merged = merge_results([part(["hybrid", "hybrid_exact"]), part(["p_mpc"])],
                          rl={"table": {"rl": {"ours": {"large": 0.9}, "paper": PAPER_TABLE["rl"]}},
                              "suites": {"paper": {"all": {"n": 10}}}})
@@ -217,7 +225,21 @@ def test_runs_of_other_strategies_merge_into_one_table():
   assert merged["table"]["rl"]["ours"]["large"] == 0.9
   assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid", "hybrid_exact", "p_mpc", "rl"]
   assert len(merged["provenance"]["parts"]) == 2 and len(merged["timing"]["parts"]) == 2
-  with pytest.raises(ValueError, match=r"strategies \['hybrid'\] are in more than one part"):
+  # Every solver on the paper suite, then the extended suite with Adam alone, whose rows
+  # are labelled by the strategy's name: matched to the paper part's rows by their settings.
+  merged = merge_results([part(["hybrid", "hybrid@adam:0.01"]),
+                          part(["hybrid", "p_mpc"], suites=("extended",),
+                               named={"hybrid": "hybrid@adam:0.01"})])
+  assert list(merged["suites"]["extended"]["strategies"]) == ["hybrid@adam:0.01", "p_mpc"]
+  assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid", "hybrid@adam:0.01"]
+  assert merged["settings"]["hybrid@adam:0.01"]["optimizer"] == "adam"
+  assert list(merged["table"]) == ["hybrid", "hybrid@adam:0.01", "rl"]
+  # A label that another part gives to other hyperparameters is renamed by them.
+  merged = merge_results([part(["hybrid"]),
+                          part(["hybrid"], suites=("extended",), named={"hybrid": "hybrid@adam:1"})])
+  assert list(merged["suites"]["extended"]["strategies"]) == ["hybrid@adam:1"]
+  assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid"]
+  with pytest.raises(ValueError, match=r"setting 'hybrid' ran the paper suite in more than one"):
     merge_results([part(["hybrid"]), part(["hybrid"])])
   with pytest.raises(ValueError, match="different paper suites"):
     merge_results([part(["hybrid"]), part(["p_mpc"], n_paper=11)])

@@ -247,13 +247,21 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   return table
 
 
+def _setting_key(setting: dict) -> str:
+  return json.dumps({k: v for k, v in setting.items() if k != "label"}, sort_keys=True)
+
+
 def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
-  """One ``shape_control.json`` from runs of the same tasks with different strategies.
+  """One ``shape_control.json`` from runs of the same tasks with other strategies or suites.
 
   A long benchmark may have to run its programs in separate calls (a time limit, or one
-  machine per horizon): each part keeps its own provenance and timing under ``parts``,
-  and the strategies, suites and table are their union, in the parts' order. Refuses
-  parts of other tasks, presets or success definitions, and a strategy in two parts.
+  machine per horizon, or the paper suite for every solver and the extended suite for the
+  one chosen on it): each part keeps its own provenance and timing under ``parts``, and the
+  strategies, suites and table are their union, in the parts' order. A setting is matched
+  by its hyperparameters, not its label: ``hybrid`` run with Adam alone in one part and
+  ``hybrid@adam:0.01`` in another are one row, and a label that another part gives to other
+  hyperparameters is renamed ``<strategy>@<optimizer>:<learning rate>``. Refuses parts of
+  other tasks, presets or success definitions, and a setting that ran one suite twice.
   ``rl`` (a ``ppo.json``) adds the RL row.
   """
   if not parts:
@@ -263,27 +271,55 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     for key in ("preset", "success_hold_steps", "max_tension"):
       if p.get(key) != first.get(key):
         raise ValueError(f"parts differ in {key}: {first.get(key)!r} and {p.get(key)!r}")
+  sizes: dict[str, tuple] = {}
+  for p in parts:
     for suite, entry in p["suites"].items():
-      if entry["n_tasks"] != first["suites"][suite]["n_tasks"]:
+      size = (entry["n_tasks"], entry.get("n_large"))
+      if sizes.setdefault(suite, size) != size:
         raise ValueError(f"parts ran different {suite} suites")
-  labels = [label for p in parts for label in p["settings"]]
-  twice = sorted({label for label in labels if labels.count(label) > 1})
-  if twice:
-    raise ValueError(f"strategies {twice} are in more than one part")
+  labels: dict[str, str] = {}  # a setting's hyperparameters -> its merged label
+  settings: dict[str, dict] = {}
+  renames = []
+  for p in parts:
+    rename = {}
+    for label, setting in p["settings"].items():
+      key = _setting_key(setting)
+      if key not in labels:
+        new = label
+        if new in settings:  # the same name for other hyperparameters
+          new = (f"{label.split('@')[0]}@{setting['optimizer']}:"
+                 f"{float(setting['learning_rate']):g}")
+          if new in settings:
+            raise ValueError(f"setting {label!r}: its label {new!r} is taken by another "
+                             "setting; merge its parts separately")
+        labels[key] = new
+        settings[new] = {**setting, "label": new}
+      rename[label] = labels[key]
+    renames.append(rename)
   merged = {k: first[k] for k in ("preset", "definitions", "success_hold_steps", "max_tension",
                                   "models", "control_period_ms")}
   merged["provenance"] = {"merged": True, "parts": [p["provenance"] for p in parts]}
   merged["solvers"] = sorted({s for p in parts for s in p.get("solvers", [])})
-  merged["settings"] = {k: v for p in parts for k, v in p["settings"].items()}
+  merged["settings"] = settings
   merged["timing"] = {"parts": [p["timing"] for p in parts]}
   merged["mpc_step_ms"] = {k: v for p in parts for k, v in p.get("mpc_step_ms", {}).items()}
   merged["suites"] = {}
-  for suite, entry in first["suites"].items():
-    merged["suites"][suite] = {
-        "n_tasks": entry["n_tasks"], "n_large": entry["n_large"],
-        "strategies": {k: v for p in parts for k, v in p["suites"][suite]["strategies"].items()
-                       if k != "rl"}}
-  merged["table"] = {k: v for p in parts for k, v in p["table"].items() if k != "rl"}
+  for suite, (n_tasks, n_large) in sizes.items():
+    rows: dict[str, dict] = {}
+    for p, rename in zip(parts, renames):
+      for label, row in p["suites"].get(suite, {}).get("strategies", {}).items():
+        if label == "rl":
+          continue
+        if rename[label] in rows:
+          raise ValueError(f"setting {rename[label]!r} ran the {suite} suite in more than "
+                           "one part")
+        rows[rename[label]] = row
+    merged["suites"][suite] = {"n_tasks": n_tasks, "n_large": n_large, "strategies": rows}
+  merged["table"] = {}
+  for p, rename in zip(parts, renames):
+    for label, row in p["table"].items():
+      if label != "rl":
+        merged["table"][rename[label]] = row
   merged["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"], "note": "no ppo.json given"}
   if rl is not None:
     merge_rl_row(merged, rl)
