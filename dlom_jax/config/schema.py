@@ -369,6 +369,12 @@ class ControlConfig:
   # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
   # pulls the rod taut cannot tear its weld. Off by default: the committed runs predate it.
   max_tension: float = 0.0
+  # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
+  # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);
+  # off keeps them, the faster form for one task or a few. unroll unrolls the rollout's
+  # lax.scan that many steps (fewer loop iterations per solve, a longer compile).
+  remat: bool = True
+  unroll: int = 1
   # Control steps per call of the compiled closed loop; the run saves its state after
   # each, so a long benchmark can stop (a time limit) and resume. Must divide n_steps.
   segment_steps: int = 25
@@ -405,6 +411,7 @@ class ControlConfig:
            "control.segment_steps", self.segment_steps, f"must divide n_steps={self.n_steps}")
     _check(all(k >= 1 for k in self.bench_unrolls), "control.bench_unrolls", self.bench_unrolls,
            "must be positive")
+    _check(self.unroll >= 1, "control.unroll", self.unroll, "must be positive")
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
            "must be >= 0 (0 turns the tension guard off)")

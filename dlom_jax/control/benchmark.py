@@ -149,7 +149,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps,
-                             max_tension=cc.max_tension)
+                             max_tension=cc.max_tension, remat=cc.remat, unroll=cc.unroll)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
@@ -229,7 +229,8 @@ def _fingerprint(settings, suite, cfg, models) -> str:
   h.update(config_lib.to_json(cfg.sim).encode())
   # The guard joins only when on, so files from before it still resume.
   h.update(json.dumps([cc.n_steps, cc.segment_steps]
-                      + ([cc.max_tension] if cc.max_tension else [])).encode())
+                      + ([cc.max_tension] if cc.max_tension else [])
+                      + ([] if cc.remat and cc.unroll == 1 else [cc.remat, cc.unroll])).encode())
   for f in tasks_lib.ARRAYS:
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):

@@ -210,10 +210,12 @@ class EpisodesProgram:
 
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
                      segment_steps: int | None = None,
-                     max_tension: float = 0.0) -> EpisodesProgram:
+                     max_tension: float = 0.0, remat: bool = True,
+                     unroll: int = 1) -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
   waypoints, the optimizers) come from ``settings``. ``segment_steps`` must divide
-  ``n_steps``; ``max_tension`` > 0 turns on the closed loop's tension guard."""
+  ``n_steps``; ``max_tension`` > 0 turns on the closed loop's tension guard; ``remat`` and
+  ``unroll``: the MPC rollout's form (``control.remat``, ``control.unroll``)."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
@@ -223,7 +225,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   max_way = max(s.n_waypoints for s in settings)
   optimizers = optimizer_names(list(settings))
   plant = SimPlant(env)
-  model = models.dynamics.for_plant(env.workspace)
+  model = dataclasses.replace(models.dynamics.for_plant(env.workspace), unroll=unroll)
 
   @functools.lru_cache(maxsize=None)
   def planning(planner: str, repair: bool):
@@ -253,7 +255,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   def segment(carry, way: jax.Array, hyper: Hyper):
     return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
                            n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
-                           max_tension=max_tension)
+                           max_tension=max_tension, remat=remat)
 
   seg_b = jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
   return EpisodesProgram(init, jax.jit(seg_b, donate_argnums=0), seg, n_steps, max_horizon,
@@ -411,7 +413,7 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
     maps.f2pt.check_input(np.asarray(start.wrench))
     maps.p2ft.check_input(np.asarray(target).reshape(-1))
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
-                             max_tension=cc.max_tension)
+                             max_tension=cc.max_tension, remat=cc.remat, unroll=cc.unroll)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
   out = {k: v[0, 0] for k, v in out.items()}
