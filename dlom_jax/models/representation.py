@@ -119,6 +119,19 @@ class RepresentationModel:
     y = jnp.zeros((1, self.y_stats.mean.size))
     return self.net.init(key, y, jnp.zeros((1,), jnp.int32), x)
 
+  def outside_range(self, x: Any) -> np.ndarray:
+    """(N,) for a concrete ``x`` (..., in) flattened to N rows: whether each lies outside
+    the trained range, with a margin of a tenth of the range on either side."""
+    values = np.asarray(x, np.float64).reshape(-1, self.in_dim)
+    if self.x_range is None:
+      return np.zeros(len(values), bool)
+    return np.any(self._outside(values), axis=-1)
+
+  def _outside(self, values: np.ndarray) -> np.ndarray:
+    lo, hi = (np.asarray(v, np.float64) for v in self.x_range)
+    margin = 0.1 * (hi - lo)
+    return (values < lo - margin) | (values > hi + margin)
+
   def check_input(self, x: Any) -> None:
     """Raises ValueError if a concrete ``x`` (..., in) lies outside the trained range.
 
@@ -131,10 +144,9 @@ class RepresentationModel:
       values = np.asarray(x, np.float64).reshape(-1, self.in_dim)
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
       return
-    lo, hi = (np.asarray(v, np.float64) for v in self.x_range)
-    margin = 0.1 * (hi - lo)
-    bad = np.nonzero((values < lo - margin) | (values > hi + margin))
+    bad = np.nonzero(self._outside(values))
     if bad[0].size:
+      lo, hi = (np.asarray(v, np.float64) for v in self.x_range)
       row, col = int(bad[0][0]), int(bad[1][0])
       what = "wrench" if self.in_dim == 3 else "keypoint coordinate"
       raise ValueError(f"{self.name}: input {values[row].round(6).tolist()} has {what} "
