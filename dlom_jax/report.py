@@ -38,6 +38,9 @@ def _fmt(x, spec=".3g") -> str:
 
 def _prov(r: dict) -> str:
   p = r["provenance"]
+  if p.get("merged"):  # experiments.merge_shape_control: each part's own provenance
+    return (f"Merged by `{p['command']}` ({p['date']}) from: "
+            + "; ".join(_prov({"provenance": part}) for part in p["parts"]))
   return (f"`{p['command']}` · commit `{p['commit'][:7]}` · "
           f"{', '.join(p['device']['devices'])} · {p['date']}")
 
@@ -96,12 +99,35 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
       n_failed = a.get("failed_episodes", a["n"] - round(a["success_rate"] * a["n"]))
       lines.append(f"| {name} | {n_failed} | {_fmt(a['failed_final_rmse_mm_median'], '.1f')} "
                    f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
+  diagnosis = workdir / d / "hybrid_failures.json"
+  if diagnosis.exists():
+    lines += _failure_lines(json.loads(diagnosis.read_text()), d)
   gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
           if (workdir / d / f"shape_control_{name}.gif").exists()]
-  lines += ["", f"![errors]({d}shape_control_errors.png)",
-            f"![snapshots]({d}shape_control_snapshots.png)", ""]
+  parts = [""]
+  if sc["provenance"].get("merged"):  # its parts' figures, one folder per part
+    parts = sorted(f"{f.parent.name}/" for f in (workdir / d).glob("*/shape_control_errors.png"))
+  lines += [""] + [line for part in parts for line in (
+      f"![errors]({d}{part}shape_control_errors.png)",
+      f"![snapshots]({d}{part}shape_control_snapshots.png)")] + [""]
   if gifs:
     lines += ["Animations (one paper task per strategy): " + ", ".join(gifs) + ".", ""]
+  return lines
+
+
+def _failure_lines(diag: dict, d: str) -> list[str]:
+  """The failed large tasks of each Hybrid row, by cause (experiments.diagnose_hybrid)."""
+  lines = ["", f"What stops the failed large tasks ([hybrid_failures.json]({d}hybrid_failures.json); "
+           "plans: the MPC's own plans predicted the failure; infeasible: a waypoint the exact "
+           "map cannot hold; outside: an input outside the learned maps' trained range; "
+           "reference: solved by position-only MPC with the same solver):", "",
+           "| suite | strategy | failed | plans | model | infeasible | outside | reference |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for suite, rows in diag["suites"].items():
+    for name, r in rows.items():
+      lines.append(f"| {suite} | {name} | {r['failed_large']} of {r['large_tasks']} | "
+                   f"{r['cause_plan']} | {r['cause_model']} | {r['with_infeasible_waypoint']} "
+                   f"| {r['outside_trained_range']} | {r['reference_solved']} |")
   return lines
 
 

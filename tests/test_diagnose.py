@@ -94,3 +94,18 @@ def test_bad_input_is_named():
   small = dataclasses.replace(_suite(), large=np.array([True]))
   with pytest.raises(ValueError, match="has 1 tasks, the results 2"):
     hybrid_failures(_results(tasks, tasks), {"paper": small}, SIM, load_planners(SIM))
+
+
+def test_the_report_names_each_part_of_a_merged_run_and_the_causes():
+  from dlom_jax.report import _failure_lines, _prov
+
+  part = {"command": "python -m experiments.shape_control --control.suites=paper",
+          "commit": "abcdef0123", "device": {"devices": ["H100"]}, "date": "d1"}
+  merged = {"provenance": {"merged": True, "command": "python -m experiments.merge_shape_control",
+                           "date": "d2", "parts": [part, {**part, "commit": "1234567890"}]}}
+  line = _prov(merged)
+  assert "merge_shape_control" in line and "`abcdef0`" in line and "`1234567`" in line
+  hybrid = [{"large": True, "success": False, "final_rmse_mm": 50.0, "plan_rmse_mm": 40.0}] * 2
+  diag = hybrid_failures(_results(hybrid, [{"success": True}] * 2), {"paper": _suite()}, SIM,
+                         load_planners(SIM))
+  assert "| paper | hybrid_exact@adam:0.01 | 2 of 2 | 2 | 0 | 1 | 0 | 2 |" in _failure_lines(diag, "")
