@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any
 
 @dataclasses.dataclass(frozen=True)
@@ -335,6 +336,77 @@ class TasksConfig:
            "must be >= 0 (0: no limit)")
 
 
+# dlom_jax.control.perturbations.MAX_DELAY (kept here so that the config imports no JAX code).
+MAX_DELAY = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbConfig:
+  """Sensing and model mismatch in the closed loop (dlom_jax.control.perturbations).
+
+  Off by default: with every level 0 and both scales 1 the closed loop is today's. The
+  controller measures through the perturbations; the episode's outputs (RMSE, keypoints)
+  stay the plant's true ones.
+  """
+
+  # Gaussian noise on each measured keypoint coordinate (mm, standard deviation per axis).
+  keypoint_sigma_mm: float = 0.0
+  # Each keypoint is missing from a measurement with this probability, independently per
+  # keypoint and control step. A missing keypoint holds its last measured value.
+  dropout: float = 0.0
+  # A contiguous run of occlusion_length keypoints, the first at index occlusion_start
+  # (0: the clamped end), is missing from every measurement of the episode.
+  occlusion_start: int = 0
+  occlusion_length: int = 0
+  # On the measured clamp wrench [Fx, Fy, Mz] (N, N, N m): Gaussian noise (standard
+  # deviations) and a constant bias.
+  wrench_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+  wrench_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+  # Actuation delay: a command is executed this many control steps after it was computed.
+  delay: int = 0
+  # The plant's rod: multipliers of its bending stiffness and joint damping (the test rod);
+  # the controller's learned models stay those of the training rod.
+  stiffness_scale: float = 1.0
+  damping_scale: float = 1.0
+  seed: int = 0  # the noise and dropout draws; each task folds in its index
+
+  @property
+  def active(self) -> bool:
+    """Whether any perturbation is on (the seed alone changes nothing)."""
+    return self != PerturbConfig(seed=self.seed)
+
+  def validate(self, n_keypoints: int | None = None, where: str = "control.perturb") -> None:
+    """Raises ConfigError naming the first impossible value; with ``n_keypoints`` (the
+    rod's sim.n_keypoints) the occlusion must also fit on the rod."""
+    finite = lambda v: isinstance(v, numbers.Real) and math.isfinite(v)
+    _check(finite(self.keypoint_sigma_mm) and self.keypoint_sigma_mm >= 0,
+           f"{where}.keypoint_sigma_mm", self.keypoint_sigma_mm, "must be finite and >= 0")
+    _check(finite(self.dropout) and 0 <= self.dropout <= 1, f"{where}.dropout", self.dropout,
+           "a probability: must lie in [0, 1]")
+    _check(self.occlusion_length >= 0, f"{where}.occlusion_length", self.occlusion_length,
+           "must be >= 0 (0: no occlusion)")
+    _check(self.occlusion_start >= 0, f"{where}.occlusion_start", self.occlusion_start,
+           "must be >= 0 (0: the clamped end's keypoint)")
+    if n_keypoints is not None:
+      _check(self.occlusion_length <= n_keypoints, f"{where}.occlusion_length",
+             self.occlusion_length, f"longer than the rod's sim.n_keypoints={n_keypoints}")
+      _check(self.occlusion_start + self.occlusion_length <= n_keypoints,
+             f"{where}.occlusion_start", self.occlusion_start,
+             f"with occlusion_length={self.occlusion_length} the occlusion runs past the last "
+             f"keypoint (index {n_keypoints - 1}; sim.n_keypoints={n_keypoints})")
+    for name in ("wrench_sigma", "wrench_bias"):
+      v = getattr(self, name)
+      _check(len(v) == 3 and all(finite(x) for x in v), f"{where}.{name}", v,
+             "need three finite values [Fx, Fy, Mz] (N, N, N m)")
+    _check(all(x >= 0 for x in self.wrench_sigma), f"{where}.wrench_sigma", self.wrench_sigma,
+           "standard deviations: each must be >= 0")
+    _check(isinstance(self.delay, int) and 0 <= self.delay <= MAX_DELAY, f"{where}.delay",
+           self.delay, f"control steps: must be one of 0..{MAX_DELAY}")
+    for name in ("stiffness_scale", "damping_scale"):
+      v = getattr(self, name)
+      _check(finite(v) and v > 0, f"{where}.{name}", v, "a multiplier: must be finite and > 0")
+
+
 @dataclasses.dataclass(frozen=True)
 class ControlConfig:
   """Gradient MPC, the hybrid strategy and the shape-control benchmark (dlom_jax.control)."""
@@ -387,6 +459,7 @@ class ControlConfig:
   bench_calls: int = 20
   bench_unrolls: tuple[int, ...] = (1,)  # lax.scan unrolls of the rollout timed at batch 1
   tasks: TasksConfig = TasksConfig()
+  perturb: PerturbConfig = PerturbConfig()
 
   def validate(self) -> None:
     for s in self.strategies:
@@ -436,6 +509,7 @@ class ControlConfig:
            self.tasks.max_travel_steps, f"must not exceed control.n_steps={self.n_steps}, "
            "or some tasks could not be done within an episode")
     self.tasks.validate()
+    self.perturb.validate()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -595,6 +669,7 @@ class Config:
     self.transformers.validate()
     self.dynamics.validate()
     self.control.validate()
+    self.control.perturb.validate(self.sim.n_keypoints)
     self.ppo.validate()
     self.equilibria.validate()
     self.statics.validate()
