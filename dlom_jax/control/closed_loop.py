@@ -16,6 +16,10 @@ stalls there stalls from the optimisation alone. Both run the one loop,
 
 Hyperparameters are arrays, so ``jax.vmap(run, in_axes=...)`` maps an episode over
 tasks and hyperparameter grids in one program.
+
+Sensing noise, missing keypoints, actuation delay and a plant rod unlike the training rod
+(:mod:`dlom_jax.control.perturbations`) enter through :func:`episode_init`'s ``perturb``;
+without it the loop is the unperturbed one.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from flax import struct
 
 from dlom_jax.control.mpc import (check_horizon, init_solver_state, next_solver_state,
                                   solve_actions, warm_start)
+from dlom_jax.control.perturbations import (PerturbState, Perturbation, delay_command,
+                                            episode_key, init_perturb_state, measure, rod_model)
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
@@ -66,9 +72,15 @@ class Observation:
 
 @dataclasses.dataclass(frozen=True)
 class SimPlant:
-  """The MJX simulator as the plant; its state is a :class:`dlom_jax.sim.env.State`."""
+  """The MJX simulator as the plant; its state is a :class:`dlom_jax.sim.env.State`.
+
+  ``model``: the MJX model of its rod, when not ``env``'s (a test rod, :meth:`with_rod`);
+  ``stiffness_scale``: that rod's bending stiffness over ``env``'s.
+  """
 
   env: DLOEnv
+  model: Any = None
+  stiffness_scale: Any = None
 
   @property
   def u_max(self) -> jax.Array:
@@ -78,8 +90,26 @@ class SimPlant:
     return Observation(state.keypoints, state.ee_pose, state.wrench, state.applied_u)
 
   def step(self, state: State, u: jax.Array) -> tuple[State, Observation]:
-    state = self.env.step(state, u)
+    state = self.env.step(state, u, self.model)
     return state, self.observe(state)
+
+  def with_rod(self, stiffness_scale: jax.Array, damping_scale: jax.Array) -> "SimPlant":
+    """The same simulator with the test rod (scalars, possibly traced): see
+    :func:`dlom_jax.control.perturbations.rod_model`."""
+    return SimPlant(self.env, rod_model(self.env, stiffness_scale, damping_scale),
+                    stiffness_scale)
+
+  def start(self, state: State) -> State:
+    """A start state of ``env``'s rod at rest, as this plant's rod senses it.
+
+    At rest every hinge's bending moment k q_i balances the clamp's wrench, so the same
+    shape held by a rod k times as stiff is held by k times the wrench (the shape at a
+    given gripper pose does not depend on k). The stored start's wrench is scaled so; the
+    first step recomputes everything from the positions.
+    """
+    if self.stiffness_scale is None:
+      return state
+    return state.replace(wrench=state.wrench * self.stiffness_scale)
 
   def unstable(self, state: State) -> jax.Array:
     return state.unstable
@@ -108,6 +138,22 @@ class ModelPlant:
     state, _ = self.model.advance(self.params, state, u)
     return state, self.observe(state)
 
+  def with_rod(self, stiffness_scale: jax.Array, damping_scale: jax.Array) -> "ModelPlant":
+    """The learned model has no rod to change: refuses scales other than 1 where they are
+    concrete (traced ones cannot be read and are ignored)."""
+    for name, value in (("stiffness_scale", stiffness_scale), ("damping_scale", damping_scale)):
+      try:
+        values = np.asarray(value)
+      except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        continue
+      if (values != 1).any():
+        raise ValueError(f"{name}={values.tolist()}: the learned model as the plant has no rod "
+                         "whose stiffness or damping could change; use the simulator (SimPlant)")
+    return self
+
+  def start(self, state: tuple) -> tuple:
+    return state
+
   def unstable(self, state: tuple) -> jax.Array:
     return ~jnp.isfinite(state[0]).all()
 
@@ -124,6 +170,8 @@ class LoopCarry:
   waypoint: jax.Array  # () int32, the waypoint in use
   on_waypoint: jax.Array  # () int32, control steps spent on it
   solver: tuple  # the solvers' state (mpc.init_solver_state), one entry per optimizer
+  # The perturbations' levels, key, held keypoints and pending commands; None: unperturbed.
+  perturb: PerturbState | None = None
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
@@ -152,11 +200,25 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
                  max_horizon: int, *, history: jax.Array | None = None,
                  past_actions: jax.Array | None = None,
                  actions: jax.Array | None = None,
-                 optimizer: str | tuple[str, ...] = "sgd") -> LoopCarry:
+                 optimizer: str | tuple[str, ...] = "sgd",
+                 perturb: Perturbation | None = None,
+                 task: jax.Array | int = 0) -> LoopCarry:
   """The loop's carry at ``start`` (the plant's state). By default the rod has been at
   rest (the history repeats the current shape, no past actions) and the plan is zero.
-  ``optimizer``: the solver(s) :func:`episode_segment` will run, whose state it starts."""
+  ``optimizer``: the solver(s) :func:`episode_segment` will run, whose state it starts.
+
+  ``perturb`` (one row of levels, :mod:`dlom_jax.control.perturbations`) perturbs the
+  episode: the plant's rod becomes the test rod (a ``start`` at rest senses its wrench,
+  :meth:`SimPlant.start`), the carry's observation and history are the controller's first
+  measurement (a full view), and the draws' key is :func:`episode_key` of the levels' seed
+  and ``task`` (the task's index in its batch).
+  """
+  sensing = None
+  if perturb is not None:
+    start = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale).start(start)
   obs = plant.observe(start)
+  if perturb is not None:
+    sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task), obs)
   if history is None:
     history = jnp.repeat(obs.keypoints[None], history_length, axis=0)
   if past_actions is None:
@@ -168,7 +230,7 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
                      f"{max_horizon} steps")
   zero = jnp.zeros((), jnp.int32)
   return LoopCarry(start, obs, history, past_actions, actions, zero, zero,
-                   init_solver_state(optimizer, actions))
+                   init_solver_state(optimizer, actions), sensing)
 
 
 def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: Any,
@@ -185,6 +247,14 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   progress and save its carry between segments. ``max_tension`` > 0 turns on
   :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
   carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
+
+  A carry perturbed by :func:`episode_init` runs the plant's test rod, delays the commands
+  and measures through the perturbations: the controller (the MPC, the switching test and
+  the tension guard) reads the measurement, while ``rmse``, ``keypoints`` and ``actions``
+  stay the plant's true values. Its per-step arrays add ``measured_keypoints`` (T, K, 2),
+  ``measured_wrench`` (T, 3), the true ``wrench`` (T, 3) and ``commands`` (T, 3), the
+  commands as the controller sent them (after the tension guard); ``actions`` are those
+  the plant executed, ``delay`` steps later.
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)
@@ -195,6 +265,9 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   u_max = plant.u_max
   last = hyper.n_waypoints - 1
   target = waypoints[last]
+  if carry.perturb is not None:
+    levels = carry.perturb.levels
+    plant = plant.with_rod(levels.stiffness_scale, levels.damping_scale)
 
   def step(c: LoopCarry, _):
     goal = waypoints[c.waypoint]
@@ -205,21 +278,33 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
         optimizer_index=hyper.optimizer, state=c.solver)
     u = (actions[0] if not max_tension
          else tension_guard(actions[0], c.obs.ee_pose, c.obs.wrench, max_tension))
-    state, obs = plant.step(c.plant, u)
-    history = jnp.concatenate([c.history[1:], obs.keypoints[None]])
-    past = jnp.concatenate([c.past_actions[1:], obs.applied_u[None]])
+    p = c.perturb
+    if p is None:
+      state, obs = plant.step(c.plant, u)
+      measured = obs
+    else:
+      executed, pending = delay_command(p.pending, u, p.levels.delay)
+      state, obs = plant.step(c.plant, executed)
+      key, sub = jax.random.split(p.key)
+      measured, seen = measure(p.levels, sub, obs, p.seen)
+      p = p.replace(key=key, seen=seen, pending=pending)
+    history = jnp.concatenate([c.history[1:], measured.keypoints[None]])
+    past = jnp.concatenate([c.past_actions[1:], measured.applied_u[None]])
     timed_out = c.on_waypoint + 1 >= hyper.steps_per_waypoint
-    switch = ((shape_rmse(obs.keypoints, goal) < hyper.switch_tol) | timed_out) & (
+    switch = ((shape_rmse(measured.keypoints, goal) < hyper.switch_tol) | timed_out) & (
         c.waypoint < last)
     renew = timed_out & (c.waypoint >= last)  # the target's horizon ran out: start another
     # A new waypoint starts from a fresh sequence; otherwise warm-start the rest.
     solver = next_solver_state(optimizer, solver, actions, switch)
     actions = jnp.where(switch, jnp.zeros_like(actions), warm_start(actions))
-    nxt = LoopCarry(state, obs, history, past, actions,
+    nxt = LoopCarry(state, measured, history, past, actions,
                     jnp.where(switch, c.waypoint + 1, c.waypoint),
-                    jnp.where(switch | renew, 0, c.on_waypoint + 1), solver)
+                    jnp.where(switch | renew, 0, c.on_waypoint + 1), solver, p)
     out = {"rmse": shape_rmse(obs.keypoints, target), "keypoints": obs.keypoints,
            "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted}
+    if p is not None:
+      out.update(measured_keypoints=measured.keypoints, measured_wrench=measured.wrench,
+                 wrench=obs.wrench, commands=u)
     return nxt, out
 
   return jax.lax.scan(step, carry, None, length=n_steps)
@@ -228,13 +313,15 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
 def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
                 waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
                 max_grad_steps: int, optimizer: str | tuple[str, ...] = "sgd",
-                max_tension: float = 0.0) -> dict:
+                max_tension: float = 0.0, perturb: Perturbation | None = None) -> dict:
   """``n_steps`` control steps in the simulator from ``start`` through ``waypoints``
   (W, K, 2); the per-step arrays of :func:`episode_segment` and ``unstable``, the
-  simulator's flag at the end. The model plans with the simulator's command limits."""
+  simulator's flag at the end. The model plans with the simulator's command limits.
+  ``perturb``: one row of perturbation levels (see :func:`episode_init`)."""
   plant = SimPlant(env)
   model = model.for_plant(env.workspace)
-  carry = episode_init(plant, start, model.history, max_horizon, optimizer=optimizer)
+  carry = episode_init(plant, start, model.history, max_horizon, optimizer=optimizer,
+                       perturb=perturb)
   carry, out = episode_segment(plant, model, params, carry, waypoints, hyper, n_steps=n_steps,
                                max_grad_steps=max_grad_steps, optimizer=optimizer,
                                max_tension=max_tension)

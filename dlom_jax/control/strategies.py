@@ -20,7 +20,8 @@
 All are the same closed loop (:func:`dlom_jax.control.closed_loop.episode_segment`) under
 different :class:`Setting` rows, so :func:`episodes_program` runs any mix of strategies,
 optimizers and hyperparameter settings over a batch of tasks as one jitted program,
-vmapped over settings and over tasks through ``in_axes``. A learned policy (the PPO
+vmapped over settings and over tasks through ``in_axes``; each setting may run under its
+own perturbation levels (:mod:`dlom_jax.control.perturbations`). A learned policy (the PPO
 baseline) plugs in through :func:`run_policy_episode`, which returns the same per-step
 arrays.
 """
@@ -41,6 +42,7 @@ import numpy as np
 from dlom_jax.config import STRATEGY_NAMES, ControlConfig
 from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
                                           episode_segment, shape_rmse)
+from dlom_jax.control.perturbations import Perturbation, stack_perturbations
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
@@ -193,11 +195,14 @@ class Models:
 class EpisodesProgram:
   """Jitted closed-loop programs over S settings x B tasks, run in segments.
 
-  ``init(starts, targets, hyper) -> (carry, waypoints)`` plans each setting's waypoints
-  with its own planner; ``segment(carry, waypoints, hyper) -> (carry, out)`` advances
-  every episode by ``segment_steps`` control steps. ``starts`` is a State with a leading
-  (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`; every output
-  gains leading axes (S, B). One compiled segment serves the whole episode.
+  ``init(starts, targets, hyper, perturb=None) -> (carry, waypoints)`` plans each
+  setting's waypoints with its own planner; ``segment(carry, waypoints, hyper) -> (carry,
+  out)`` advances every episode by ``segment_steps`` control steps. ``starts`` is a State
+  with a leading (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`;
+  every output gains leading axes (S, B). One compiled segment serves the whole episode.
+  ``perturb`` (from :func:`dlom_jax.control.perturbations.stack_perturbations`, one row per
+  setting) perturbs the episodes: the levels travel in the carry, and each setting plans
+  from its own measurement of the start (see :func:`dlom_jax.control.closed_loop.episode_init`).
   """
 
   init: Callable
@@ -244,11 +249,32 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
                                           optimizer=optimizers))(starts)
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
 
-  def init(starts: State, targets: jax.Array, hyper: Hyper):
-    ways = [planning(s.planner, s.repair)(starts, targets,
+  @jax.jit
+  def start_perturbed(starts: State, perturb: Perturbation) -> LoopCarry:
+    def one(start, task, levels):
+      return episode_init(plant, start, model.history, max_horizon, optimizer=optimizers,
+                          perturb=levels, task=task)
+    n_tasks = jax.tree_util.tree_leaves(starts)[0].shape[0]
+    return jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0))(
+        starts, jnp.arange(n_tasks), perturb)
+
+  def init(starts: State, targets: jax.Array, hyper: Hyper, perturb: Perturbation | None = None):
+    if perturb is None:
+      carry = start_carry(starts)
+      seen = [starts] * n_settings
+    else:
+      rows = np.shape(perturb.keypoint_sigma)
+      if rows != (n_settings,):
+        raise ValueError(f"perturbations with leading shape {rows}: the program runs "
+                         f"{n_settings} settings, one row of levels each (stack_perturbations)")
+      carry = start_perturbed(starts, perturb)
+      # The planner starts from the wrench and shape the controller measured.
+      seen = [starts.replace(keypoints=carry.obs.keypoints[i], wrench=carry.obs.wrench[i])
+              for i in range(n_settings)]
+    ways = [planning(s.planner, s.repair)(seen[i], targets,
                                            jax.tree_util.tree_map(lambda x: x[i], hyper))
             for i, s in enumerate(settings)]
-    return start_carry(starts), jnp.stack(ways)
+    return carry, jnp.stack(ways)
 
   def segment(carry, way: jax.Array, hyper: Hyper):
     return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
@@ -281,12 +307,15 @@ def shard_tasks(tree: Any, devices: list | None) -> Any:
 def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hyper: Hyper,
                  resume: str | Path | None = None, fingerprint: str = "",
                  log: Callable[[str], None] | None = None,
-                 devices: list | None = None) -> tuple[dict, list[list[float]]]:
+                 devices: list | None = None,
+                 perturb: Perturbation | None = None) -> tuple[dict, list[list[float]]]:
   """Runs whole episodes segment by segment.
 
   Returns (numpy outputs (S, B, T, ...), the wall seconds of the segments, one list per
   invocation that ran any: each list's first includes that invocation's compile).
   ``devices`` (e.g. ``jax.local_devices()``) shards the tasks over them (:func:`shard_tasks`).
+  ``perturb``: one row of perturbation levels per setting (see :class:`EpisodesProgram`);
+  the fingerprint of a resumed run must cover it.
 
   With ``resume`` (a file path) the carry, the outputs so far, the segment times and the
   devices each invocation ran on (:func:`resume_devices`) are saved there (atomically)
@@ -299,7 +328,7 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   from dlom_jax.control.mpc import check_horizon
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
   starts, targets = shard_tasks((starts, targets), devices)
-  carry, way = program.init(starts, targets, hyper)
+  carry, way = program.init(starts, targets, hyper, perturb)
   paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
   names = [carry_key(p) for p, _ in paths]
   leaves = [x for _, x in paths]
@@ -392,6 +421,7 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
   The convenience entry for a single task: validates the target
   (:func:`dlom_jax.control.tasks.check_target`) and returns numpy per-step arrays
   (see ``run_episode``) plus ``waypoints``. Batches belong in :func:`episodes_program`.
+  ``cc.perturb``, when any of it is on, perturbs the episode.
   """
   from dlom_jax.control.tasks import check_target
 
@@ -413,7 +443,10 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
                              max_tension=cc.max_tension)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
-  out, _ = run_episodes(program, starts, target[None], stack_settings([setting]))
+  perturb = (stack_perturbations([cc.perturb], env.cfg.n_keypoints) if cc.perturb.active
+             else None)
+  out, _ = run_episodes(program, starts, target[None], stack_settings([setting]),
+                        perturb=perturb)
   out = {k: v[0, 0] for k, v in out.items()}
   if out["unstable"]:
     finite = np.isfinite(out["rmse"])

@@ -1,0 +1,193 @@
+"""Perturbations of the closed loop: realistic sensing and a plant rod unlike the training rod.
+
+The controller of :func:`dlom_jax.control.closed_loop.episode_segment` measures the plant
+through :func:`measure` and its commands reach the plant through :func:`delay_command`:
+
+* keypoint noise: Gaussian, ``keypoint_sigma`` (m) on each coordinate;
+* keypoint dropout: each keypoint is missing with probability ``dropout``, independently
+  per keypoint and control step;
+* occlusion: the contiguous run of ``occlusion_length`` keypoints from index
+  ``occlusion_start`` is missing from every measurement of the episode;
+* wrench noise and bias: Gaussian, ``wrench_sigma`` (3,), plus a constant ``wrench_bias``
+  (3,) on the measured clamp wrench [Fx, Fy, Mz] (N, N, N m), the one the tension guard
+  and the force-space planner read;
+* actuation delay: a command is executed ``delay`` control steps (0 .. :data:`MAX_DELAY`)
+  after it was computed; before the first command arrives the gripper holds still;
+* the test rod: the plant's bending stiffness and joint damping are ``stiffness_scale`` and
+  ``damping_scale`` times the training rod's (:func:`rod_model`), while the controller's
+  learned models are left as they are.
+
+A missing keypoint holds its last measured value (noise included): the controller sees a
+stale keypoint, not a gap, and its model and switching test read it as measured. The
+episode starts from one full view of the rod at rest (noise applies, dropout and occlusion
+do not), so every keypoint has a value to hold from the start. (A later step replaces the
+hold by an estimate of the shape from the sensed force.) The gripper's pose and applied
+velocity are the robot's own, and stay exact.
+
+Every level is traced (:class:`Perturbation`), so a vmap over levels sweeps them in one
+program, like the settings of :class:`dlom_jax.control.closed_loop.Hyper`. The random draws
+come from a key carried in the loop (:class:`PerturbState`), made from the level's
+``seed`` and the task's index (:func:`episode_key`): rows with the same seed see the same
+draws (common random numbers), and a run is reproducible from its seed. A level that is
+off passes the true value through unchanged, bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dlom_jax.config import PerturbConfig
+from dlom_jax.config.schema import MAX_DELAY  # control steps: the pending commands' queue
+
+
+@struct.dataclass
+class Perturbation:
+  """Traced perturbation levels of one closed loop, SI units (each field may carry a
+  leading axis for vmap; :func:`stack_perturbations` builds them from configs)."""
+
+  keypoint_sigma: jax.Array  # () m, per coordinate
+  dropout: jax.Array  # () probability that a keypoint is missing from one measurement
+  occlusion_start: jax.Array  # () int32, the first occluded keypoint
+  occlusion_length: jax.Array  # () int32, occluded keypoints (0: none)
+  wrench_sigma: jax.Array  # (3,) N, N, N m
+  wrench_bias: jax.Array  # (3,) N, N, N m
+  delay: jax.Array  # () int32 in 0..MAX_DELAY, control steps
+  stiffness_scale: jax.Array  # () the plant rod's bending stiffness / the training rod's
+  damping_scale: jax.Array  # () its joint damping / the training rod's
+  seed: jax.Array  # () int32, of the random draws
+
+
+@struct.dataclass
+class PerturbState:
+  """The perturbations' part of the loop's carry (every field may be batched)."""
+
+  levels: Perturbation
+  key: jax.Array  # (2,) uint32, the next draws' key
+  seen: jax.Array  # (K, 2) each keypoint's last measured position, held while it is missing
+  pending: jax.Array  # (MAX_DELAY, 3) commands computed but not yet executed, oldest first
+
+
+def perturbation(row: PerturbConfig, n_keypoints: int) -> Perturbation:
+  """The traced levels of one config row (no leading axis); see :func:`stack_perturbations`."""
+  return jax.tree_util.tree_map(lambda x: x[0], _stack([row], n_keypoints, ["perturbation"]))
+
+
+def stack_perturbations(rows: Sequence[PerturbConfig], n_keypoints: int) -> Perturbation:
+  """The rows (e.g. one per setting of :func:`dlom_jax.control.episodes_program`) as one
+  :class:`Perturbation` with a leading axis (S,), in SI units (the keypoint noise's mm
+  become m). Each row is validated against the rod's ``n_keypoints``; a bad one raises
+  ConfigError naming its index, field and value, e.g. ``perturbations[2].delay=3``."""
+  rows = list(rows)
+  return _stack(rows, n_keypoints, [f"perturbations[{i}]" for i in range(len(rows))])
+
+
+def _stack(rows: list, n_keypoints: int, wheres: list[str]) -> Perturbation:
+  if not rows:
+    raise ValueError("stack_perturbations: need at least one row")
+  for row, where in zip(rows, wheres):
+    if not isinstance(row, PerturbConfig):
+      raise TypeError(f"{where} is a {type(row).__name__}: pass a config.PerturbConfig")
+    row.validate(n_keypoints, where=where)
+  col = lambda name, dtype, unit=1: jnp.asarray(
+      np.asarray([getattr(r, name) for r in rows], np.float64) * unit, dtype)
+  return Perturbation(
+      keypoint_sigma=col("keypoint_sigma_mm", jnp.float32, 1e-3),
+      dropout=col("dropout", jnp.float32),
+      occlusion_start=col("occlusion_start", jnp.int32),
+      occlusion_length=col("occlusion_length", jnp.int32),
+      wrench_sigma=col("wrench_sigma", jnp.float32),
+      wrench_bias=col("wrench_bias", jnp.float32),
+      delay=col("delay", jnp.int32),
+      stiffness_scale=col("stiffness_scale", jnp.float32),
+      damping_scale=col("damping_scale", jnp.float32),
+      seed=col("seed", jnp.int32))
+
+
+def episode_key(seed: jax.Array | int, task: jax.Array | int = 0) -> jax.Array:
+  """The key of one episode's draws (2,) uint32: the seed's, folded with the task's index,
+  so the tasks of a batch draw independently and a single task (index 0) draws as the
+  first of a batch."""
+  return jax.random.fold_in(jax.random.PRNGKey(seed), task)
+
+
+def occluded(levels: Perturbation, n_keypoints: int) -> jax.Array:
+  """(K,) bool: the keypoints hidden by the occlusion, a contiguous run."""
+  index = jnp.arange(n_keypoints)
+  return (index >= levels.occlusion_start) & (index < levels.occlusion_start
+                                              + levels.occlusion_length)
+
+
+def measure(levels: Perturbation, key: jax.Array, obs: Any,
+            seen: jax.Array | None = None) -> tuple[Any, jax.Array]:
+  """The controller's measurement of the plant's true observation ``obs``
+  (:class:`dlom_jax.control.closed_loop.Observation`, keypoints (K, 2)); returns (measured
+  observation, each keypoint's last measured position (K, 2)).
+
+  ``seen`` (K, 2) holds what a missing keypoint shows; without it the rod is seen whole
+  (the episode's first view), with noise only. A level that is off leaves its part of the
+  observation bit for bit as it was.
+  """
+  k_noise, k_drop, k_wrench = jax.random.split(key, 3)
+  true = obs.keypoints
+  noisy = jnp.where(levels.keypoint_sigma > 0,
+                    true + levels.keypoint_sigma * jax.random.normal(k_noise, true.shape,
+                                                                     true.dtype), true)
+  if seen is None:
+    keypoints = noisy
+  else:
+    n = true.shape[-2]
+    missing = occluded(levels, n) | (jax.random.uniform(k_drop, (n,)) < levels.dropout)
+    keypoints = jnp.where(missing[:, None], seen, noisy)
+  wrench = obs.wrench
+  sigma = levels.wrench_sigma
+  wrench = jnp.where(sigma > 0, wrench + sigma * jax.random.normal(k_wrench, wrench.shape,
+                                                                   wrench.dtype), wrench)
+  wrench = jnp.where(levels.wrench_bias != 0, wrench + levels.wrench_bias, wrench)
+  return obs.replace(keypoints=keypoints, wrench=wrench), keypoints
+
+
+def init_perturb_state(levels: Perturbation, key: jax.Array, obs: Any) -> tuple[PerturbState,
+                                                                                   Any]:
+  """The carry's perturbation state and the controller's first measurement of ``obs``, a
+  full view (see :func:`measure`); nothing is pending yet (the gripper was at rest)."""
+  key, sub = jax.random.split(key)
+  measured, seen = measure(levels, sub, obs)
+  pending = jnp.zeros((MAX_DELAY, 3), obs.keypoints.dtype)
+  return PerturbState(levels, key, seen, pending), measured
+
+
+def delay_command(pending: jax.Array, u: jax.Array, delay: jax.Array
+                  ) -> tuple[jax.Array, jax.Array]:
+  """The command executed now and the queue after it: (executed (3,), pending
+  (MAX_DELAY, 3)).
+
+  ``pending`` holds the last MAX_DELAY commands, oldest first, and ``u`` (3,) is the one just
+  computed; ``delay`` (traced, 0..MAX_DELAY) picks which of them is executed: ``u`` itself
+  at 0, the one computed ``delay`` steps ago otherwise.
+  """
+  queue = jnp.concatenate([pending, u[None]])
+  executed = jax.lax.dynamic_index_in_dim(queue, MAX_DELAY - delay, keepdims=False)
+  return executed, queue[1:]
+
+
+def rod_model(env: Any, stiffness_scale: jax.Array, damping_scale: jax.Array,
+              model: Any = None) -> Any:
+  """The MJX model of the test rod: ``env``'s (or ``model``) with the bending stiffness and
+  joint damping of every hinge of the rod multiplied by the (scalar, possibly traced)
+  scales; the end-effector's joints and everything else stay as they are. Build it inside
+  the vmapped function, so that only these two arrays become runtime inputs (see
+  :meth:`dlom_jax.sim.DLOEnv.with_params`)."""
+  model = env.model if model is None else model
+  n = env.cfg.n_capsules
+  for name, scale in (("stiffness_scale", stiffness_scale), ("damping_scale", damping_scale)):
+    if jnp.ndim(scale) != 0:
+      raise ValueError(f"{name} of shape {jnp.shape(scale)}: expected a scalar; vmap over a "
+                       "batch of them")
+  return model.replace(
+      jnt_stiffness=model.jnt_stiffness.at[:n].multiply(stiffness_scale),
+      dof_damping=model.dof_damping.at[:n].multiply(damping_scale))

@@ -1,0 +1,373 @@
+"""The closed loop's perturbations: sensing noise, missing keypoints, wrench bias, actuation
+delay and a test rod unlike the training rod (dlom_jax.control.perturbations)."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dlom_jax import config
+from dlom_jax.config import ConfigError, PerturbConfig
+from dlom_jax.control import perturbations as pt
+from dlom_jax.control.closed_loop import ModelPlant, Observation, SimPlant, episode_init
+from dlom_jax.sim import statics
+
+PRETRAINED = Path(__file__).resolve().parent.parent / "pretrained" / "test" / "dynamics"
+MAX_TENSION = 0.5  # N: far above the test rod's clamp force, so only a biased wrench trips it
+# The rows of one perturbed program; every test reads its own.
+ROWS = {
+    "off": PerturbConfig(),
+    "noise": PerturbConfig(keypoint_sigma_mm=2.0, wrench_sigma=(1e-3, 2e-3, 1e-4)),
+    "noise_seed1": PerturbConfig(keypoint_sigma_mm=2.0, seed=1),
+    "occlusion": PerturbConfig(occlusion_start=2, occlusion_length=2),
+    "dropout": PerturbConfig(dropout=0.5),
+    "bias": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # |F| = 1 N > MAX_TENSION
+    "delay1": PerturbConfig(delay=1),
+    "delay2": PerturbConfig(delay=2),
+    "rod": PerturbConfig(stiffness_scale=2.0, damping_scale=0.5),
+}
+NAMES = list(ROWS)
+
+
+# ------------------------------------------------------------------ config and bad input
+@pytest.mark.parametrize("args,needle", [
+    (["--control.perturb.keypoint_sigma_mm=-1"], "control.perturb.keypoint_sigma_mm=-1.0: must"),
+    (["--control.perturb.dropout=1.5"], "control.perturb.dropout=1.5: a probability"),
+    (["--control.perturb.occlusion_length=6"],
+     "control.perturb.occlusion_length=6: longer than the rod's sim.n_keypoints=5"),
+    (["--control.perturb.occlusion_start=4", "--control.perturb.occlusion_length=2"],
+     "control.perturb.occlusion_start=4: with occlusion_length=2 the occlusion runs past"),
+    (["--control.perturb.occlusion_start=-1"], "control.perturb.occlusion_start=-1: must be >= 0"),
+    (["--control.perturb.wrench_sigma=0,-0.1,0"], "control.perturb.wrench_sigma=(0.0, -0.1, 0.0)"),
+    (["--control.perturb.delay=3"], "control.perturb.delay=3: control steps: must be one of 0..2"),
+    (["--control.perturb.stiffness_scale=0"], "control.perturb.stiffness_scale=0.0: a multiplier"),
+    (["--control.perturb.damping_scale=-2"], "control.perturb.damping_scale=-2.0: a multiplier"),
+])
+def test_bad_levels_are_refused_by_name(args, needle):
+  with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+    config.apply_overrides(config.get_preset("test"), args).validate()
+
+
+def test_levels_come_from_the_command_line_and_are_off_by_default():
+  cfg = config.get_preset("test")
+  assert not cfg.control.perturb.active and not PerturbConfig(seed=3).active
+  cfg = config.apply_overrides(cfg, ["--control.perturb.keypoint_sigma_mm=0.5",
+                                     "--control.perturb.wrench_bias=0.1,0,0.002",
+                                     "--control.perturb.delay=1"]).validate()
+  assert cfg.control.perturb.active and cfg.control.perturb.wrench_bias == (0.1, 0.0, 0.002)
+  assert config.from_dict(config.Config, config.to_dict(cfg)) == cfg
+  levels = pt.stack_perturbations([PerturbConfig(), cfg.control.perturb], 5)
+  assert levels.keypoint_sigma.shape == (2,) and levels.wrench_bias.shape == (2, 3)
+  np.testing.assert_allclose(levels.keypoint_sigma, [0.0, 5e-4])  # mm -> m
+  with pytest.raises(ConfigError, match=r"perturbations\[1\].delay=5"):
+    pt.stack_perturbations([PerturbConfig(), PerturbConfig(delay=5)], 5)
+  with pytest.raises(ConfigError, match=r"perturbations\[0\].occlusion_length=7: longer"):
+    pt.stack_perturbations([PerturbConfig(occlusion_length=7)], 5)
+  with pytest.raises(TypeError, match="perturbations.0. is a dict"):
+    pt.stack_perturbations([{"delay": 1}], 5)
+
+
+def test_a_learned_model_plant_refuses_a_test_rod():
+  plant = ModelPlant(None, None, (0.05, 0.05, 0.2))
+  assert plant.with_rod(jnp.asarray(1.0), 1.0) is plant
+  with pytest.raises(ValueError, match=r"stiffness_scale=2.0: the learned model as the plant"):
+    plant.with_rod(jnp.asarray(2.0), 1.0)
+
+
+# ------------------------------------------------------------------ the sensing, pure
+def _observation(k=5):
+  kp = jnp.stack([jnp.linspace(0, 0.8, k), jnp.linspace(0, 0.3, k)], axis=-1)
+  return Observation(kp, jnp.array([0.8, 0.3, 0.5]), jnp.array([0.01, -0.02, 0.003]),
+                     jnp.array([0.01, 0.0, -0.1]))
+
+
+def _measure_many(row, n=4000, seen=True):
+  """``n`` measurements of one observation under independent keys: (keypoints, wrench)."""
+  obs = _observation()
+  levels = pt.perturbation(row, 5)
+  held = jnp.full_like(obs.keypoints, -7.0) if seen else None  # a value the rod never has
+  one = lambda key: pt.measure(levels, key, obs, held)[0]
+  out = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), n))
+  return obs, np.asarray(out.keypoints), np.asarray(out.wrench)
+
+
+def test_keypoint_and_wrench_noise_have_the_requested_standard_deviation():
+  row = PerturbConfig(keypoint_sigma_mm=1.5, wrench_sigma=(1e-3, 2e-3, 5e-4))
+  obs, kp, wrench = _measure_many(row)
+  err = kp - np.asarray(obs.keypoints)
+  np.testing.assert_allclose(err.std(axis=0), 1.5e-3, rtol=0.05)  # each coordinate
+  assert abs(err.mean()) < 3e-5
+  np.testing.assert_allclose((wrench - np.asarray(obs.wrench)).std(axis=0), row.wrench_sigma,
+                             rtol=0.05)
+  # Off: the true values, bit for bit.
+  obs, kp, wrench = _measure_many(PerturbConfig(), n=8)
+  assert (kp == np.asarray(obs.keypoints)).all() and (wrench == np.asarray(obs.wrench)).all()
+
+
+def test_occlusion_hides_exactly_the_requested_contiguous_run():
+  for start, length in ((0, 1), (1, 3), (3, 2), (0, 5), (2, 0)):
+    obs, kp, _ = _measure_many(PerturbConfig(occlusion_start=start, occlusion_length=length),
+                               n=16)
+    held = (kp == -7.0).all(axis=-1)  # (n, K)
+    want = np.zeros(5, bool)
+    want[start:start + length] = True
+    assert (held == want).all(), (start, length, held[0])
+    assert (kp[:, ~want] == np.asarray(obs.keypoints)[~want]).all()
+  # The episode's first view shows the whole rod, so every keypoint has a value to hold.
+  _, kp, _ = _measure_many(PerturbConfig(occlusion_start=1, occlusion_length=3), n=4, seen=False)
+  assert (kp != -7.0).all()
+
+
+def test_dropout_misses_keypoints_at_the_requested_rate_and_holds_them():
+  for p in (0.1, 0.5):
+    obs, kp, _ = _measure_many(PerturbConfig(dropout=p))
+    missing = (kp == -7.0).all(axis=-1)
+    seen = (kp == np.asarray(obs.keypoints)).all(axis=-1)
+    assert (missing ^ seen).all()  # a keypoint is either measured or held
+    # 20,000 Bernoulli draws: the rate's standard error is at most 0.0036.
+    assert abs(missing.mean() - p) < 0.015, (p, missing.mean())
+    assert abs(missing.mean(axis=0) - p).max() < 0.04  # every keypoint alike
+    # Independent per keypoint: no correlation between neighbours.
+    assert abs(np.corrcoef(missing[:, 1], missing[:, 2])[0, 1]) < 0.05
+
+
+def test_wrench_bias_shifts_the_measured_wrench_by_exactly_the_bias():
+  row = PerturbConfig(wrench_bias=(0.25, -0.5, 0.125))
+  obs, kp, wrench = _measure_many(row, n=4)
+  np.testing.assert_array_equal(wrench, np.broadcast_to(
+      np.asarray(obs.wrench) + np.float32(row.wrench_bias), wrench.shape))
+  np.testing.assert_array_equal(kp, np.broadcast_to(obs.keypoints, kp.shape))
+
+
+def test_delay_executes_each_command_the_given_steps_later():
+  commands = jnp.arange(1.0, 8.0)[:, None] * jnp.array([1.0, -1.0, 0.5])  # (7, 3), distinct
+
+  def executed(delay):
+    def step(pending, u):
+      done, pending = pt.delay_command(pending, u, delay)
+      return pending, done
+    return jax.lax.scan(step, jnp.zeros((pt.MAX_DELAY, 3)), commands)[1]
+
+  run = jax.jit(executed)
+  for d in range(pt.MAX_DELAY + 1):
+    got = np.asarray(run(jnp.asarray(d)))
+    np.testing.assert_array_equal(got[:d], 0.0)  # nothing arrives before the first command
+    np.testing.assert_array_equal(got[d:], np.asarray(commands)[:len(commands) - d])
+
+
+# ------------------------------------------------------------------ in the closed loop
+@pytest.fixture(scope="module")
+def tasks(env, jit_reset, jit_rollout):
+  """Two tasks from the reset arc, to where known actions take the rod; the second pulls
+  the gripper away from the clamp."""
+  start = jit_reset()
+  moves = [jnp.array([-0.03, 0.02, 0.1]), jnp.array([0.0, 0.04, 0.2])]
+  targets = jnp.stack([jit_rollout(start, jnp.tile(u, (4, 1)))[0].keypoints for u in moves])
+  starts = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), start)
+  return start, starts, targets
+
+
+@pytest.fixture(scope="module")
+def episodes(env, tasks, test_cfg):
+  """The committed tiny EA-PE-GAT's position-only MPC on the tasks under every row of ROWS
+  (one perturbed program), and the same settings in the unperturbed program."""
+  from dlom_jax.control import (Models, episodes_program, run_episodes, stack_settings,
+                                strategy_setting)
+  from dlom_jax.data.dataset import FieldStats
+  from dlom_jax.models import dynamics, representation
+  k = test_cfg.sim.n_keypoints
+  model, params = dynamics.load_model(PRETRAINED / "ea_pe_gat")
+  kp = FieldStats(np.zeros((k, 2), np.float32) + 0.1, np.ones((k, 2), np.float32) * 0.2)
+  wr = FieldStats(np.zeros(3, np.float32), np.array([0.01, 0.01, 0.005], np.float32))
+  nets = []
+  for name in ("p2ft", "f2pt"):  # the planner's maps (unused with one waypoint)
+    m = representation.build(name, test_cfg.transformers, kp, wr)
+    nets += [m, m.init(jax.random.PRNGKey(1))]
+  models = Models(model, params, *nets)
+  _, starts, targets = tasks
+  settings = [strategy_setting("p_mpc_short", test_cfg.control)] * len(ROWS)
+  hyper = stack_settings(settings)
+  build = lambda: episodes_program(env, models, settings, n_steps=6, max_tension=MAX_TENSION)
+  plain, _ = run_episodes(build(), starts, targets, hyper)
+  program = build()
+  levels = pt.stack_perturbations(list(ROWS.values()), k)
+  out, _ = run_episodes(program, starts, targets, hyper, perturb=levels)
+  rerun = lambda: run_episodes(program, starts, targets, hyper, perturb=levels)[0]
+  return {"plain": plain, "out": out, "rerun": rerun, "program": program, "hyper": hyper,
+          "levels": levels}
+
+
+def row(out, name):
+  return {k: v[NAMES.index(name)] for k, v in out.items()}
+
+
+def test_with_every_level_off_the_episode_is_the_unperturbed_one(episodes):
+  off, plain = row(episodes["out"], "off"), episodes["plain"]
+  for key in plain:
+    np.testing.assert_array_equal(off[key], plain[key][0], err_msg=key)  # bit for bit
+  np.testing.assert_array_equal(off["measured_keypoints"], off["keypoints"])
+  np.testing.assert_array_equal(off["measured_wrench"], off["wrench"])
+  # Executed as sent, up to the workspace projection's rounding.
+  np.testing.assert_allclose(off["commands"], plain["actions"][0], atol=1e-6)
+  assert not episodes["out"]["unstable"].any()
+  # The perturbed rows do change the episodes.
+  for name in ("noise", "occlusion", "dropout", "delay1", "rod"):
+    assert not np.array_equal(row(episodes["out"], name)["rmse"], off["rmse"]), name
+
+
+def test_the_loop_measures_through_the_noise_reproducibly(episodes):
+  out = episodes["out"]
+  err = {n: row(out, n)["measured_keypoints"] - row(out, n)["keypoints"] for n in
+         ("noise", "noise_seed1")}
+  # 120 draws per row: the estimate of sigma is within 30% at 4 standard errors.
+  for n, e in err.items():
+    assert abs(e.std() - 2e-3) < 6e-4, (n, e.std())
+  w = row(out, "noise")
+  np.testing.assert_allclose((w["measured_wrench"] - w["wrench"]).std(axis=(0, 1)),
+                             (1e-3, 2e-3, 1e-4), rtol=0.5)
+  # Each task and each seed draws its own noise; the same seed draws it again.
+  assert not np.allclose(err["noise"][0], err["noise"][1])
+  assert not np.allclose(err["noise"][0] / 2e-3, err["noise_seed1"][0] / 2e-3)
+  again = episodes["rerun"]()
+  for key in out:
+    np.testing.assert_array_equal(again[key], out[key], err_msg=key)
+
+
+def test_the_loop_holds_occluded_and_dropped_keypoints(episodes, tasks):
+  start = np.asarray(tasks[0].keypoints)
+  occ = row(episodes["out"], "occlusion")
+  run = np.zeros(5, bool)
+  run[2:4] = True
+  # The occluded run shows its first view, the start's true shape, all episode long.
+  np.testing.assert_array_equal(occ["measured_keypoints"][:, :, run],
+                                np.broadcast_to(start[run], (2, 6, 2, 2)))
+  np.testing.assert_array_equal(occ["measured_keypoints"][:, :, ~run], occ["keypoints"][:, :, ~run])
+  assert (np.abs(occ["keypoints"][:, -1, run] - start[run]) > 1e-3).any()  # the rod moved
+  drop = row(episodes["out"], "dropout")
+  measured, true = drop["measured_keypoints"], drop["keypoints"]
+  before = np.concatenate([np.broadcast_to(start, (2, 1, 5, 2)), measured[:, :-1]], axis=1)
+  seen = (measured == true).all(-1)
+  held = (measured == before).all(-1)
+  assert (seen | held).all()  # each keypoint is measured or holds its last measurement
+  moving = (np.abs(true - before) > 1e-6).any(-1)
+  assert (held & moving).any() and (seen & moving).any()
+
+
+def test_the_loop_and_its_tension_guard_read_the_biased_wrench(episodes, tasks, test_cfg):
+  bias = row(episodes["out"], "bias")
+  np.testing.assert_array_equal(bias["measured_wrench"],
+                                bias["wrench"] + np.float32(ROWS["bias"].wrench_bias))
+  np.testing.assert_array_equal(bias["measured_keypoints"], bias["keypoints"])
+  # The biased force reads 1 N: the guard stops every command's pull away from the clamp.
+  def outward(r):
+    start = np.asarray(tasks[0].ee_pose)[:2]
+    poses = start + test_cfg.sim.control_dt * np.cumsum(r["actions"][..., :2], axis=-2)
+    before = np.concatenate([np.broadcast_to(start, (2, 1, 2)), poses[:, :-1]], axis=1)
+    radial = before / np.linalg.norm(before, axis=-1, keepdims=True)
+    return np.sum(r["commands"][..., :2] * radial, axis=-1)
+  assert outward(bias).max() < 1e-6
+  assert outward(row(episodes["out"], "off"))[1].max() > 1e-3  # unbiased, it pulls
+
+
+def test_the_loop_executes_each_command_delay_steps_later(episodes):
+  for d in (1, 2):
+    r = row(episodes["out"], f"delay{d}")
+    np.testing.assert_array_equal(r["actions"][:, :d], 0.0)
+    np.testing.assert_allclose(r["actions"][:, d:], r["commands"][:, :-d], atol=1e-6)
+    assert not np.allclose(r["actions"], r["commands"], atol=1e-5)  # shifted, not as sent
+  off = row(episodes["out"], "off")
+  np.testing.assert_allclose(off["actions"], off["commands"], atol=1e-6)
+
+
+def test_a_wrong_number_of_rows_is_refused(episodes, tasks):
+  _, starts, targets = tasks
+  with pytest.raises(ValueError, match=r"leading shape \(2,\): the program runs 9 settings"):
+    episodes["program"].init(starts, targets, episodes["hyper"],
+                             pt.stack_perturbations([PerturbConfig()] * 2, 5))
+
+
+# ------------------------------------------------------------------ the test rod
+@pytest.fixture(scope="module")
+def rods(env):
+  """The loop's plant with each row's test rod, stepped through commands (R, T, 3) from
+  one start: per-step true keypoints (R, T, K, 2) and wrenches (R, T, 3)."""
+  plant = SimPlant(env)
+
+  def run(levels, start, commands):
+    rod = plant.with_rod(levels.stiffness_scale, levels.damping_scale)
+
+    def step(state, u):
+      state, obs = rod.step(state, u)
+      return state, (obs.keypoints, obs.wrench)
+    return jax.lax.scan(step, rod.start(start), commands)[1]
+
+  return jax.jit(jax.vmap(run, in_axes=(0, None, 0)))
+
+
+N_ROD_STEPS = 60
+MOVE = jnp.array([0.0, 0.04, 0.2])
+
+
+def _move_then_hold(n_move=4):
+  u = jnp.concatenate([jnp.tile(MOVE, (n_move, 1)), jnp.zeros((N_ROD_STEPS - n_move, 3))])
+  return jnp.stack([u] * 3)
+
+
+def test_stiffness_scale_changes_the_rod_as_the_static_map_says(rods, jit_reset, test_cfg):
+  """At rest every hinge carries k q_i = -Mz + x_i Fy - y_i Fx: at one gripper pose a rod s
+  times as stiff settles to the same shape, held by s times the wrench, and the static map
+  gives that shape's turning from the wrench with stiffness s k, not k."""
+  scales = np.array([0.5, 1.0, 2.0])
+  sim, k = test_cfg.sim, test_cfg.sim.bending_stiffness
+  # Damped near critically for each stiffness, so that 5.6 s of holding settle the rod.
+  crit = 2 * np.sqrt(scales * k * sim.armature) / sim.joint_damping
+  levels = pt.stack_perturbations([PerturbConfig(stiffness_scale=float(s), damping_scale=float(c))
+                                   for s, c in zip(scales, crit)], 5)
+  kp, wrench = map(np.asarray, rods(levels, jit_reset(), _move_then_hold()))
+  assert np.abs(kp[:, -1] - kp[:, -2]).max() < 1e-5  # at rest
+  shape, held = kp[:, -1].astype(np.float64), wrench[:, -1].astype(np.float64)
+  np.testing.assert_allclose(shape, np.broadcast_to(shape[1], shape.shape), atol=5e-5)
+  np.testing.assert_allclose(held, scales[:, None] * held[1], rtol=1e-2)
+  # The test preset's 5 keypoints are the 4 capsules' ends: the hinges and their angles.
+  chords = np.diff(shape, axis=1)
+  headings = np.arctan2(chords[..., 1], chords[..., 0])
+  q = np.diff(headings, prepend=0.0, axis=-1)
+  for s, x, w, h, qi in zip(scales, shape, held, headings, q):
+    moment = -w[2] + x[:-1, 0] * w[1] - x[:-1, 1] * w[0]
+    np.testing.assert_allclose(s * k * qi, moment, atol=0.02 * np.abs(moment).max())
+    turning = np.asarray(statics.static_chain(sim, w, s * k).headings)
+    assert np.abs(turning - h).max() < 0.06, s
+    if s != 1:
+      assert np.abs(np.asarray(statics.static_chain(sim, w, k).headings) - h).max() > 0.5, s
+
+
+def test_damping_scale_scales_the_viscous_wrench(rods, jit_reset):
+  """While the gripper drags the rod the clamp carries the hinges' damping torques, which
+  dwarf their bending moments on the test preset's rod (damping / stiffness = 40 s): the
+  wrench during the move scales with the damping."""
+  scales = np.array([0.5, 1.0, 2.0])
+  levels = pt.stack_perturbations([PerturbConfig(damping_scale=float(c)) for c in scales], 5)
+  wrench = np.asarray(rods(levels, jit_reset(), _move_then_hold())[1])[:, :4]  # moving
+  np.testing.assert_allclose(wrench, scales[:, None, None] * wrench[1], rtol=0.12)
+
+
+def test_the_loops_plant_is_the_rows_test_rod(episodes, rods, tasks, env):
+  """The loop's first six steps, replayed in the test rod of each row: the same shapes."""
+  names = ["off", "rod", "bias"]  # no delay: the commands are executed as sent
+  idx = [NAMES.index(n) for n in names]
+  start = tasks[0]
+  levels = jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], episodes["levels"])
+  out = episodes["out"]
+  for b in range(2):
+    commands = np.zeros((3, N_ROD_STEPS, 3), np.float32)
+    commands[:, :6] = out["commands"][idx, b]
+    kp, wrench = map(np.asarray, rods(levels, start, jnp.asarray(commands)))
+    np.testing.assert_allclose(kp[:, :6], out["keypoints"][idx, b], atol=1e-6)
+    np.testing.assert_allclose(wrench[:, :6], out["wrench"][idx, b], atol=1e-6)
+  # The start's measured wrench is the stiffer rod's: twice the training rod's.
+  stiffer = jax.tree_util.tree_map(lambda x: x[NAMES.index("rod")], episodes["levels"])
+  carry = episode_init(SimPlant(env), start, 3, 3, perturb=stiffer)
+  np.testing.assert_allclose(carry.obs.wrench, 2 * np.asarray(start.wrench), rtol=1e-6)
