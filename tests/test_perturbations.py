@@ -222,15 +222,15 @@ def test_the_loop_measures_through_the_noise_reproducibly(episodes):
   out = episodes["out"]
   err = {n: row(out, n)["measured_keypoints"] - row(out, n)["keypoints"] for n in
          ("noise", "noise_seed1")}
+  # Each task and each seed draws its own noise; the same seed draws it again.
+  assert not np.allclose(err["noise"][0], err["noise"][1], atol=1e-4)
+  assert not np.allclose(err["noise"], err["noise_seed1"], atol=1e-4)
   # 120 draws per row: the estimate of sigma is within 30% at 4 standard errors.
   for n, e in err.items():
     assert abs(e.std() - 2e-3) < 6e-4, (n, e.std())
   w = row(out, "noise")
-  np.testing.assert_allclose((w["measured_wrench"] - w["wrench"]).std(axis=(0, 1)),
-                             (1e-3, 2e-3, 1e-4), rtol=0.5)
-  # Each task and each seed draws its own noise; the same seed draws it again.
-  assert not np.allclose(err["noise"][0], err["noise"][1])
-  assert not np.allclose(err["noise"][0] / 2e-3, err["noise_seed1"][0] / 2e-3)
+  ratio = (w["measured_wrench"] - w["wrench"]).std(axis=(0, 1)) / ROWS["noise"].wrench_sigma
+  assert ((0.4 < ratio) & (ratio < 2.0)).all(), ratio  # 12 draws each
   again = episodes["rerun"]()
   for key in out:
     np.testing.assert_array_equal(again[key], out[key], err_msg=key)
