@@ -29,6 +29,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
+from dlom_jax.control.perturbations import stack_perturbations
 from dlom_jax.control.strategies import (Models, RepresentationPair, Setting, episodes_program,
                                          resume_devices, run_episodes, stack_settings,
                                          strategy_settings)
@@ -143,7 +144,8 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   from there when started again (a run may be cut short by a time limit), and a run
   that finished is read back rather than run again; the caller deletes the file once the
   results are written. The tasks are sharded over ``devices`` (default: all local
-  devices) when their count divides by it.
+  devices) when their count divides by it. ``control.perturb``, when any of it is on,
+  perturbs every setting's episodes alike.
   """
   cc = cfg.control
   devices = jax.local_devices() if devices is None else list(devices)
@@ -153,12 +155,15 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
+  perturb = (stack_perturbations([cc.perturb] * len(settings), cfg.sim.n_keypoints)
+             if cc.perturb.active else None)
   fingerprint = _fingerprint(settings, suite, cfg, models)
   resumed = resume is not None and resume.exists()
   t0 = time.perf_counter()
   out, invocations = run_episodes(program, starts, targets, hyper, resume=resume,
                                   fingerprint=fingerprint,
-                                  log=lambda msg: print(msg, flush=True), devices=devices)
+                                  log=lambda msg: print(msg, flush=True), devices=devices,
+                                  perturb=perturb)
   t1 = time.perf_counter()
   if out["unstable"].any():  # failures of that episode, not of the benchmark
     bad = [(settings[s].label, int(b)) for s, b in np.argwhere(out["unstable"])]
@@ -230,6 +235,8 @@ def _fingerprint(settings, suite, cfg, models) -> str:
   # The guard joins only when on, so files from before it still resume.
   h.update(json.dumps([cc.n_steps, cc.segment_steps]
                       + ([cc.max_tension] if cc.max_tension else [])).encode())
+  if cc.perturb.active:  # likewise
+    h.update(config_lib.to_json(cc.perturb).encode())
   for f in tasks_lib.ARRAYS:
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
@@ -268,7 +275,7 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     raise ValueError("nothing to merge")
   first = parts[0]
   for p in parts[1:]:
-    for key in ("preset", "success_hold_steps", "max_tension"):
+    for key in ("preset", "success_hold_steps", "max_tension", "perturb"):
       if p.get(key) != first.get(key):
         raise ValueError(f"parts differ in {key}: {first.get(key)!r} and {p.get(key)!r}")
   sizes: dict[str, tuple] = {}
@@ -298,6 +305,8 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     renames.append(rename)
   merged = {k: first[k] for k in ("preset", "definitions", "success_hold_steps", "max_tension",
                                   "models", "control_period_ms")}
+  if "perturb" in first:
+    merged["perturb"] = first["perturb"]
   merged["provenance"] = {"merged": True, "parts": [p["provenance"] for p in parts]}
   merged["solvers"] = sorted({s for p in parts for s in p.get("solvers", [])})
   merged["settings"] = settings
@@ -487,6 +496,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
              "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,
              "max_tension": cfg.control.max_tension,
+             **({"perturb": config_lib.to_dict(cfg.control.perturb)}
+                if cfg.control.perturb.active else {}),
              "settings": {s.label: vars(s) for s in settings},
              "models": {"transformers": display_path(transformers_dir or t_dir),
                         "dynamics": display_path(dynamics_dir or d_dir),

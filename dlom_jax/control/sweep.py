@@ -92,7 +92,9 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
                            r["summary"]["all"]["final_rmse_mm_mean"] or float("inf")))
   results = {"provenance": provenance(), "preset": cfg.name, "suite": cfg.control.sweep_suite,
              "optimizer": cfg.control.optimizer, "n_tasks": len(suite),
-             "n_settings": len(settings), "timing": timing, "rows": rows}
+             "n_settings": len(settings), "timing": timing, "rows": rows,
+             **({"perturb": config_lib.to_dict(cfg.control.perturb)}
+                if cfg.control.perturb.active else {})}
   write_json(workdir / "sweep_mpc.json", results)
   atomic_write_text(workdir / "sweep_mpc.md", markdown(rows))
   plot(rows, workdir / "sweep_mpc.png")
