@@ -371,3 +371,39 @@ def test_the_loops_plant_is_the_rows_test_rod(episodes, rods, tasks, env):
   stiffer = jax.tree_util.tree_map(lambda x: x[NAMES.index("rod")], episodes["levels"])
   carry = episode_init(SimPlant(env), start, 3, 3, perturb=stiffer)
   np.testing.assert_allclose(carry.obs.wrench, 2 * np.asarray(start.wrench), rtol=1e-6)
+
+
+# ------------------------------------------------------------------ the benchmark's wiring
+def test_the_benchmark_perturbs_its_episodes_only_when_a_level_is_on(monkeypatch, test_cfg):
+  from types import SimpleNamespace
+  from dlom_jax.control import benchmark, tasks as tasks_lib
+  from dlom_jax.control.strategies import strategy_setting
+
+  class Suite:  # one task of zeros: what run_settings and its fingerprint read
+    target_keypoints = np.zeros((1, 5, 2), np.float32)
+    start_states = staticmethod(lambda env: None)
+    __len__ = lambda self: 1
+    def __getattr__(self, name):
+      assert name in tasks_lib.ARRAYS, name
+      return np.zeros(1)
+
+  calls = []
+  def fake_run(program, starts, targets, hyper, resume=None, fingerprint="", log=None,
+               devices=None, perturb=None):
+    calls.append((fingerprint, perturb))
+    return {"unstable": np.zeros((2, 1), bool)}, [[1.0]]
+  monkeypatch.setattr(benchmark, "episodes_program", lambda *a, **k: SimpleNamespace(
+      segment_steps=3))
+  monkeypatch.setattr(benchmark, "run_episodes", fake_run)
+  settings = [strategy_setting(n, test_cfg.control) for n in ("hybrid", "p_mpc")]
+  models = SimpleNamespace(dynamics_params={"w": np.ones(2)})
+  with_perturb = lambda **kw: dataclasses.replace(test_cfg, control=dataclasses.replace(
+      test_cfg.control, perturb=PerturbConfig(**kw)))
+  for cfg in (test_cfg, with_perturb(seed=4), with_perturb(delay=1)):
+    benchmark.run_settings(None, models, settings, Suite(), cfg, devices=[None])
+  (off, none), (seed_only, none2), (on, rows) = calls
+  assert none is None and none2 is None and off == seed_only  # off: today's run and resume
+  assert on != off and rows.delay.tolist() == [1, 1]  # one row per setting
+  with pytest.raises(ValueError, match="parts differ in perturb"):
+    benchmark.merge_results([{"preset": "paper"}, {"preset": "paper",
+                                                   "perturb": config.to_dict(ROWS["bias"])}])
