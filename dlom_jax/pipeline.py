@@ -81,7 +81,13 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
   record = {"config": resolved, "done": {}}
   if record_path.exists():
     record = json.loads(record_path.read_text())
-    if record["config"] != resolved:
+    try:  # a record from before a field was added holds its default: the same run
+      recorded = json.loads(config_lib.to_json(config_lib.from_dict(config_lib.Config,
+                                                                    record["config"])))
+    except config_lib.ConfigError as e:
+      raise StageError(f"{workdir} holds a run of a config this version cannot read ({e}); "
+                       "use another --workdir or delete it") from None
+    if recorded != resolved:
       raise StageError(f"{workdir} holds a run of a different config; use another --workdir "
                        "or delete it")
   cli.write_config(cfg, workdir)

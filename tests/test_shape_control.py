@@ -243,3 +243,23 @@ def test_runs_of_other_strategies_merge_into_one_table():
     merge_results([part(["hybrid"]), part(["hybrid"])])
   with pytest.raises(ValueError, match="different paper suites"):
     merge_results([part(["hybrid"]), part(["p_mpc"], n_paper=11)])
+
+
+def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):
+  from dlom_jax import pipeline
+  from dlom_jax.config import get_preset, to_dict
+
+  cfg = get_preset("test")
+  old = to_dict(cfg)
+  del old["control"]["perturb"]  # a field added after the run was recorded: its default
+  (tmp_path / "stages.json").write_text(json.dumps({"config": old, "done": {}}))
+  record = pipeline.reproduce(cfg, tmp_path, stages=("report",), progress=False)
+  assert "report" in record["done"]
+  old["control"]["n_steps"] += 1  # another config is still refused
+  (tmp_path / "stages.json").write_text(json.dumps({"config": old, "done": {}}))
+  with pytest.raises(pipeline.StageError, match="different config"):
+    pipeline.reproduce(cfg, tmp_path, stages=("report",), progress=False)
+  old["control"]["no_such_field"] = 1
+  (tmp_path / "stages.json").write_text(json.dumps({"config": old, "done": {}}))
+  with pytest.raises(pipeline.StageError, match="cannot read"):
+    pipeline.reproduce(cfg, tmp_path, stages=("report",), progress=False)
