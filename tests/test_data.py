@@ -15,7 +15,7 @@ from dlom_jax.config import ConfigError
 from dlom_jax.data import (DatasetError, DatasetWriter, collect, load_dataset,
                            sample_destination)
 from dlom_jax.data.coverage import self_intersects, turning_angle
-from dlom_jax.sim import DLOEnv, workspace_radius
+from dlom_jax.sim import workspace_radius
 
 # Sharded against unsharded collection: positions (m) and velocities, and the wrench
 # relative to its largest value per component.

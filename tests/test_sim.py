@@ -31,7 +31,6 @@ def test_mjx_matches_c_mujoco(env, jit_reset, jit_rollout):
   actions = drift + 0.5 * np.asarray(random_actions(cfg, jax.random.PRNGKey(0), (10,)), np.float64)
   _, traj = jit_rollout(s0, jnp.asarray(actions, jnp.float32))
 
-  pose0 = np.asarray(s0.ee_pose, np.float64)[None]
   controls = reference.servo_controls(cfg, actions[None])
   state0 = reference.initial_state(env.mj_model, np.asarray(s0.data.qpos)[None])
   states, _ = reference.rollout(env.mj_model, state0, controls, nthread=1)
