@@ -23,6 +23,7 @@ ROWS = {
     "noise": PerturbConfig(keypoint_sigma_mm=2.0, wrench_sigma=(1e-3, 2e-3, 1e-4)),
     "noise_seed1": PerturbConfig(keypoint_sigma_mm=2.0, seed=1),
     "occlusion": PerturbConfig(occlusion_start=2, occlusion_length=2),
+    "occlusion_force": PerturbConfig(occlusion_start=2, occlusion_length=2, estimate="force"),
     "dropout": PerturbConfig(dropout=0.5),
     "bias": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # |F| = 1 N > MAX_TENSION
     "delay1": PerturbConfig(delay=1),
@@ -45,6 +46,7 @@ NAMES = list(ROWS)
     (["--control.perturb.delay=3"], "control.perturb.delay=3: control steps: must be one of 0..2"),
     (["--control.perturb.stiffness_scale=0"], "control.perturb.stiffness_scale=0.0: a multiplier"),
     (["--control.perturb.damping_scale=-2"], "control.perturb.damping_scale=-2.0: a multiplier"),
+    (["--control.perturb.estimate=guess"], "control.perturb.estimate='guess': choose one of"),
 ])
 def test_bad_levels_are_refused_by_name(args, needle):
   with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
@@ -158,6 +160,42 @@ def test_delay_executes_each_command_the_given_steps_later():
     np.testing.assert_array_equal(got[d:], np.asarray(commands)[:len(commands) - d])
 
 
+def test_missing_keypoints_are_filled_from_the_visible_ones_and_from_the_force():
+  sim = config.get_preset("test").sim
+  wrench = jnp.array([0.0, 1e-3, 2e-4])  # a bent rod at rest
+  true = statics.keypoints_from_wrench(sim, wrench)
+  obs = Observation(true, jnp.zeros(3), wrench, jnp.zeros(3))
+  static = lambda w: statics.keypoints_from_wrench(sim, w)
+  stale = jnp.full_like(true, -7.0)
+  tail = PerturbConfig(occlusion_start=3, occlusion_length=2)  # the grasped end's two
+  fills = {e: pt.measure(pt.perturbation(dataclasses.replace(tail, estimate=e), 5),
+                         jax.random.PRNGKey(0), obs, stale, static)[0].keypoints
+           for e in config.schema.ESTIMATES}
+  np.testing.assert_array_equal(fills["hold"][3:], stale[3:])
+  # Vision alone holds the last visible keypoint past it; the force knows the bent tail.
+  np.testing.assert_array_equal(fills["interpolate"][3:], jnp.stack([true[2]] * 2))
+  np.testing.assert_allclose(fills["force"], true, atol=1e-6)
+  for e in fills:  # the visible keypoints stay as measured
+    np.testing.assert_array_equal(fills[e][:3], true[:3])
+  # Between visible neighbours the residual is interpolated along the rod: on a straight,
+  # evenly spaced line, interpolation alone is exact; an offset reference is corrected.
+  line = jnp.stack([jnp.linspace(0, 0.8, 5), jnp.linspace(0, 0.4, 5)], axis=-1)
+  missing = jnp.array([False, True, True, False, False])
+  np.testing.assert_allclose(pt.fill_missing(line, missing), line, atol=1e-7)
+  np.testing.assert_allclose(pt.fill_missing(line, missing, line + 0.01), line, atol=1e-7)
+  np.testing.assert_allclose(pt.fill_missing(line, jnp.ones(5, bool), line + 0.01), line + 0.01)
+  # A wrench bias moves the force estimate: the fill trusts the sensor it is given.
+  biased = pt.measure(pt.perturbation(dataclasses.replace(tail, estimate="force",
+                                                          wrench_bias=(0.0, 5e-4, 0.0)), 5),
+                      jax.random.PRNGKey(0), obs, stale, static)[0].keypoints
+  assert np.abs(np.asarray(biased[3:] - true[3:])).max() > 1e-3
+  # The learned model as the plant senses no wrench: no shape from force there.
+  plant = ModelPlant(None, None, (0.05, 0.05, 0.2))
+  with pytest.raises(ValueError, match="estimate='force': this plant senses no wrench"):
+    episode_init(plant, (true[None], jnp.zeros((0, 3)), jnp.zeros(3)), 1, 4,
+                 perturb=pt.perturbation(dataclasses.replace(tail, estimate="force"), 5))
+
+
 # ------------------------------------------------------------------ in the closed loop
 @pytest.fixture(scope="module")
 def tasks(env, jit_reset, jit_rollout):
@@ -254,6 +292,20 @@ def test_the_loop_holds_occluded_and_dropped_keypoints(episodes, tasks):
   assert (seen | held).all()  # each keypoint is measured or holds its last measurement
   moving = (np.abs(true - before) > 1e-6).any(-1)
   assert (held & moving).any() and (seen & moving).any()
+
+
+def test_the_loop_fills_occluded_keypoints_from_the_measured_wrench(episodes, test_cfg):
+  run = np.zeros(5, bool)
+  run[2:4] = True
+  r = row(episodes["out"], "occlusion_force")
+  np.testing.assert_array_equal(r["measured_keypoints"][:, :, ~run], r["keypoints"][:, :, ~run])
+  static = statics.keypoints_from_wrench(test_cfg.sim, jnp.asarray(r["measured_wrench"]))
+  want = jax.vmap(jax.vmap(lambda kp, ref: pt.fill_missing(kp, jnp.asarray(run), ref)))(
+      jnp.asarray(r["measured_keypoints"]), static)
+  np.testing.assert_allclose(r["measured_keypoints"], want, atol=1e-6)
+  # Not the held first view: the estimate follows the sensed wrench as the rod moves.
+  held = row(episodes["out"], "occlusion")["measured_keypoints"]
+  assert np.abs(r["measured_keypoints"][:, 1:, run] - held[:, 1:, run]).max() > 1e-3
 
 
 def test_the_loop_and_its_tension_guard_read_the_biased_wrench(episodes, tasks, test_cfg):

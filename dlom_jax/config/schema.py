@@ -338,6 +338,9 @@ class TasksConfig:
 
 # dlom_jax.control.perturbations.MAX_DELAY (kept here so that the config imports no JAX code).
 MAX_DELAY = 2
+# How the controller fills a missing keypoint (control.perturb.estimate); see
+# dlom_jax.control.perturbations.fill_missing.
+ESTIMATES = ("hold", "interpolate", "force")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -369,6 +372,12 @@ class PerturbConfig:
   stiffness_scale: float = 1.0
   damping_scale: float = 1.0
   seed: int = 0  # the noise and dropout draws; each task folds in its index
+  # What the controller sees where a keypoint is missing: "hold", its last measured value;
+  # "interpolate", the visible keypoints alone (linear along the rod between the nearest
+  # visible ones, the last one held past the end); "force", the static shape at the
+  # measured wrench (the training rod's exact static map) moved to agree with the visible
+  # keypoints: shape from force and partial vision.
+  estimate: str = "hold"
 
   @property
   def active(self) -> bool:
@@ -405,6 +414,8 @@ class PerturbConfig:
     for name in ("stiffness_scale", "damping_scale"):
       v = getattr(self, name)
       _check(finite(v) and v > 0, f"{where}.{name}", v, "a multiplier: must be finite and > 0")
+    _check(self.estimate in ESTIMATES, f"{where}.estimate", self.estimate,
+           f"choose one of {ESTIMATES}")
 
 
 @dataclasses.dataclass(frozen=True)

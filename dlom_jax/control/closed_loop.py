@@ -34,10 +34,11 @@ from flax import struct
 
 from dlom_jax.control.mpc import (check_horizon, init_solver_state, next_solver_state,
                                   solve_actions, warm_start)
-from dlom_jax.control.perturbations import (PerturbState, Perturbation, delay_command,
-                                            episode_key, init_perturb_state, measure, rod_model)
+from dlom_jax.control.perturbations import (PerturbState, Perturbation, check_estimate,
+                                            delay_command, episode_key, init_perturb_state,
+                                            measure, rod_model)
 from dlom_jax.models.dynamics import DynamicsModel
-from dlom_jax.sim import DLOEnv
+from dlom_jax.sim import DLOEnv, statics
 from dlom_jax.sim.env import State
 
 
@@ -99,6 +100,11 @@ class SimPlant:
     return SimPlant(self.env, rod_model(self.env, stiffness_scale, damping_scale),
                     stiffness_scale)
 
+  def static_shape(self, wrench: jax.Array) -> jax.Array:
+    """The training rod's static shape at ``wrench`` (3,): keypoints (K, 2), the exact map
+    (the controller's model of the rod, whatever the plant's rod is)."""
+    return statics.keypoints_from_wrench(self.env.cfg, wrench)
+
   def start(self, state: State) -> State:
     """A start state of ``env``'s rod at rest, as this plant's rod senses it.
 
@@ -150,6 +156,8 @@ class ModelPlant:
         raise ValueError(f"{name}={values.tolist()}: the learned model as the plant has no rod "
                          "whose stiffness or damping could change; use the simulator (SimPlant)")
     return self
+
+  static_shape = None  # it senses no wrench: no shape from force
 
   def start(self, state: tuple) -> tuple:
     return state
@@ -215,6 +223,7 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
   """
   sensing = None
   if perturb is not None:
+    check_estimate(perturb, plant.static_shape is not None)
     start = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale).start(start)
   obs = plant.observe(start)
   if perturb is not None:
@@ -286,7 +295,7 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
       executed, pending = delay_command(p.pending, u, p.levels.delay)
       state, obs = plant.step(c.plant, executed)
       key, sub = jax.random.split(p.key)
-      measured, seen = measure(p.levels, sub, obs, p.seen)
+      measured, seen = measure(p.levels, sub, obs, p.seen, plant.static_shape)
       p = p.replace(key=key, seen=seen, pending=pending)
     history = jnp.concatenate([c.history[1:], measured.keypoints[None]])
     past = jnp.concatenate([c.past_actions[1:], measured.applied_u[None]])

@@ -17,11 +17,13 @@ through :func:`measure` and its commands reach the plant through :func:`delay_co
   ``damping_scale`` times the training rod's (:func:`rod_model`), while the controller's
   learned models are left as they are.
 
-A missing keypoint holds its last measured value (noise included): the controller sees a
-stale keypoint, not a gap, and its model and switching test read it as measured. The
-episode starts from one full view of the rod at rest (noise applies, dropout and occlusion
-do not), so every keypoint has a value to hold from the start. (A later step replaces the
-hold by an estimate of the shape from the sensed force.) The gripper's pose and applied
+A missing keypoint is filled by ``estimate`` (:func:`fill_missing`): by default it holds
+its last measured value (noise included), so the controller sees a stale keypoint, not a
+gap, and its model and switching test read it as measured; ``interpolate`` uses the visible
+keypoints alone; ``force`` takes the rod's static shape at the measured wrench and moves
+it to agree with the visible keypoints (shape from force and partial vision). The episode
+starts from one full view of the rod at rest (noise applies, dropout and occlusion do
+not), so every keypoint has a value to hold from the start. The gripper's pose and applied
 velocity are the robot's own, and stay exact.
 
 Every level is traced (:class:`Perturbation`), so a vmap over levels sweeps them in one
@@ -34,7 +36,7 @@ off passes the true value through unchanged, bit for bit.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +44,7 @@ import numpy as np
 from flax import struct
 
 from dlom_jax.config import PerturbConfig
+from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.config.schema import MAX_DELAY  # control steps: the pending commands' queue
 
 
@@ -60,6 +63,7 @@ class Perturbation:
   stiffness_scale: jax.Array  # () the plant rod's bending stiffness / the training rod's
   damping_scale: jax.Array  # () its joint damping / the training rod's
   seed: jax.Array  # () int32, of the random draws
+  estimate: jax.Array | int = 0  # () int32, index into ESTIMATES: how missing keypoints are filled
 
 
 @struct.dataclass
@@ -105,7 +109,8 @@ def _stack(rows: list, n_keypoints: int, wheres: list[str]) -> Perturbation:
       delay=col("delay", jnp.int32),
       stiffness_scale=col("stiffness_scale", jnp.float32),
       damping_scale=col("damping_scale", jnp.float32),
-      seed=col("seed", jnp.int32))
+      seed=col("seed", jnp.int32),
+      estimate=jnp.asarray([ESTIMATES.index(r.estimate) for r in rows], jnp.int32))
 
 
 def episode_key(seed: jax.Array | int, task: jax.Array | int = 0) -> jax.Array:
@@ -122,17 +127,54 @@ def occluded(levels: Perturbation, n_keypoints: int) -> jax.Array:
                                               + levels.occlusion_length)
 
 
+def fill_missing(measured: jax.Array, missing: jax.Array,
+                 reference: jax.Array | None = None) -> jax.Array:
+  """``measured`` (K, 2) with its ``missing`` (K,) keypoints estimated from the visible ones.
+
+  The residual ``measured - reference`` of the visible keypoints is interpolated linearly
+  along the rod between the nearest visible neighbours (the nearest one's is held past
+  either end) and added to ``reference`` (K, 2) at the missing ones. Without a reference
+  this interpolates the keypoints themselves (vision alone); with the static shape at the
+  measured wrench it is shape from force, corrected by what the camera still sees. With
+  no keypoint visible the reference itself is the estimate.
+  """
+  k = measured.shape[-2]
+  reference = jnp.zeros_like(measured) if reference is None else reference
+  residual = measured - reference
+  index = jnp.arange(k)
+  visible = ~missing
+  left = jax.lax.cummax(jnp.where(visible, index, -1))
+  right = jax.lax.cummin(jnp.where(visible, index, k), reverse=True)
+  has_left, has_right = left >= 0, right < k
+  lo, hi = jnp.clip(left, 0, k - 1), jnp.clip(right, 0, k - 1)
+  weight = jnp.where(has_left & has_right, (index - lo) / jnp.maximum(hi - lo, 1),
+                     jnp.where(has_right, 1.0, 0.0)).astype(measured.dtype)
+  between = (1 - weight)[:, None] * residual[lo] + weight[:, None] * residual[hi]
+  between = jnp.where((has_left | has_right)[:, None], between, 0.0)
+  return jnp.where(missing[:, None], reference + between, measured)
+
+
 def measure(levels: Perturbation, key: jax.Array, obs: Any,
-            seen: jax.Array | None = None) -> tuple[Any, jax.Array]:
+            seen: jax.Array | None = None,
+            static_shape: Callable[[jax.Array], jax.Array] | None = None
+            ) -> tuple[Any, jax.Array]:
   """The controller's measurement of the plant's true observation ``obs``
   (:class:`dlom_jax.control.closed_loop.Observation`, keypoints (K, 2)); returns (measured
   observation, each keypoint's last measured position (K, 2)).
 
-  ``seen`` (K, 2) holds what a missing keypoint shows; without it the rod is seen whole
-  (the episode's first view), with noise only. A level that is off leaves its part of the
-  observation bit for bit as it was.
+  ``seen`` (K, 2) holds what a missing keypoint shows under the ``hold`` estimate; without
+  it the rod is seen whole (the episode's first view), with noise only.
+  ``static_shape(wrench (3,)) -> (K, 2)``, the rod's static map, serves the ``force``
+  estimate (:func:`fill_missing`); a plant without one holds instead (see
+  :func:`check_estimate`). A level that is off leaves its part of the observation bit for
+  bit as it was.
   """
   k_noise, k_drop, k_wrench = jax.random.split(key, 3)
+  wrench = obs.wrench
+  sigma = levels.wrench_sigma
+  wrench = jnp.where(sigma > 0, wrench + sigma * jax.random.normal(k_wrench, wrench.shape,
+                                                                   wrench.dtype), wrench)
+  wrench = jnp.where(levels.wrench_bias != 0, wrench + levels.wrench_bias, wrench)
   true = obs.keypoints
   noisy = jnp.where(levels.keypoint_sigma > 0,
                     true + levels.keypoint_sigma * jax.random.normal(k_noise, true.shape,
@@ -142,13 +184,25 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
   else:
     n = true.shape[-2]
     missing = occluded(levels, n) | (jax.random.uniform(k_drop, (n,)) < levels.dropout)
-    keypoints = jnp.where(missing[:, None], seen, noisy)
-  wrench = obs.wrench
-  sigma = levels.wrench_sigma
-  wrench = jnp.where(sigma > 0, wrench + sigma * jax.random.normal(k_wrench, wrench.shape,
-                                                                   wrench.dtype), wrench)
-  wrench = jnp.where(levels.wrench_bias != 0, wrench + levels.wrench_bias, wrench)
+    held = jnp.where(missing[:, None], seen, noisy)
+    force = (held if static_shape is None
+             else fill_missing(noisy, missing, static_shape(wrench).astype(noisy.dtype)))
+    # Every estimate is computed and one is selected: the choice is traced, so one program
+    # sweeps it with the levels.
+    keypoints = jnp.stack([held, fill_missing(noisy, missing), force])[levels.estimate]
   return obs.replace(keypoints=keypoints, wrench=wrench), keypoints
+
+
+def check_estimate(levels: Perturbation, has_static_map: bool) -> None:
+  """Refuses the ``force`` estimate, where concrete, for a plant that has no static map
+  (the learned model as the plant senses no wrench)."""
+  try:
+    values = np.asarray(levels.estimate)
+  except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+    return
+  if not has_static_map and (values == ESTIMATES.index("force")).any():
+    raise ValueError("estimate='force': this plant senses no wrench and has no static map "
+                     "to estimate the shape from; use the simulator (SimPlant)")
 
 
 def init_perturb_state(levels: Perturbation, key: jax.Array, obs: Any) -> tuple[PerturbState,
