@@ -336,7 +336,7 @@ def test_the_loop_executes_each_command_delay_steps_later(episodes):
 
 def test_a_wrong_number_of_rows_is_refused(episodes, tasks):
   _, starts, targets = tasks
-  with pytest.raises(ValueError, match=r"leading shape \(2,\): the program runs 9 settings"):
+  with pytest.raises(ValueError, match=rf"leading shape \(2,\): the program runs {len(ROWS)} sett"):
     episodes["program"].init(starts, targets, episodes["hyper"],
                              pt.stack_perturbations([PerturbConfig()] * 2, 5))
 
