@@ -105,8 +105,9 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
   gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
           if (workdir / d / f"shape_control_{name}.gif").exists()]
   parts = [""]
-  if sc["provenance"].get("merged"):  # its parts' figures, one folder per part
-    parts = sorted(f"{f.parent.name}/" for f in (workdir / d).glob("*/shape_control_errors.png"))
+  if sc["provenance"].get("merged"):  # its parts' figures, one folder per part, in order
+    parts = [f"{folder}/" for folder in sc.get("part_dirs", [])
+             if (workdir / d / folder / "shape_control_errors.png").exists()]
   lines += [""] + [line for part in parts for line in (
       f"![errors]({d}{part}shape_control_errors.png)",
       f"![snapshots]({d}{part}shape_control_snapshots.png)")] + [""]

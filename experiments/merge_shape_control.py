@@ -7,7 +7,7 @@ A benchmark too long for one call runs its programs separately (one per horizon,
 with ``--control.strategies`` split between them); this writes ``DIR/shape_control.json``
 with their union, each part's provenance and timing kept
 (:func:`dlom_jax.control.benchmark.merge_results`), and copies the parts' figures to
-``DIR/<part>/``.
+``DIR/part<i>/`` (a part that lies in ``DIR/<folder>/`` keeps its figures there).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import shutil
 from pathlib import Path
 
 from dlom_jax.control.benchmark import merge_results
-from dlom_jax.utils import provenance, write_json
+from dlom_jax.utils import write_json
 
 
 def main(argv=None) -> None:
@@ -33,13 +33,18 @@ def main(argv=None) -> None:
       raise SystemExit(f"{p}: no such file")
   merged = merge_results([json.loads(p.read_text()) for p in paths],
                          json.loads(Path(args.rl).read_text()) if args.rl else None)
-  merged["provenance"]["command"] = provenance()["command"]
-  merged["provenance"]["date"] = provenance()["date"]
   out = Path(args.workdir)
+  # Each part's figures, in the parts' order: in place when the part lies in DIR already,
+  # copied to DIR/part<i>/ otherwise.
+  merged["part_dirs"] = []
   for i, p in enumerate(paths):
-    for fig in p.parent.glob("shape_control_*.png"):
-      (out / f"part{i}").mkdir(parents=True, exist_ok=True)
-      shutil.copy(fig, out / f"part{i}" / fig.name)
+    inside = p.parent.resolve().parent == out.resolve()
+    folder = p.parent.name if inside else f"part{i}"
+    merged["part_dirs"].append(folder)
+    if not inside:
+      for fig in p.parent.glob("shape_control_*.png"):
+        (out / folder).mkdir(parents=True, exist_ok=True)
+        shutil.copy(fig, out / folder / fig.name)
   write_json(out / "shape_control.json", merged)
   print(f"wrote {out / 'shape_control.json'}: {', '.join(merged['table'])}")
 

@@ -56,6 +56,9 @@ def test_bad_levels_are_refused_by_name(args, needle):
 def test_levels_come_from_the_command_line_and_are_off_by_default():
   cfg = config.get_preset("test")
   assert not cfg.control.perturb.active and not PerturbConfig(seed=3).active
+  # An estimate with nothing missing to fill changes nothing either.
+  assert not PerturbConfig(estimate="force").active
+  assert PerturbConfig(dropout=0.1, estimate="force") != PerturbConfig(dropout=0.1)
   cfg = config.apply_overrides(cfg, ["--control.perturb.keypoint_sigma_mm=0.5",
                                      "--control.perturb.wrench_bias=0.1,0,0.002",
                                      "--control.perturb.delay=1"]).validate()

@@ -239,6 +239,18 @@ def test_runs_of_other_strategies_merge_into_one_table():
                           part(["hybrid"], suites=("extended",), named={"hybrid": "hybrid@adam:1"})])
   assert list(merged["suites"]["extended"]["strategies"]) == ["hybrid@adam:1"]
   assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid"]
+  # Two strategies with the same hyperparameters stay two rows; latencies follow the labels.
+  a = part(["p_mpc"], suites=("paper",))
+  b = part(["p_mpc_short"], suites=("extended",), named={"p_mpc_short": "p_mpc"})
+  b["mpc_step_ms"] = {"p_mpc_short_h50_b1": 50.0}
+  merged = merge_results([a, b])
+  assert list(merged["suites"]["extended"]["strategies"]) == ["p_mpc_short"]
+  assert merged["mpc_step_ms"] == {"p_mpc_short_h50_b1": 50.0}
+  assert merged["provenance"]["merged"] and "command" in merged["provenance"]
+  a, b = part(["hybrid"]), part(["hybrid"], suites=("extended",), named={"hybrid": "hybrid@adam:1"})
+  a["mpc_step_ms"], b["mpc_step_ms"] = {"hybrid_h50_b1": 60.0}, {"hybrid_h50_b1": 70.0}
+  assert merge_results([a, b])["mpc_step_ms"] == {"hybrid_h50_b1": 60.0,
+                                                  "hybrid@adam:1_h50_b1": 70.0}
   with pytest.raises(ValueError, match=r"setting 'hybrid' ran the paper suite in more than one"):
     merge_results([part(["hybrid"]), part(["hybrid"])])
   with pytest.raises(ValueError, match="different paper suites"):

@@ -43,7 +43,7 @@ def _quick() -> Config:
       ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=8, task_pool=4),
-      # The static map's continuation (seconds; 238 of 256 valid in 2.9 s on 2 cores), not
+      # The static map's continuation (seconds: 941 of 1024 valid in 3.9 s on 2 cores), not
       # MJX settling (7 minutes for 256 on 2 cores, most of the demo's equilibria stage).
       equilibria=EquilibriaConfig(n_equilibria=1024, chunk_equilibria=1024, settle_steps=60,
                                   source="exact"),

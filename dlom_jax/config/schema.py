@@ -355,7 +355,7 @@ class PerturbConfig:
   # Gaussian noise on each measured keypoint coordinate (mm, standard deviation per axis).
   keypoint_sigma_mm: float = 0.0
   # Each keypoint is missing from a measurement with this probability, independently per
-  # keypoint and control step. A missing keypoint holds its last measured value.
+  # keypoint and control step. A missing keypoint is filled by `estimate` (below).
   dropout: float = 0.0
   # A contiguous run of occlusion_length keypoints, the first at index occlusion_start
   # (0: the clamped end), is missing from every measurement of the episode.
@@ -381,8 +381,9 @@ class PerturbConfig:
 
   @property
   def active(self) -> bool:
-    """Whether any perturbation is on (the seed alone changes nothing)."""
-    return self != PerturbConfig(seed=self.seed)
+    """Whether any perturbation is on (the seed alone changes nothing, nor does the
+    estimate while no keypoint goes missing)."""
+    return dataclasses.replace(self, seed=0, estimate="hold") != PerturbConfig()
 
   def validate(self, n_keypoints: int | None = None, where: str = "control.perturb") -> None:
     """Raises ConfigError naming the first impossible value; with ``n_keypoints`` (the

@@ -255,8 +255,19 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   return table
 
 
-def _setting_key(setting: dict) -> str:
-  return json.dumps({k: v for k, v in setting.items() if k != "label"}, sort_keys=True)
+def _setting_key(label: str, setting: dict) -> str:
+  # The strategy's name joins the hyperparameters: p_mpc and p_mpc_short share them when
+  # the horizons agree, and are still two rows.
+  return json.dumps([label.split("@")[0],
+                    {k: v for k, v in setting.items() if k != "label"}], sort_keys=True)
+
+
+def _rename_latency(key: str, rename: dict[str, str]) -> str:
+  """A ``mpc_step_ms`` key (``<label>_h<horizon>_b<tasks>...``) under its merged label."""
+  for label in sorted(rename, key=len, reverse=True):
+    if key.startswith(f"{label}_h"):
+      return rename[label] + key[len(label):]
+  return key
 
 
 def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
@@ -291,7 +302,7 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   for p in parts:
     rename = {}
     for label, setting in p["settings"].items():
-      key = _setting_key(setting)
+      key = _setting_key(label, setting)
       if key not in labels:
         new = label
         if new in settings:  # the same name for other hyperparameters
@@ -308,11 +319,17 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
                                   "models", "control_period_ms")}
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
-  merged["provenance"] = {"merged": True, "parts": [p["provenance"] for p in parts]}
+  merged["provenance"] = {"merged": True, **{k: provenance()[k] for k in ("command", "date")},
+                          "parts": [p["provenance"] for p in parts]}
   merged["solvers"] = sorted({s for p in parts for s in p.get("solvers", [])})
   merged["settings"] = settings
   merged["timing"] = {"parts": [p["timing"] for p in parts]}
-  merged["mpc_step_ms"] = {k: v for p in parts for k, v in p.get("mpc_step_ms", {}).items()}
+  merged["mpc_step_ms"] = {}
+  for p, rename in zip(parts, renames):
+    for key, ms in p.get("mpc_step_ms", {}).items():
+      new = _rename_latency(key, rename)
+      if merged["mpc_step_ms"].setdefault(new, ms) != ms:
+        raise ValueError(f"latency {new!r} was measured in more than one part")
   merged["suites"] = {}
   for suite, (n_tasks, n_large) in sizes.items():
     rows: dict[str, dict] = {}

@@ -160,7 +160,8 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
             ) -> tuple[Any, jax.Array]:
   """The controller's measurement of the plant's true observation ``obs``
   (:class:`dlom_jax.control.closed_loop.Observation`, keypoints (K, 2)); returns (measured
-  observation, each keypoint's last measured position (K, 2)).
+  observation, the keypoints the controller sees (K, 2): measured where visible, the
+  estimate where missing, which the ``hold`` estimate shows again next time).
 
   ``seen`` (K, 2) holds what a missing keypoint shows under the ``hold`` estimate; without
   it the rod is seen whole (the episode's first view), with noise only.
