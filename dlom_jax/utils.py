@@ -38,7 +38,8 @@ def mjx_xla_flags() -> None:
 
 
 def git_commit() -> str:
-  """The checkout's commit, with ``-dirty`` when there are uncommitted changes.
+  """The checkout's commit, with ``-dirty`` when there are uncommitted changes (outside
+  ``results/``).
 
   ``DLOM_JAX_COMMIT`` overrides it, for copies of the tree without their git history.
   """
@@ -48,8 +49,11 @@ def git_commit() -> str:
   try:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
                             text=True, check=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                           capture_output=True, text=True, check=True).stdout.strip()
+    # Results written by earlier commands (results/) are not code: a run that reads the
+    # results of another is still a run of this commit.
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                            ":!results"], cwd=root, capture_output=True, text=True,
+                           check=True).stdout.strip()
     return commit + ("-dirty" if dirty else "")
   except (OSError, subprocess.CalledProcessError):
     return "unknown"
