@@ -37,6 +37,18 @@ def mjx_xla_flags() -> None:
     os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_autotune_level=0").strip()
 
 
+def concrete(x: Any, dtype: Any = None) -> Any:
+  """``x`` as a numpy array, or None where it is traced (inside ``jit`` or ``vmap``) and so
+  cannot be read: the host-side checks of a value that may also arrive traced."""
+  import jax
+  import numpy as np
+
+  try:
+    return np.asarray(x, dtype)
+  except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+    return None
+
+
 def git_commit() -> str:
   """The checkout's commit, with ``-dirty`` when there are uncommitted changes (outside
   ``results/``).

@@ -40,6 +40,7 @@ from dlom_jax.control.perturbations import (PerturbState, Perturbation, check_es
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.sim import DLOEnv, statics
 from dlom_jax.sim.env import State
+from dlom_jax.utils import concrete
 
 
 @struct.dataclass
@@ -148,11 +149,8 @@ class ModelPlant:
     """The learned model has no rod to change: refuses scales other than 1 where they are
     concrete (traced ones cannot be read and are ignored)."""
     for name, value in (("stiffness_scale", stiffness_scale), ("damping_scale", damping_scale)):
-      try:
-        values = np.asarray(value)
-      except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-        continue
-      if (values != 1).any():
+      values = concrete(value)
+      if values is not None and (values != 1).any():
         raise ValueError(f"{name}={values.tolist()}: the learned model as the plant has no rod "
                          "whose stiffness or damping could change; use the simulator (SimPlant)")
     return self

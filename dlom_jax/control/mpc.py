@@ -44,10 +44,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from dlom_jax.models.dynamics import DynamicsModel
+from dlom_jax.utils import concrete
 
 OPTIMIZERS = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
               "levenberg_marquardt", "mppi")
@@ -63,11 +63,8 @@ def check_horizon(horizon: Any, buffer: int) -> None:
   Under ``jit`` the horizon is traced and cannot be read; the programs that trace it size
   their buffers from the settings' longest horizon (``episodes_program``).
   """
-  try:
-    values = np.asarray(horizon)
-  except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-    return
-  if values.size and (values.max() > buffer or values.min() < 1):
+  values = concrete(horizon)
+  if values is not None and values.size and (values.max() > buffer or values.min() < 1):
     raise ValueError(f"horizon {values.tolist()}: the action buffer holds {buffer} steps; "
                      f"a horizon must lie in 1..{buffer} (it would otherwise be cut short "
                      "silently)")

@@ -46,6 +46,7 @@ from flax import struct
 from dlom_jax.config import PerturbConfig
 from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.config.schema import MAX_DELAY  # control steps: the pending commands' queue
+from dlom_jax.utils import concrete
 
 
 @struct.dataclass
@@ -197,11 +198,8 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
 def check_estimate(levels: Perturbation, has_static_map: bool) -> None:
   """Refuses the ``force`` estimate, where concrete, for a plant that has no static map
   (the learned model as the plant senses no wrench)."""
-  try:
-    values = np.asarray(levels.estimate)
-  except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-    return
-  if not has_static_map and (values == ESTIMATES.index("force")).any():
+  values = concrete(levels.estimate)
+  if values is not None and not has_static_map and (values == ESTIMATES.index("force")).any():
     raise ValueError("estimate='force': this plant senses no wrench and has no static map "
                      "to estimate the shape from; use the simulator (SimPlant)")
 

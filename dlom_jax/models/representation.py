@@ -24,6 +24,7 @@ import numpy as np
 from dlom_jax.config import REPRESENTATION_MODELS, TransformersConfig
 from dlom_jax.data.dataset import FieldStats
 from dlom_jax.models.layers import MLP, TransformerBlock, timestep_embedding
+from dlom_jax.utils import concrete
 
 NAMES = REPRESENTATION_MODELS
 
@@ -140,10 +141,10 @@ class RepresentationModel:
     """
     if self.x_range is None:
       return
-    try:
-      values = np.asarray(x, np.float64).reshape(-1, self.in_dim)
-    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+    values = concrete(x, np.float64)
+    if values is None:
       return
+    values = values.reshape(-1, self.in_dim)
     bad = np.nonzero(self._outside(values))
     if bad[0].size:
       lo, hi = (np.asarray(v, np.float64) for v in self.x_range)
