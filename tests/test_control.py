@@ -1,6 +1,7 @@
 """The force-space planner and the gradient MPC solver."""
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -456,3 +457,50 @@ def test_the_mpc_brings_the_simulated_rod_to_its_target(env, controllers, test_c
   final = out["rmse"][:, 0, -1]
   assert (final < 0.1 * initial).all(), (initial, final)
   assert not out["unstable"].any()
+
+
+def _suite(env, n, cfg):
+  """A TaskSuite of _tasks' starts and targets (no equilibrium search, no compile)."""
+  from dlom_jax.control.tasks import TaskSuite
+  start, starts, targets = _tasks(env, n)
+  targets = np.asarray(targets)
+  rmse = np.sqrt(np.mean(np.sum((targets - np.asarray(start.keypoints)) ** 2, -1), -1))
+  return TaskSuite("paper", np.asarray(starts.data.qpos), np.asarray(starts.data.qvel),
+                   np.asarray(starts.ee_pose), np.asarray(starts.keypoints),
+                   np.asarray(starts.wrench), targets, np.zeros((n, 3), np.float32),
+                   np.zeros((n, 3), np.float32), np.array([True] * n),
+                   rmse.astype(np.float32))
+
+
+def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test_cfg, tmp_path,
+                                                          monkeypatch):
+  """The solver study runs each grid point through one compiled program with the point's
+  solver and budget shared by every setting: the same episodes as that setting alone."""
+  from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
+  from dlom_jax.control import solver_study
+  cfg = test_cfg
+  suite = _suite(env, 2, cfg)
+  out = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
+  grid = cfg.control.study.grid
+  assert [f"{r['solver']}@{r['budget']}" for r in out["runs"]] == list(grid)
+  for run in out["runs"]:
+    assert run["strategy"] == "p_mpc_short" and run["paper"]["large"]["n"] == 2
+    assert run["ms_per_control_step_one_task"] > 0 and run["device"]
+  assert (tmp_path / "mpc_solvers.png").exists() and (tmp_path / "config.json").exists()
+  # Each point matches its setting run alone, in a program of its own solver.
+  cc = dataclasses.replace(cfg.control, grad_steps=2)
+  alone = [strategy_setting("p_mpc_short", cc, "adam:0.01")]
+  program = episodes_program(env, controllers, alone, n_steps=cc.n_steps,
+                             segment_steps=cc.segment_steps)
+  ref, _ = run_episodes(program, suite.start_states(env), jnp.asarray(suite.target_keypoints),
+                        stack_settings(alone))
+  adam, sgd = out["runs"][0]["paper"]["all"], out["runs"][1]["paper"]["all"]
+  assert adam["final_rmse_mm_mean"] == pytest.approx(1e3 * ref["rmse"][0, :, -1].mean(),
+                                                     abs=1e-3)
+  assert sgd["final_rmse_mm_mean"] != pytest.approx(adam["final_rmse_mm_mean"], abs=1e-3)
+  # A finished study reads its points back instead of running them again.
+  monkeypatch.setattr(solver_study, "run_episodes", lambda *a, **k: pytest.fail("reran"))
+  again = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
+  assert again["runs"] == json.loads(json.dumps(out["runs"]))
+  with pytest.raises(ValueError, match="'adam@2'"):
+    solver_study.parse_point("adam@2")

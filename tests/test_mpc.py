@@ -149,3 +149,24 @@ def test_levenberg_marquardt_refuses_a_step_that_does_not_lower_the_error():
   np.testing.assert_array_equal(np.asarray(actions), 0.0)
   assert float(state[0]) == pytest.approx(4.0)
   assert np.isfinite(float(loss))
+
+
+def test_one_solver_index_for_a_whole_batch_runs_only_that_solver():
+  # Under vmap an index shared by the batch keeps lax.switch a branch (only the chosen
+  # solver's work runs); an index per element turns it into a select that runs them all.
+  target = _target([0.1, -0.08, 0.3])
+  names = ("adam", "levenberg_marquardt", "mppi")
+
+  def solve(actions, index):
+    return mpc.solve_actions(MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), actions,
+                             target, jnp.asarray(H), jnp.asarray(0.01), jnp.asarray(2), U_MAX, 2,
+                             names, optimizer_index=index)[0]
+
+  plans = jnp.zeros((3, T, 3))
+  shared = jax.make_jaxpr(jax.vmap(solve, in_axes=(0, None)))(plans, jnp.asarray(1))
+  per_task = jax.make_jaxpr(jax.vmap(solve))(plans, jnp.arange(3))
+  assert "cond[" in str(shared) and "cond[" not in str(per_task)
+  for i, name in enumerate(names):
+    got = jax.jit(jax.vmap(solve, in_axes=(0, None)))(plans, jnp.asarray(i))
+    alone = _solve(name, 0.01, 2, target)[0]
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(alone), atol=1e-7)

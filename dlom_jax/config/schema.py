@@ -420,6 +420,56 @@ class PerturbConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SolverStudyConfig:
+  """experiments.mpc_solvers: MPC solvers at several step budgets on the same tasks, each
+  point's success set against its latency (dlom_jax.control.solver_study)."""
+
+  # Grid points "optimizer:value@budget" (value: the learning rate, LM's starting damping
+  # or MPPI's noise; budget: iterations per control step), run in this order; a run cut
+  # off resumes at the first unfinished one. One compiled program serves them all.
+  grid: tuple[str, ...] = ("adam:0.01@1", "adam:0.01@2", "adam:0.01@4",
+                           "levenberg_marquardt:0.001@1", "levenberg_marquardt:0.001@2",
+                           "mppi:0.3@1", "mppi:0.3@2")
+  strategies: tuple[str, ...] = ("p_mpc_short", "hybrid_static")
+  suites: tuple[str, ...] = ("paper", "extended")
+  large_only: bool = False  # run only the suites' large tasks (their small ones are skipped)
+  latency_batch_sizes: tuple[int, ...] = (1,)  # solve latency per point, at these batches
+  latency_calls: int = 20
+  # Skip a point whose episodes would take longer than this (s), estimated from its solve
+  # latency at the study's batch; it is recorded as skipped with the estimate. 0: run all.
+  max_point_s: float = 0.0
+
+  def validate(self) -> None:
+    _check(len(self.grid) >= 1 and len(set(self.grid)) == len(self.grid), "control.study.grid",
+           self.grid, "need at least one point, each once")
+    for point in self.grid:
+      solver, _, budget = point.partition("@")
+      name, _, value = solver.partition(":")
+      try:
+        ok = name in OPTIMIZER_NAMES and float(value) > 0 and int(budget) >= 1
+      except ValueError:
+        ok = False
+      _check(ok, "control.study.grid", self.grid,
+             f"{point!r}: write optimizer:value@budget with an optimizer of {OPTIMIZER_NAMES}, "
+             "a positive value and a budget >= 1, e.g. adam:0.01@2")
+    for s in self.strategies:
+      _check(s in STRATEGY_NAMES, "control.study.strategies",
+             self.strategies, f"{s!r} is not one of {STRATEGY_NAMES}")
+    _check(len(self.strategies) >= 1 and len(set(self.strategies)) == len(self.strategies),
+           "control.study.strategies", self.strategies, "need at least one, each once")
+    _check(len(self.suites) > 0 and len(set(self.suites)) == len(self.suites)
+           and set(self.suites) <= {"paper", "extended"}, "control.study.suites", self.suites,
+           "must name paper and/or extended, each once")
+    _check(len(self.latency_batch_sizes) >= 1 and all(b >= 1 for b in self.latency_batch_sizes),
+           "control.study.latency_batch_sizes", self.latency_batch_sizes,
+           "need at least one batch size, each >= 1")
+    _check(self.latency_calls >= 1, "control.study.latency_calls", self.latency_calls,
+           "must be positive")
+    _check(self.max_point_s >= 0, "control.study.max_point_s", self.max_point_s,
+           "must be >= 0 (0: run every point)")
+
+
+@dataclasses.dataclass(frozen=True)
 class ControlConfig:
   """Gradient MPC, the hybrid strategy and the shape-control benchmark (dlom_jax.control)."""
 
@@ -478,6 +528,7 @@ class ControlConfig:
   bench_unrolls: tuple[int, ...] = (1,)  # lax.scan unrolls of the rollout timed at batch 1
   tasks: TasksConfig = TasksConfig()
   perturb: PerturbConfig = PerturbConfig()
+  study: SolverStudyConfig = SolverStudyConfig()
 
   def validate(self) -> None:
     for s in self.strategies:
@@ -528,6 +579,7 @@ class ControlConfig:
            self.tasks.max_travel_steps, f"must not exceed control.n_steps={self.n_steps}, "
            "or some tasks could not be done within an episode")
     self.tasks.validate()
+    self.study.validate()
     self.perturb.validate()
 
 

@@ -157,7 +157,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   hyper = stack_settings(settings)
   perturb = (stack_perturbations([cc.perturb] * len(settings), cfg.sim.n_keypoints)
              if cc.perturb.active else None)
-  fingerprint = _fingerprint(settings, suite, cfg, models)
+  fingerprint = episodes_fingerprint(settings, suite, cfg, models)
   resumed = resume is not None and resume.exists()
   t0 = time.perf_counter()
   out, invocations = run_episodes(program, starts, targets, hyper, resume=resume,
@@ -226,7 +226,10 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   return merged, timing
 
 
-def _fingerprint(settings, suite, cfg, models) -> str:
+def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
+                         cfg: config_lib.Config, models: Models) -> str:
+  """What a resume file of these episodes must match: the settings, the simulator, the
+  loop's options, the tasks and the dynamics model's parameters."""
   h = hashlib.sha256()
   h.update(json.dumps([vars(s) for s in settings], sort_keys=True).encode())
   # Only what the episodes depend on: a rerun with other benchmark settings still resumes.

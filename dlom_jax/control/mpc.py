@@ -33,9 +33,12 @@ The solvers (:data:`OPTIMIZERS`; each ``"name:value"`` of ``control.solvers``):
   c_min)))``, τ = :data:`MPPI_TEMPERATURE`; the unperturbed plan is one of the samples. No
   gradient; its random key is carried.
 
-A program with several solvers runs them all on every setting (``vmap`` turns the traced
-choice into a select): first-order ones share one gradient, but Levenberg-Marquardt and
-MPPI add their own cost, so time a solver in a program of its own.
+A program may hold several solvers (a static tuple) and choose among them by a traced
+index through ``lax.switch``. With one index for a whole call (unbatched under ``vmap``)
+only the chosen solver runs, so one compiled program serves every solver of a study. With
+an index per setting (batched) ``vmap`` turns the switch into a select and every solver
+runs on every setting: first-order ones share one gradient, but Levenberg-Marquardt and
+MPPI add their own cost.
 """
 
 from __future__ import annotations
@@ -150,9 +153,9 @@ def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
   solvers that carry it, a fresh one for the others); ``update(u, state) -> (u', state',
   loss at u)`` is one step of the chosen solver, projected onto |u| <= u_max.
 
-  With several solvers, every one's state advances and the traced ``optimizer_index``
-  picks whose step is taken; first-order solvers share one gradient, so settings with
-  different optimizers share one program.
+  With several solvers the traced ``optimizer_index`` picks whose step is taken (through
+  ``lax.switch``; see the module's docstring); the first-order solvers share one gradient,
+  and their states all advance on it.
   """
   names = solver_names(optimizer)
   first_order = [n for n in names if n.removesuffix("_carried") in _OPTAX]
@@ -200,25 +203,45 @@ def _projected_solver(model: DynamicsModel, params: Any, history: jax.Array,
     fresh = init_solver_state(names, u)
     return tuple(c if _carried(n) else f for n, c, f in zip(names, carried, fresh))
 
-  def update(u, states):
-    if first_order:
+  # The solvers in groups that share their work: the first-order ones share one gradient
+  # and are chosen among by a select; Levenberg-Marquardt and MPPI are groups of their
+  # own. lax.switch picks the group: with an unbatched index (one solver for a whole
+  # program call) only that group runs; with a batched one vmap turns it into a select
+  # and every group runs.
+  groups = ([tuple(first_order)] if first_order else []) + [
+      (n,) for n in names if n in ("levenberg_marquardt", "mppi")]
+  group_of = jnp.asarray([next(g for g, grp in enumerate(groups) if n in grp) for n in names],
+                         jnp.int32)
+
+  def group_update(members):
+    def run(u, states):
+      states = list(states)
+      if members == ("levenberg_marquardt",) or members == ("mppi",):
+        i = names.index(members[0])
+        step = lm_step if members[0] == "levenberg_marquardt" else mppi_step
+        new_u, states[i], loss = step(u, states[i])
+        return new_u, tuple(states), loss
       loss, grad = loss_and_grad(u)
-    moves, new_states, losses = [], [], []
-    for name, state in zip(names, states):
-      if name == "levenberg_marquardt":
-        new_u, state, step_loss = lm_step(u, state)
-      elif name == "mppi":
-        new_u, state, step_loss = mppi_step(u, state)
-      else:
-        step, state = opts[name].update(grad, state, u)
-        new_u, step_loss = jnp.clip(optax.apply_updates(u, step), -u_max, u_max), loss
-      moves.append(new_u)
-      new_states.append(state)
-      losses.append(step_loss)
-    if len(names) == 1:
-      return moves[0], tuple(new_states), losses[0]
-    return (jnp.stack(moves)[optimizer_index], tuple(new_states),
-            jnp.stack(losses)[optimizer_index])
+      moves = []
+      for name in members:
+        i = names.index(name)
+        step, states[i] = opts[name].update(grad, states[i], u)
+        moves.append(jnp.clip(optax.apply_updates(u, step), -u_max, u_max))
+      if len(members) == 1:
+        return moves[0], tuple(states), loss
+      # The chosen first-order solver's move; every one's state advances on the shared
+      # gradient (only the chosen one's is ever read by its setting).
+      pick = jnp.asarray([members.index(n) if n in members else 0 for n in names],
+                         jnp.int32)[optimizer_index]
+      return jnp.stack(moves)[pick], tuple(states), loss
+    return run
+
+  branches = [group_update(g) for g in groups]
+
+  def update(u, states):
+    if len(branches) == 1:
+      return branches[0](u, states)
+    return jax.lax.switch(group_of[optimizer_index], branches, u, states)
 
   return start, update
 

@@ -42,6 +42,7 @@ import numpy as np
 from dlom_jax.config import STRATEGY_NAMES, ControlConfig
 from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
                                           episode_segment, shape_rmse)
+from dlom_jax.control.mpc import solver_names
 from dlom_jax.control.perturbations import Perturbation, stack_perturbations
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
@@ -137,17 +138,47 @@ def optimizer_names(settings: list[Setting]) -> tuple[str, ...]:
   return tuple(dict.fromkeys(s.optimizer for s in settings))
 
 
-def stack_settings(settings: list[Setting]) -> Hyper:
-  """The settings as one Hyper with a leading axis (S,)."""
-  names = optimizer_names(settings)
+def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None = None,
+                   shared_solver: bool = False) -> Hyper:
+  """The settings as one Hyper with a leading axis (S,).
+
+  ``optimizers``: the program's static tuple that ``optimizer`` indexes (default: the
+  settings' own, :func:`optimizer_names`). ``shared_solver``: the settings share one
+  optimizer and step budget, and ``optimizer`` and ``grad_steps`` become scalars: a
+  program called so runs only that solver, and only that many steps, for every setting
+  (see :class:`EpisodesProgram`).
+  """
+  names = optimizer_names(settings) if optimizers is None else tuple(optimizers)
+  for s in settings:
+    if s.optimizer not in names:
+      raise ValueError(f"setting {s.label!r}: optimizer {s.optimizer!r} is not one of the "
+                       f"program's {names}")
+  index = [names.index(s.optimizer) for s in settings]
+  steps = [s.grad_steps for s in settings]
+  if shared_solver:
+    if len(set(index)) != 1 or len(set(steps)) != 1:
+      raise ValueError("shared_solver: the settings must share one optimizer and grad_steps, "
+                       f"not {sorted({s.optimizer for s in settings})} and {sorted(set(steps))}")
+    index, steps = index[:1], steps[:1]
+  shape = (lambda v: v[0]) if shared_solver else (lambda v: v)
   return Hyper(
       learning_rate=jnp.asarray([s.learning_rate for s in settings], jnp.float32),
-      grad_steps=jnp.asarray([s.grad_steps for s in settings], jnp.int32),
+      grad_steps=jnp.asarray(shape(steps), jnp.int32),
       steps_per_waypoint=jnp.asarray([s.steps_per_waypoint for s in settings], jnp.int32),
       switch_tol=jnp.asarray([s.switch_tol for s in settings], jnp.float32),
       n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32),
       anchor=jnp.asarray([s.anchor for s in settings], jnp.float32),
-      optimizer=jnp.asarray([names.index(s.optimizer) for s in settings], jnp.int32))
+      optimizer=jnp.asarray(shape(index), jnp.int32))
+
+
+def hyper_row(hyper: Hyper, i: int) -> Hyper:
+  """Setting ``i`` of a stacked Hyper (its shared scalar fields as they are)."""
+  return jax.tree_util.tree_map(lambda x: x[i] if jnp.ndim(x) else x, hyper)
+
+
+def _hyper_axes(hyper: Hyper) -> Hyper:
+  """vmap's in_axes over settings: 0 for per-setting fields, None for shared scalars."""
+  return jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, hyper)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,6 +231,11 @@ class EpisodesProgram:
   out)`` advances every episode by ``segment_steps`` control steps. ``starts`` is a State
   with a leading (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`;
   every output gains leading axes (S, B). One compiled segment serves the whole episode.
+  ``optimizers`` and ``max_grad_steps`` are the program's static solver tuple and step
+  bound; a ``hyper`` whose ``optimizer`` and ``grad_steps`` are scalars
+  (``stack_settings(..., shared_solver=True)``) runs only that solver and that many steps
+  on every setting, so one compiled program serves a whole grid of solvers and budgets;
+  per-setting ones run every solver of the tuple (a select) and the most steps among them.
   ``perturb`` (from :func:`dlom_jax.control.perturbations.stack_perturbations`, one row per
   setting) perturbs the episodes: the levels travel in the carry, and each setting plans
   from its own measurement of the start (see :func:`dlom_jax.control.closed_loop.episode_init`).
@@ -211,14 +247,34 @@ class EpisodesProgram:
   n_steps: int
   max_horizon: int
   settings: tuple[Setting, ...] = ()
+  optimizers: tuple[str, ...] = ()
+  max_grad_steps: int = 0
+
+  def hyper(self, settings: list[Setting], shared_solver: bool = False) -> Hyper:
+    """``settings`` (one per program setting, in its order) as this program's Hyper,
+    refusing what its static sizes cannot hold."""
+    if len(settings) != len(self.settings):
+      raise ValueError(f"{len(settings)} settings for a program of {len(self.settings)}")
+    for s, mine in zip(settings, self.settings):
+      if (s.planner, s.repair) != (mine.planner, mine.repair):
+        raise ValueError(f"setting {s.label!r}: planner {s.planner!r} (repair={s.repair}) where "
+                         f"the program plans with {mine.planner!r} (repair={mine.repair})")
+      for name, have, most in (("grad_steps", s.grad_steps, self.max_grad_steps),
+                               ("steps_per_waypoint", s.steps_per_waypoint, self.max_horizon)):
+        if have > most:
+          raise ValueError(f"setting {s.label!r}: {name}={have} exceeds the program's {most}")
+    return stack_settings(settings, self.optimizers, shared_solver)
 
 
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
                      segment_steps: int | None = None,
                      max_tension: float = 0.0, remat: bool = True,
-                     unroll: int = 1) -> EpisodesProgram:
+                     unroll: int = 1, optimizers: tuple[str, ...] | None = None,
+                     max_grad_steps: int | None = None) -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
-  waypoints, the optimizers) come from ``settings``. ``segment_steps`` must divide
+  waypoints, the optimizers) come from ``settings``, or from ``optimizers`` and
+  ``max_grad_steps`` where given (a program that later calls will run with other solvers
+  and budgets, :meth:`EpisodesProgram.hyper`). ``segment_steps`` must divide
   ``n_steps``; ``max_tension`` > 0 turns on the closed loop's tension guard; ``remat`` and
   ``unroll``: the MPC rollout's form (``control.remat``, ``control.unroll``)."""
   seg = n_steps if segment_steps is None else segment_steps
@@ -226,9 +282,10 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
   settings = tuple(settings)
   max_horizon = max(s.steps_per_waypoint for s in settings)
-  max_steps = max(s.grad_steps for s in settings)
+  max_steps = max([s.grad_steps for s in settings] + [max_grad_steps or 0])
   max_way = max(s.n_waypoints for s in settings)
-  optimizers = optimizer_names(list(settings))
+  optimizers = tuple(dict.fromkeys(optimizer_names(list(settings)) + tuple(optimizers or ())))
+  solver_names(optimizers)
   plant = SimPlant(env)
   model = dataclasses.replace(models.dynamics.for_plant(env.workspace), unroll=unroll)
 
@@ -273,8 +330,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
       # The planner starts from the wrench and shape the controller measured.
       seen = [starts.replace(keypoints=carry.obs.keypoints[i], wrench=carry.obs.wrench[i])
               for i in range(n_settings)]
-    ways = [planning(s.planner, s.repair)(seen[i], targets,
-                                           jax.tree_util.tree_map(lambda x: x[i], hyper))
+    ways = [planning(s.planner, s.repair)(seen[i], targets, hyper_row(hyper, i))
             for i, s in enumerate(settings)]
     return carry, jnp.stack(ways)
 
@@ -283,9 +339,19 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
                            n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
                            max_tension=max_tension, remat=remat)
 
-  seg_b = jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
-  return EpisodesProgram(init, jax.jit(seg_b, donate_argnums=0), seg, n_steps, max_horizon,
-                         settings)
+  compiled: dict = {}
+
+  def segments(carry, way: jax.Array, hyper: Hyper):
+    # One compiled segment per form of hyper: per-setting solvers, or one shared by all.
+    axes = _hyper_axes(hyper)
+    key = tuple(jnp.ndim(x) for x in jax.tree_util.tree_leaves(hyper))
+    if key not in compiled:
+      compiled[key] = jax.jit(jax.vmap(jax.vmap(segment, in_axes=(0, 0, None)),
+                                       in_axes=(0, 0, axes)), donate_argnums=0)
+    return compiled[key](carry, way, hyper)
+
+  return EpisodesProgram(init, segments, seg, n_steps, max_horizon, settings, optimizers,
+                         max_steps)
 
 
 def shard_tasks(tree: Any, devices: list | None) -> Any:

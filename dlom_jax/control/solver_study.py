@@ -1,0 +1,351 @@
+"""MPC solvers at several step budgets, compared at equal compute.
+
+Each grid point of ``control.study.grid`` (``"optimizer:value@budget"``: a solver of
+:data:`dlom_jax.control.mpc.OPTIMIZERS`, its learning rate, starting damping or sampling
+noise, and its iterations per control step) runs every strategy of
+``control.study.strategies`` on every task of ``control.study.suites`` in the MJX
+simulator. Its success is set against what it costs: the median wall time of one MPC
+solve (the controller's work per control step) for one task and for the study's batch,
+and the batched closed loop's time per control step.
+
+One compiled episode program serves every point: the solver choice and the budget are
+traced scalars shared by all settings of a call (``stack_settings(...,
+shared_solver=True)``), so under ``vmap`` the solver's ``lax.switch`` stays a branch and
+the budget bounds a ``while`` loop: a point pays only for its own solver and steps. The
+latency likewise comes from one compiled solve per batch size.
+
+:func:`solver_study` writes ``mpc_solvers.json`` (``runs``: one entry per point and
+strategy) and ``mpc_solvers.png``; each finished point is kept in
+``points/<point>.json`` and a cut-off point resumes from its last segment, so a run
+stopped by a time limit continues where it stopped. ``python -m experiments.mpc_solvers``
+is its command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.control import metrics, tasks as tasks_lib
+from dlom_jax.control.benchmark import (check_models, default_model_dirs, episodes_fingerprint,
+                                        load_models)
+from dlom_jax.control.mpc import solve_actions
+from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
+                                         strategy_setting)
+from dlom_jax.sim import DLOEnv
+from dlom_jax.sim.env import Workspace
+from dlom_jax.utils import call_times_ms, display_path, provenance, save_figure, write_json
+
+
+@dataclasses.dataclass(frozen=True)
+class GridPoint:
+  """One solver at one budget: ``optimizer`` of mpc.OPTIMIZERS, its ``value`` (learning
+  rate, LM's starting damping, MPPI's noise over u_max) and ``budget`` iterations per
+  control step."""
+
+  optimizer: str
+  value: float
+  budget: int
+
+  @property
+  def solver(self) -> str:
+    return f"{self.optimizer}:{self.value:g}"
+
+  @property
+  def label(self) -> str:
+    return f"{self.solver}@{self.budget}"
+
+
+def parse_point(text: str) -> GridPoint:
+  """``"adam:0.01@2"`` -> GridPoint("adam", 0.01, 2)."""
+  solver, at, budget = text.partition("@")
+  name, colon, value = solver.partition(":")
+  try:
+    if not (at and colon):
+      raise ValueError
+    return GridPoint(name, float(value), int(budget))
+  except ValueError:
+    raise ValueError(f"grid point {text!r}: write optimizer:value@budget, e.g. adam:0.01@2"
+                     ) from None
+
+
+def point_settings(cc: config_lib.ControlConfig, point: GridPoint) -> list[Setting]:
+  """The study's strategies under ``point``'s solver and budget, labelled by strategy."""
+  cc = dataclasses.replace(cc, grad_steps=point.budget)
+  return [dataclasses.replace(strategy_setting(name, cc, point.solver), label=name)
+          for name in cc.study.strategies]
+
+
+def study_tasks(cfg: config_lib.Config, tasks_path: str | Path) -> dict[str, tasks_lib.TaskSuite]:
+  """The study's suites from the task file, only their large tasks with ``large_only``."""
+  study = cfg.control.study
+  suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), study.suites)
+  if study.large_only:
+    suites = {n: s.take(np.nonzero(s.large)[0]) for n, s in suites.items()}
+  return suites
+
+
+def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
+                  points: list[GridPoint], batch: int, horizon: int) -> dict[str, float]:
+  """Median ms of one MPC solve for ``batch`` tasks at each point (label -> ms), from one
+  compiled solve whose solver and budget are traced arguments.
+
+  One task's solve keeps the rollout's activations (``remat=False``, the faster form when
+  they fit); a batch recomputes them as the episodes do (``control.remat``).
+  """
+  cc = cfg.control
+  optimizers = tuple(dict.fromkeys(p.optimizer for p in points))
+  max_steps = max(p.budget for p in points)
+  remat = cc.remat if batch > 1 else False
+  model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=cc.unroll)
+  idx = np.arange(batch) % len(suite.start_keypoints)
+  h = model.history
+  history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
+  past = jnp.zeros((batch, h - 1, 3))
+  pose = jnp.asarray(suite.start_ee_pose[idx])
+  targets = jnp.asarray(suite.target_keypoints[idx])
+  actions = jnp.zeros((batch, horizon, 3))
+  u_max = jnp.asarray(cfg.sim.u_max)
+
+  def solve(hist, pa, po, tgt, act, value, steps, index):
+    return solve_actions(model, models.dynamics_params, hist, pa, po, act, tgt,
+                         jnp.asarray(horizon), value, steps, u_max, max_steps, optimizers,
+                         remat=remat, optimizer_index=index)[0]
+
+  fn = jax.jit(jax.vmap(solve, in_axes=(0, 0, 0, 0, 0, None, None, None)))
+  out = {}
+  for p in points:
+    args = (history, past, pose, targets, actions, jnp.float32(p.value), jnp.int32(p.budget),
+            jnp.int32(optimizers.index(p.optimizer)))
+    out[p.label] = statistics.median(call_times_ms(fn, *args, calls=cc.study.latency_calls,
+                                                   budget_s=30.0, min_calls=3))
+  return out
+
+
+def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
+                    points: list[GridPoint], n_episodes: int, horizon: int, workdir: Path,
+                    log=print) -> dict:
+  """:func:`solve_latency` at ``control.study.latency_batch_sizes`` and at the study's
+  batch (``n_episodes``), kept in ``workdir/latency.json`` (``b<batch>`` -> point -> ms,
+  and the ``device``). What that file holds for this device and these points is read
+  back, not measured again; a file from another device is measured again, since timings
+  compare only on one device."""
+  path = workdir / "latency.json"
+  device = device_name()
+  latency = json.loads(path.read_text()) if path.exists() else {}
+  if latency.get("device") != device:
+    latency = {"device": device}
+  for b in sorted(set(cfg.control.study.latency_batch_sizes) | {n_episodes}):
+    key = f"b{b}"
+    if key not in latency or set(latency[key]) != {p.label for p in points}:
+      t0 = time.perf_counter()
+      latency[key] = solve_latency(models, cfg, suite, points, b, horizon)
+      log(f"solve latency at batch {b} ({time.perf_counter() - t0:.0f} s, compile included): "
+          + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
+      write_json(path, latency)
+  return latency
+
+
+def _slug(point: GridPoint) -> str:
+  return point.label.replace(":", "_").replace("@", "_b")
+
+
+def _summaries(out: dict, settings: list[Setting], suites: dict, joined, cfg) -> dict:
+  m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
+                              joined.start_keypoints[None], cfg.sim, cfg.control,
+                              out["unstable"], out["predicted"])
+  rows = {}
+  for s, setting in enumerate(settings):
+    rows[setting.label] = {
+        name: {k: v for k, v in metrics.summarise({k: v[s, sl] for k, v in m.items()},
+                                                  suites[name].large).items()}
+        for name, sl in tasks_lib.suite_slices(suites).items()}
+  return rows
+
+
+def solver_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | Path,
+                 transformers_dir=None, dynamics_dir=None, static_dir=None,
+                 episodes: bool = True, log=print) -> dict:
+  """Runs the study's grid and writes ``mpc_solvers.json`` and ``mpc_solvers.png`` to
+  ``workdir``; returns the results. ``tasks_path``: the committed task file (the suites
+  the benchmark ran). The models default to the preset's (``pretrained/`` for the paper
+  preset); ``static_dir``: the equilibrium-trained P2FT and F2PT, for ``hybrid_static``.
+  ``episodes=False`` measures the latency alone (``latency.json``), e.g. in a process of
+  its own with XLA's GEMM autotuning, which the episodes turn off; a later call with
+  episodes reads it back if it was measured on the same device."""
+  t_dir, d_dir = default_model_dirs(cfg.name)
+  base = point_settings(cfg.control, parse_point(cfg.control.study.grid[0]))
+  if static_dir is None and any(s.planner == "static" for s in base):
+    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
+                     "directory (--static-transformers DIR)")
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
+  check_models(models, cfg)
+  dirs = {"transformers": display_path(transformers_dir or t_dir),
+          "dynamics": display_path(dynamics_dir or d_dir),
+          "static_transformers": display_path(static_dir) if static_dir else None}
+  return run_study(cfg, workdir, models, study_tasks(cfg, tasks_path), dirs, episodes, log)
+
+
+def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
+              suites: dict[str, tasks_lib.TaskSuite], model_dirs: dict | None = None,
+              episodes: bool = True, log=print) -> dict:
+  """:func:`solver_study` on loaded ``models`` and ``suites`` (name -> TaskSuite);
+  ``model_dirs`` is recorded as where the models came from."""
+  workdir = Path(workdir)
+  cc, study = cfg.control, cfg.control.study
+  cli.write_config(cfg, workdir)
+  points = [parse_point(p) for p in study.grid]
+  env = DLOEnv(cfg.sim)
+  base = point_settings(cc, points[0])
+  joined = tasks_lib.join_suites(suites)
+  n_episodes = len(base) * len(joined)
+  horizon = max(s.steps_per_waypoint for s in base)
+
+  latency = measure_latency(models, cfg, joined, points, n_episodes, horizon, workdir, log)
+  if not episodes:
+    return {"latency_ms": latency}
+  program = episodes_program(env, models, base, n_steps=cc.n_steps,
+                             segment_steps=cc.segment_steps, max_tension=cc.max_tension,
+                             remat=cc.remat, unroll=cc.unroll,
+                             optimizers=tuple(p.optimizer for p in points),
+                             max_grad_steps=max(p.budget for p in points))
+  starts = joined.start_states(env)
+  targets = jnp.asarray(joined.target_keypoints)
+  (workdir / "points").mkdir(parents=True, exist_ok=True)
+  results = []
+  for point in points:
+    settings = point_settings(cc, point)
+    fingerprint = episodes_fingerprint(settings, joined, cfg, models)
+    done = workdir / "points" / f"{_slug(point)}.json"
+    if done.exists() and json.loads(done.read_text()).get("fingerprint") == fingerprint:
+      results.append(json.loads(done.read_text()))
+      log(f"{point.label}: finished earlier ({display_path(done)})")
+      continue
+    estimate = latency[f"b{n_episodes}"][point.label] * cc.n_steps / 1e3
+    if study.max_point_s and estimate > study.max_point_s:
+      row = {"point": point.label, "fingerprint": fingerprint, "skipped": True,
+             "estimated_episode_s": estimate,
+             "why": f"its solves alone would take {estimate:.0f} s for {n_episodes} episodes, "
+                    f"over control.study.max_point_s={study.max_point_s:g}"}
+      log(f"{point.label}: skipped ({row['why']})")
+      write_json(done, row)
+      results.append(row)
+      continue
+    resume = workdir / "points" / f"{_slug(point)}.resume.npz"
+    t0 = time.perf_counter()
+    out, invocations = run_episodes(program, starts, targets,
+                                    program.hyper(settings, shared_solver=True), resume=resume,
+                                    fingerprint=fingerprint,
+                                    log=lambda msg: log(f"{point.label}: {msg}"))
+    steady = [x for inv in invocations for x in inv[1:]]
+    row = {"point": point.label, "fingerprint": fingerprint, "skipped": False,
+           "optimizer": point.optimizer, "value": point.value, "budget": point.budget,
+           "wall_s": time.perf_counter() - t0, "segment_s": invocations,
+           "ms_per_control_step_batched": (1e3 * statistics.median(steady) / cc.segment_steps
+                                           if steady else None),
+           "episodes": n_episodes, "device": device_name(),
+           "unstable_episodes": int(out["unstable"].sum()),
+           "strategies": _summaries(out, settings, suites, joined, cfg)}
+    write_json(done, row)
+    resume.unlink(missing_ok=True)
+    results.append(row)
+    log(f"{point.label}: " + "; ".join(
+        f"{name} " + ", ".join(f"{suite} large {r['large']['success_rate']:.1%}"
+                               for suite, r in rows.items() if "large" in r)
+        for name, rows in row["strategies"].items()))
+
+  out = {"provenance": provenance(), "preset": cfg.name,
+         "study": config_lib.to_dict(study), "n_steps": cc.n_steps,
+         "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
+         "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum())}
+                    for n, s in suites.items()},
+         "models": model_dirs,
+         "latency_ms": latency, "control_period_ms": 1e3 * cfg.sim.control_dt,
+         "definitions": DEFINITIONS, "runs": runs_table(results, latency, n_episodes)}
+  write_json(workdir / "mpc_solvers.json", out)
+  plot_study(out, workdir / "mpc_solvers.png")
+  return out
+
+
+def device_name() -> str:
+  """The kind of the device this process runs on, e.g. 'NVIDIA H100 80GB HBM3'."""
+  return jax.devices()[0].device_kind
+
+
+DEFINITIONS = {
+    "budget": "solver iterations per control step (gradient steps, Levenberg-Marquardt "
+              "steps or MPPI iterations of mpc.MPPI_SAMPLES samples each)",
+    "ms_per_control_step_one_task": "median wall time of one MPC solve for one task (the "
+                                    "controller's work per control step), rollout "
+                                    "activations kept (no remat)",
+    "ms_per_solve_batched": "the same for all the study's episodes at once, rematerialised "
+                            "as in the episodes",
+    "ms_per_control_step_batched": "the batched closed loop (simulator included): median "
+                                   "segment time over its control steps, all episodes at once",
+    "success_rate": "final keypoint RMSE below success_tol; held_success_rate: below it at "
+                    "each of the last success_hold_steps control steps",
+}
+
+
+def runs_table(results: list[dict], latency: dict, n_episodes: int) -> list[dict]:
+  """One entry per point and strategy: solver, strategy, budget, latencies and each suite's
+  summaries (``<suite>.large.success_rate`` and so on); skipped points keep their reason."""
+  runs = []
+  for row in results:
+    point = parse_point(row["point"])
+    common = {"solver": point.solver, "optimizer": point.optimizer, "budget": point.budget,
+              "ms_per_control_step_one_task": latency.get("b1", {}).get(point.label),
+              "ms_per_solve_batched": latency.get(f"b{n_episodes}", {}).get(point.label),
+              "device": row.get("device"), "latency_device": latency.get("device")}
+    if row.get("skipped"):
+      runs.append({**common, "strategy": None, "skipped": row["why"]})
+      continue
+    for strategy, suites in row["strategies"].items():
+      runs.append({**common, "strategy": strategy,
+                   "ms_per_control_step_batched": row["ms_per_control_step_batched"],
+                   "unstable_episodes": row["unstable_episodes"], **suites})
+  return runs
+
+
+def plot_study(results: dict, path: Path) -> None:
+  """Success on each suite's large tasks against one task's solve latency: one curve per
+  solver and strategy (held success dotted)."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  runs = [r for r in results["runs"] if r.get("strategy")]
+  suites = [s for s in results["suites"] if any(s in r and "large" in r[s] for r in runs)]
+  fig, axes = plt.subplots(1, max(1, len(suites)), figsize=(5.2 * max(1, len(suites)), 4.0),
+                           squeeze=False)
+  curves = sorted({(r["strategy"], r["solver"]) for r in runs})
+  colours = dict(zip(sorted({c[1] for c in curves}), plt.cm.tab10.colors))
+  styles = dict(zip(sorted({c[0] for c in curves}), ("o-", "s--", "^-.", "d:")))
+  for ax, suite in zip(axes[0], suites):
+    for strategy, solver in curves:
+      pts = sorted((r["ms_per_control_step_one_task"], r[suite]["large"]["success_rate"],
+                    r[suite]["large"].get("held_success_rate"))
+                   for r in runs if (r["strategy"], r["solver"]) == (strategy, solver)
+                   and r["ms_per_control_step_one_task"] is not None)
+      if not pts:
+        continue
+      x, y, held = zip(*pts)
+      ax.plot(x, 100 * np.asarray(y), styles[strategy], color=colours[solver],
+              label=f"{strategy}, {solver}")
+      if all(h is not None for h in held):
+        ax.plot(x, 100 * np.asarray(held), ":", color=colours[solver], lw=0.8)
+    ax.axvline(results["control_period_ms"], color="k", lw=0.6, ls=":")
+    ax.set(xscale="log", xlabel="one task's MPC solve per control step (ms)",
+           ylabel="large-task success (%)", title=f"{suite} suite ({results['suites'][suite]['n_large']} large)",
+           ylim=(0, 102))
+  axes[0][0].legend(fontsize=7)
+  fig.tight_layout()
+  save_figure(fig, path)
