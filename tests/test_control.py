@@ -504,3 +504,25 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   assert again["runs"] == json.loads(json.dumps(out["runs"]))
   with pytest.raises(ValueError, match="'adam@2'"):
     solver_study.parse_point("adam@2")
+
+
+def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controllers, test_cfg):
+  from dlom_jax.control import episodes_program, stack_settings, strategy_setting
+  cc = test_cfg.control
+  short = strategy_setting("p_mpc_short", cc, "adam:0.01")
+  program = episodes_program(env, controllers, [short], n_steps=cc.n_steps,
+                             optimizers=("adam", "mppi"), max_grad_steps=4)
+  assert program.optimizers == ("adam", "mppi") and program.max_grad_steps == 4
+  mppi = dataclasses.replace(short, optimizer="mppi", grad_steps=4)
+  hyper = program.hyper([mppi], shared_solver=True)
+  assert int(hyper.optimizer) == 1 and int(hyper.grad_steps) == 4 and hyper.optimizer.ndim == 0
+  with pytest.raises(ValueError, match="grad_steps=5 exceeds the program's 4"):
+    program.hyper([dataclasses.replace(short, grad_steps=5)])
+  with pytest.raises(ValueError, match="optimizer 'levenberg_marquardt' is not one of the program's"):
+    program.hyper([dataclasses.replace(short, optimizer="levenberg_marquardt")])
+  with pytest.raises(ValueError, match="planner 'exact'"):
+    program.hyper([strategy_setting("hybrid_exact", cc, "adam:0.01")])
+  with pytest.raises(ValueError, match="2 settings for a program of 1"):
+    program.hyper([short, short])
+  with pytest.raises(ValueError, match="share one optimizer and grad_steps"):
+    stack_settings([short, mppi], ("adam", "mppi"), shared_solver=True)
