@@ -462,3 +462,51 @@ def test_the_benchmark_perturbs_its_episodes_only_when_a_level_is_on(monkeypatch
   with pytest.raises(ValueError, match="parts differ in perturb"):
     benchmark.merge_results([{"preset": "paper"}, {"preset": "paper",
                                                    "perturb": config.to_dict(ROWS["bias"])}])
+
+
+def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env, tasks,
+                                                                           test_cfg, tmp_path):
+  """The robustness run's rows are its levels' perturbations: its unperturbed row is the
+  unperturbed episode, each perturbed row differs, and every episode is in the soak count."""
+  from dlom_jax.control import Models, episodes_program, run_episodes, stack_settings
+  from dlom_jax.control import robustness, strategy_setting
+  from dlom_jax.control.tasks import TaskSuite
+  from dlom_jax.data.dataset import FieldStats
+  from dlom_jax.models import dynamics, representation
+  k = test_cfg.sim.n_keypoints
+  model, params = dynamics.load_model(PRETRAINED / "ea_pe_gat")
+  kp = FieldStats(np.zeros((k, 2), np.float32) + 0.1, np.ones((k, 2), np.float32) * 0.2)
+  wr = FieldStats(np.zeros(3, np.float32), np.array([0.01, 0.01, 0.005], np.float32))
+  nets = []
+  for name in ("p2ft", "f2pt"):
+    m = representation.build(name, test_cfg.transformers, kp, wr)
+    nets += [m, m.init(jax.random.PRNGKey(1))]
+  models = Models(model, params, *nets)
+  start, starts, targets = tasks
+  n = len(targets)
+  rmse = np.sqrt(np.mean(np.sum((np.asarray(targets) - np.asarray(start.keypoints)) ** 2, -1), -1))
+  suite = TaskSuite("paper", np.asarray(starts.data.qpos), np.asarray(starts.data.qvel),
+                    np.asarray(starts.ee_pose), np.asarray(starts.keypoints),
+                    np.asarray(starts.wrench), np.asarray(targets), np.zeros((n, 3), np.float32),
+                    np.zeros((n, 3), np.float32), np.ones(n, bool), rmse.astype(np.float32))
+  out = robustness.run_curves(test_cfg, tmp_path, models, {"paper": suite})
+  rc = test_cfg.control.robustness
+  assert [c["label"] for c in out["curves"]] == list(rc.levels)
+  occl = out["curves"][2]
+  assert (occl["perturbation"], occl["level"], occl["estimate"]) == ("occluded_keypoints", 2,
+                                                                     "force")
+  assert occl["perturb"]["occlusion_length"] == 2 and occl["perturb"]["occlusion_start"] == 1
+  assert out["soak"]["episodes"] == len(rc.levels) * n
+  assert (tmp_path / "robustness.png").exists()
+  # The reference row is the unperturbed episode.
+  cc = test_cfg.control
+  plain = [strategy_setting("p_mpc_short", cc, rc.solver)]
+  ref, _ = run_episodes(episodes_program(env, models, plain, n_steps=cc.n_steps,
+                                         segment_steps=cc.segment_steps),
+                        starts, targets, stack_settings(plain))
+  none = out["curves"][0]["paper"]["all"]["final_rmse_mm_mean"]
+  assert none == pytest.approx(1e3 * ref["rmse"][0, :, -1].mean(), abs=1e-4)
+  noisy = out["curves"][1]["paper"]["all"]["final_rmse_mm_mean"]
+  assert noisy != pytest.approx(none, abs=1e-4)
+  with pytest.raises(ValueError, match="'occluded=3'"):
+    robustness.parse_level("occluded=3")

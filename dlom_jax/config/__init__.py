@@ -17,13 +17,13 @@ from dlom_jax.config.schema import (DYNAMICS_MODELS, REPRESENTATION_MODELS, STRA
                                     STATIC_MODELS, STRATEGY_NAMES, BenchConfig, Config,
                                     ConfigError, ControlConfig, DataConfig, DynamicsConfig,
                                     EquilibriaConfig, PPOConfig, PerturbConfig, SimConfig,
-                                    SolverStudyConfig, StaticsConfig, TasksConfig, TrainConfig,
-                                    TransformersConfig)
+                                    RobustnessConfig, SolverStudyConfig, StaticsConfig,
+                                    TasksConfig, TrainConfig, TransformersConfig)
 
 __all__ = [
     "DYNAMICS_MODELS", "PRESETS", "REPRESENTATION_MODELS", "STATIC_MODELS", "STRATEGIES",
     "STRATEGY_NAMES", "BenchConfig", "Config", "ConfigError", "ControlConfig", "DataConfig",
     "DynamicsConfig", "EquilibriaConfig", "PPOConfig", "PerturbConfig", "SimConfig",
-    "SolverStudyConfig", "StaticsConfig", "TasksConfig", "TrainConfig", "TransformersConfig",
+    "RobustnessConfig", "SolverStudyConfig", "StaticsConfig", "TasksConfig", "TrainConfig", "TransformersConfig",
     "apply_overrides", "from_dict", "get_preset", "override", "to_dict", "to_json",
 ]

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dlom_jax.config.schema import (BenchConfig, Config, ConfigError, ControlConfig, DataConfig,
                                     DynamicsConfig, EquilibriaConfig, PPOConfig, SimConfig,
-                                    SolverStudyConfig, StaticsConfig, TasksConfig, TrainConfig, TransformersConfig)
+                                    RobustnessConfig, SolverStudyConfig, StaticsConfig,
+                                    TasksConfig, TrainConfig, TransformersConfig)
 
 def _paper() -> Config:
   return Config(name="paper")
@@ -80,7 +81,11 @@ def _test() -> Config:
                             small_max_rmse=0.08, large_min_rmse=0.1, max_travel_steps=0),
           study=SolverStudyConfig(grid=("adam:0.01@2", "sgd:0.5@1", "mppi:0.3@1"),
                                   strategies=("p_mpc_short",), suites=("paper",),
-                                  latency_calls=2)),
+                                  latency_calls=2),
+          robustness=RobustnessConfig(levels=("none", "keypoint_noise_mm=5",
+                                              "occluded_keypoints=2/force"),
+                                      strategies=("p_mpc_short",), suites=("paper",),
+                                      large_only=False)),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
                     hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),

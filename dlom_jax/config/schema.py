@@ -469,6 +469,58 @@ class SolverStudyConfig:
            "must be >= 0 (0: run every point)")
 
 
+# experiments.robustness: the perturbations a level may name (dlom_jax.control.robustness).
+PERTURBATION_NAMES = ("keypoint_noise_mm", "dropout", "occluded_keypoints", "delay",
+                      "stiffness_scale", "damping_scale", "wrench_noise")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustnessConfig:
+  """experiments.robustness: every strategy under every perturbation level, one program
+  (dlom_jax.control.robustness)."""
+
+  # "NAME=VALUE[/ESTIMATE]" (NAME of PERTURBATION_NAMES; ESTIMATE of ESTIMATES, how missing
+  # keypoints are filled, default hold) or "none", the unperturbed reference.
+  levels: tuple[str, ...] = ("none", "keypoint_noise_mm=2", "keypoint_noise_mm=5",
+                             "occluded_keypoints=3", "occluded_keypoints=3/force",
+                             "stiffness_scale=0.5", "stiffness_scale=2")
+  strategies: tuple[str, ...] = ("p_mpc_short", "hybrid_static")
+  solver: str = "adam:0.01"  # "optimizer:value", every setting's
+  suites: tuple[str, ...] = ("extended",)
+  large_only: bool = True  # run only the suites' large tasks
+  seed: int = 0  # of the noise and dropout draws
+
+  def validate(self) -> None:
+    _check(len(self.levels) >= 1 and len(set(self.levels)) == len(self.levels),
+           "control.robustness.levels", self.levels, "need at least one level, each once")
+    for text in self.levels:
+      body, _, estimate = text.partition("/")
+      name, eq, value = body.partition("=")
+      try:
+        ok = (body == "none" or (name in PERTURBATION_NAMES and eq and float(value) >= 0)) and (
+            estimate in ("",) + ESTIMATES)
+      except ValueError:
+        ok = False
+      _check(ok, "control.robustness.levels", self.levels,
+             f"{text!r}: write none or NAME=VALUE[/ESTIMATE] with NAME of {PERTURBATION_NAMES}, "
+             f"VALUE >= 0 and ESTIMATE of {ESTIMATES}")
+    for s in self.strategies:
+      _check(s in STRATEGY_NAMES, "control.robustness.strategies", self.strategies,
+             f"{s!r} is not one of {STRATEGY_NAMES}")
+    _check(len(self.strategies) >= 1 and len(set(self.strategies)) == len(self.strategies),
+           "control.robustness.strategies", self.strategies, "need at least one, each once")
+    name, _, value = self.solver.partition(":")
+    try:
+      ok = name in OPTIMIZER_NAMES and float(value) > 0
+    except ValueError:
+      ok = False
+    _check(ok, "control.robustness.solver", self.solver,
+           f"write optimizer:value with an optimizer of {OPTIMIZER_NAMES}, e.g. adam:0.01")
+    _check(len(self.suites) > 0 and len(set(self.suites)) == len(self.suites)
+           and set(self.suites) <= {"paper", "extended"}, "control.robustness.suites",
+           self.suites, "must name paper and/or extended, each once")
+
+
 @dataclasses.dataclass(frozen=True)
 class ControlConfig:
   """Gradient MPC, the hybrid strategy and the shape-control benchmark (dlom_jax.control)."""
@@ -529,6 +581,7 @@ class ControlConfig:
   tasks: TasksConfig = TasksConfig()
   perturb: PerturbConfig = PerturbConfig()
   study: SolverStudyConfig = SolverStudyConfig()
+  robustness: RobustnessConfig = RobustnessConfig()
 
   def validate(self) -> None:
     for s in self.strategies:
@@ -580,6 +633,7 @@ class ControlConfig:
            "or some tasks could not be done within an episode")
     self.tasks.validate()
     self.study.validate()
+    self.robustness.validate()
     self.perturb.validate()
 
 

@@ -1,0 +1,245 @@
+"""Robustness curves: the strategies' success against each perturbation's level, and a soak
+count of every episode that went wrong.
+
+Each entry of ``control.robustness.levels`` names one perturbation at one level
+(``"keypoint_noise_mm=5"``, ``"occluded_keypoints=3"``, ``"occluded_keypoints=3/force"``,
+``"stiffness_scale=2"``, ...; ``"none"`` is the unperturbed reference). Every strategy of
+``control.robustness.strategies`` runs under every level on the chosen suites in the MJX
+simulator, as one program: the levels are traced rows of
+:mod:`dlom_jax.control.perturbations`, one per setting. Occlusions hide a contiguous run in
+the middle of the rod. The suffix ``/interpolate`` or ``/force`` sets how missing keypoints
+are filled (default ``hold``, the last measured values): ``force`` is the static shape at
+the measured wrench agreed with the visible keypoints, where the wrench is what keeps the
+controller informed.
+
+:func:`robustness_curves` writes ``robustness.json`` (``curves``: strategy, perturbation,
+level, estimate and each suite's summaries, with the peak clamp force of each episode's
+true wrench; ``soak``: the episodes that became unstable or non-finite, each named) and
+``robustness.png``. The run saves its state after each segment and resumes.
+``python -m experiments.robustness`` is its command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import statistics
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from dlom_jax import cli, config as config_lib
+from dlom_jax.config import PerturbConfig
+from dlom_jax.config.schema import ESTIMATES
+from dlom_jax.control import metrics, tasks as tasks_lib
+from dlom_jax.control.benchmark import (check_models, default_model_dirs, episodes_fingerprint,
+                                        load_models)
+from dlom_jax.control.perturbations import stack_perturbations
+from dlom_jax.control.strategies import (Models, episodes_program, run_episodes, stack_settings,
+                                         strategy_setting)
+from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import display_path, provenance, save_figure, write_json
+
+# A level's name (config.schema.PERTURBATION_NAMES) -> the PerturbConfig field it sets
+# (occluded_keypoints: a run of that many keypoints in the middle of the rod).
+PERTURBATIONS = {"keypoint_noise_mm": "keypoint_sigma_mm", "dropout": "dropout",
+                 "occluded_keypoints": "occlusion_length", "delay": "delay",
+                 "stiffness_scale": "stiffness_scale", "damping_scale": "damping_scale",
+                 "wrench_noise": "wrench_sigma"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Level:
+  """One perturbation at one level, with the fill of missing keypoints."""
+
+  perturbation: str  # a key of PERTURBATIONS, or "none"
+  level: float
+  estimate: str = "hold"
+
+  @property
+  def label(self) -> str:
+    if self.perturbation == "none":
+      return "none"
+    return (f"{self.perturbation}={self.level:g}"
+            + ("" if self.estimate == "hold" else f"/{self.estimate}"))
+
+  def config(self, n_keypoints: int, seed: int = 0) -> PerturbConfig:
+    """The PerturbConfig of this level on a rod of ``n_keypoints``."""
+    if self.perturbation == "none":
+      return PerturbConfig(seed=seed, estimate=self.estimate)
+    field = PERTURBATIONS[self.perturbation]
+    if field == "occlusion_length":
+      k = int(self.level)
+      return PerturbConfig(occlusion_length=k, occlusion_start=(n_keypoints - k) // 2,
+                           estimate=self.estimate, seed=seed)
+    if field == "wrench_sigma":  # one level for all three: N, N and (times 0.1 m) N m
+      value = (self.level, self.level, 0.1 * self.level)
+    elif field == "delay":
+      value = int(self.level)
+    else:
+      value = float(self.level)
+    return dataclasses.replace(PerturbConfig(seed=seed, estimate=self.estimate),
+                               **{field: value})
+
+
+def parse_level(text: str) -> Level:
+  """``"occluded_keypoints=3/force"`` -> Level("occluded_keypoints", 3.0, "force")."""
+  body, _, estimate = text.partition("/")
+  estimate = estimate or "hold"
+  if estimate not in ESTIMATES:
+    raise ValueError(f"level {text!r}: estimate {estimate!r}, choose one of {ESTIMATES}")
+  if body == "none":
+    return Level("none", 0.0, estimate)
+  name, eq, value = body.partition("=")
+  if name not in PERTURBATIONS or not eq:
+    raise ValueError(f"level {text!r}: write NAME=VALUE[/ESTIMATE] with NAME one of "
+                     f"{sorted(PERTURBATIONS)}, or none")
+  try:
+    return Level(name, float(value), estimate)
+  except ValueError:
+    raise ValueError(f"level {text!r}: {value!r} is not a number") from None
+
+
+def robustness_curves(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | Path,
+                      transformers_dir=None, dynamics_dir=None, static_dir=None,
+                      log=print) -> dict:
+  """Runs every strategy under every level and writes ``robustness.json`` and
+  ``robustness.png`` to ``workdir``; returns the results. The models default to the
+  preset's; ``static_dir``: the equilibrium-trained P2FT and F2PT (``hybrid_static``)."""
+  rc = cfg.control.robustness
+  t_dir, d_dir = default_model_dirs(cfg.name)
+  if static_dir is None and "hybrid_static" in rc.strategies:
+    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
+                     "directory (--static-transformers DIR)")
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
+  check_models(models, cfg)
+  suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), rc.suites)
+  if rc.large_only:
+    suites = {n: s.take(np.nonzero(s.large)[0]) for n, s in suites.items()}
+  dirs = {"transformers": display_path(transformers_dir or t_dir),
+          "dynamics": display_path(dynamics_dir or d_dir),
+          "static_transformers": display_path(static_dir) if static_dir else None}
+  return run_curves(cfg, workdir, models, suites, dirs, log)
+
+
+def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
+               suites: dict[str, tasks_lib.TaskSuite], model_dirs: dict | None = None,
+               log=print) -> dict:
+  """:func:`robustness_curves` on loaded ``models`` and ``suites`` (name -> TaskSuite)."""
+  workdir = Path(workdir)
+  cc, rc = cfg.control, cfg.control.robustness
+  cli.write_config(cfg, workdir)
+  env = DLOEnv(cfg.sim)
+  k = cfg.sim.n_keypoints
+  levels = [parse_level(t) for t in rc.levels]
+  rows = [(name, lv) for name in rc.strategies for lv in levels]
+  settings = [dataclasses.replace(strategy_setting(name, cc, rc.solver),
+                                  label=f"{name}|{lv.label}") for name, lv in rows]
+  perturb = stack_perturbations([lv.config(k, rc.seed) for _, lv in rows], k)
+  joined = tasks_lib.join_suites(suites)
+  program = episodes_program(env, models, settings, n_steps=cc.n_steps,
+                             segment_steps=cc.segment_steps, max_tension=cc.max_tension,
+                             remat=cc.remat, unroll=cc.unroll)
+  h = hashlib.sha256(episodes_fingerprint(settings, joined, cfg, models).encode())
+  h.update(json.dumps([config_lib.to_dict(lv.config(k, rc.seed)) for _, lv in rows],
+                      sort_keys=True).encode())
+  resume = workdir / "episodes.resume.npz"
+  t0 = time.perf_counter()
+  out, invocations = run_episodes(program, joined.start_states(env),
+                                  jnp.asarray(joined.target_keypoints), stack_settings(settings),
+                                  resume=resume, fingerprint=h.hexdigest(), log=log,
+                                  perturb=perturb)
+  wall = time.perf_counter() - t0
+  m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
+                              joined.start_keypoints[None], cfg.sim, cc, out["unstable"],
+                              out["predicted"])
+  peak = np.max(np.linalg.norm(out["wrench"][..., :2], axis=-1), axis=-1)  # (S, B) N
+  slices = tasks_lib.suite_slices(suites)
+  curves = []
+  for s, (name, lv) in enumerate(rows):
+    entry = {"strategy": name, "perturbation": lv.perturbation, "level": lv.level,
+             "estimate": lv.estimate, "label": lv.label,
+             "perturb": config_lib.to_dict(lv.config(k, rc.seed))}
+    for suite, sl in slices.items():
+      entry[suite] = metrics.summarise({key: v[s, sl] for key, v in m.items()},
+                                       suites[suite].large)
+      entry[suite]["peak_clamp_force_n_median"] = float(np.median(peak[s, sl]))
+      entry[suite]["peak_clamp_force_n_max"] = float(np.max(peak[s, sl]))
+    curves.append(entry)
+  finite = np.isfinite(out["rmse"]).all(axis=-1)
+  bad = out["unstable"] | ~finite
+  steady = [x for inv in invocations for x in inv[1:]]
+  results = {
+      "provenance": provenance(), "preset": cfg.name, "robustness": config_lib.to_dict(rc),
+      "max_tension": cc.max_tension, "n_steps": cc.n_steps,
+      "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
+      "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum())} for n, s in suites.items()},
+      "models": model_dirs, "curves": curves,
+      "soak": {"episodes": int(bad.size), "unstable": int(out["unstable"].sum()),
+               "non_finite": int((~finite).sum()),
+               "flagged": [{"strategy": rows[s][0], "level": rows[s][1].label, "task": int(b)}
+                           for s, b in np.argwhere(bad)]},
+      "timing": {"wall_s": wall, "segment_s": invocations,
+                 "ms_per_control_step": (1e3 * statistics.median(steady) / cc.segment_steps
+                                         if steady else None),
+                 "episodes": int(bad.size)},
+      "definitions": {
+          "level": "the perturbation's level: keypoint_noise_mm, the noise's standard "
+                   "deviation per coordinate (mm); occluded_keypoints, a contiguous run of "
+                   "that many keypoints missing in the middle of the rod; stiffness_scale and "
+                   "damping_scale, the plant rod's over the training rod's; delay, control "
+                   "steps; wrench_noise, N on Fx and Fy (a tenth of it in N m on Mz); dropout, "
+                   "the probability that a keypoint is missing",
+          "estimate": "how missing keypoints are filled: hold (last measured), interpolate "
+                      "(the visible ones), force (the static shape at the measured wrench, "
+                      "agreed with the visible ones)",
+          "peak_clamp_force_n": "per episode, the largest |[Fx, Fy]| of the true clamp wrench "
+                                "over its control steps (N); median and max over the tasks",
+          "soak": "every episode whose simulator became unstable or whose RMSE became "
+                  "non-finite, named; none is dropped from the rates (they count as failures)"}}
+  write_json(workdir / "robustness.json", results)
+  plot_curves(results, workdir / "robustness.png")
+  resume.unlink(missing_ok=True)
+  return results
+
+
+def plot_curves(results: dict, path: Path) -> None:
+  """One panel per perturbation: large-task success against the level, one line per
+  strategy and estimate (held success dotted); the unperturbed run is each curve's first
+  point where the perturbation's zero is its level."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  curves = results["curves"]
+  suite = next(iter(results["suites"]))
+  kinds = [p for p in dict.fromkeys(c["perturbation"] for c in curves) if p != "none"]
+  zero = {"stiffness_scale": 1.0, "damping_scale": 1.0}
+  fig, axes = plt.subplots(1, max(1, len(kinds)), figsize=(4.0 * max(1, len(kinds)), 3.6),
+                           squeeze=False)
+  strategies = list(dict.fromkeys(c["strategy"] for c in curves))
+  colours = dict(zip(strategies, plt.cm.tab10.colors))
+  for ax, kind in zip(axes[0], kinds):
+    for strategy in strategies:
+      base = [c for c in curves if c["strategy"] == strategy and c["perturbation"] == "none"]
+      for estimate in dict.fromkeys(c["estimate"] for c in curves if c["perturbation"] == kind):
+        pts = [(zero.get(kind, 0.0), c) for c in base] + [
+            (c["level"], c) for c in curves if (c["strategy"], c["perturbation"],
+                                                c["estimate"]) == (strategy, kind, estimate)]
+        pts = sorted((x, c[suite]["large"]) for x, c in pts if "large" in c[suite])
+        if not pts:
+          continue
+        x = [p[0] for p in pts]
+        ls = "-" if estimate == "hold" else "--"
+        ax.plot(x, [100 * p[1]["success_rate"] for p in pts], ls, marker="o",
+                color=colours[strategy], label=f"{strategy} ({estimate})")
+        ax.plot(x, [100 * p[1].get("held_success_rate", np.nan) for p in pts], ":",
+                color=colours[strategy], lw=0.8)
+    ax.axhline(80, color="k", lw=0.5, ls=":")
+    ax.set(xlabel=kind, ylabel=f"{suite} large-task success (%)", ylim=(0, 102))
+  axes[0][0].legend(fontsize=7)
+  fig.tight_layout()
+  save_figure(fig, path)

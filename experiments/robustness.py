@@ -1,0 +1,52 @@
+"""Robustness curves: the strategies under sensing noise, occlusion and a rod unlike the
+training rod, with a soak count of every episode that went wrong.
+
+    python -m experiments.robustness --preset paper --tasks results/tasks_paper.npz \\
+        --static-transformers pretrained/static [--workdir DIR]
+        [--control.robustness.levels=none,keypoint_noise_mm=5,occluded_keypoints=3/force] ...
+
+Runs every strategy of ``control.robustness.strategies`` under every level of
+``control.robustness.levels`` in one program on the MJX simulator and writes
+``DIR/robustness.json`` (``curves``, ``soak``) and ``DIR/robustness.png``
+(:func:`dlom_jax.control.robustness.robustness_curves`). A run stopped by a time limit
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dlom_jax import cli
+from dlom_jax.control.robustness import robustness_curves
+from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags
+
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+  cli.model_flags(parser)
+  cli.tasks_flag(parser)
+
+
+def main(argv=None) -> None:
+  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.tasks is None:
+    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  mjx_xla_flags()
+  enable_compilation_cache()
+  workdir = Path(args.workdir or f"runs/robustness_{cfg.name}")
+  out = robustness_curves(cfg, workdir, args.tasks, args.transformers, args.dynamics,
+                          args.static_transformers)
+  suite = next(iter(out["suites"]))
+  for c in out["curves"]:
+    large = c[suite].get("large")
+    if large:
+      print(f"{c['strategy']} {c['label']}: {suite} large {large['success_rate']:.1%} "
+            f"(held {large['held_success_rate']:.1%})")
+  soak = out["soak"]
+  print(f"soak: {soak['unstable']} unstable, {soak['non_finite']} non-finite of "
+        f"{soak['episodes']} episodes")
+  print(f"wrote {workdir / 'robustness.json'}")
+
+
+if __name__ == "__main__":
+  main()
