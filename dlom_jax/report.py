@@ -146,6 +146,50 @@ def _latency_lines(lat: dict, heading: str) -> list[str]:
   return lines
 
 
+def _solver_lines(ms: dict, d: str) -> list[str]:
+  """The report's section for mpc_solvers.json (experiments.mpc_solvers)."""
+  suites = list(ms["suites"])
+  lines = ["## MPC solvers at equal compute (ours)", "", _prov(ms), "",
+           "| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
+           "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
+           "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
+  for r in ms["runs"]:
+    if not r.get("strategy"):
+      lines.append(f"| {r['solver']} | {r['budget']} | skipped: {r['skipped']} | "
+                   f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
+                   + " – |" * len(suites))
+      continue
+    cells = [f"{_fmt(r[s]['large']['success_rate'], '.1%')} "
+             f"({_fmt(r[s]['large'].get('held_success_rate'), '.1%')})"
+             if s in r and "large" in r[s] else "–" for s in suites]
+    lines.append(f"| {r['solver']} | {r['budget']} | {r['strategy']} | "
+                 f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | "
+                 f"{_fmt(r.get('ms_per_control_step_batched'), '.0f')} | "
+                 + " | ".join(cells) + " |")
+  n = ", ".join(f"{s}: {v['n_large']} large of {v['n_tasks']}" for s, v in ms["suites"].items())
+  lines += ["", f"Tasks: {n}. Budget: iterations per control step.", "",
+            f"![solvers]({d}mpc_solvers.png)", ""]
+  return lines
+
+
+def _robustness_lines(rb: dict, d: str) -> list[str]:
+  """The report's section for robustness.json (experiments.robustness)."""
+  suite = next(iter(rb["suites"]))
+  soak = rb["soak"]
+  lines = ["## Robustness (ours)", "", _prov(rb), "",
+           f"| strategy | perturbation | {suite} large | held | peak clamp force, median (N) |",
+           "| --- | --- | --- | --- | --- |"]
+  for c in rb["curves"]:
+    large = c[suite].get("large", {})
+    lines.append(f"| {c['strategy']} | {c['label']} | {_fmt(large.get('success_rate'), '.1%')} "
+                 f"| {_fmt(large.get('held_success_rate'), '.1%')} | "
+                 f"{_fmt(c[suite]['peak_clamp_force_n_median'], '.3g')} |")
+  lines += ["", f"Soak: {soak['unstable']} unstable and {soak['non_finite']} non-finite of "
+            f"{soak['episodes']} episodes in one program (each counted as a failure).", "",
+            f"![robustness]({d}robustness.png)", ""]
+  return lines
+
+
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
@@ -237,6 +281,12 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   for path in sorted(workdir.glob("shape_control_latency_*.json")):
     lines += _latency_lines(json.loads(path.read_text()),
                             f"### MPC latency, another run: `{path.name}`")
+  ms, d = _load(workdir, "control", "mpc_solvers.json")
+  if ms:
+    lines += _solver_lines(ms, d)
+  rb, d = _load(workdir, "control", "robustness.json")
+  if rb:
+    lines += _robustness_lines(rb, d)
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",

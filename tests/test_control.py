@@ -504,6 +504,9 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   assert again["runs"] == json.loads(json.dumps(out["runs"]))
   with pytest.raises(ValueError, match="'adam@2'"):
     solver_study.parse_point("adam@2")
+  from dlom_jax.report import _solver_lines
+  rows = [line for line in _solver_lines(again, "") if line.startswith("| mppi:0.3 | 1 |")]
+  assert len(rows) == 1 and "p_mpc_short" in rows[0]
 
 
 def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controllers, test_cfg):
