@@ -434,6 +434,9 @@ class SolverStudyConfig:
   suites: tuple[str, ...] = ("paper", "extended")
   large_only: bool = False  # run only the suites' large tasks (their small ones are skipped)
   latency_batch_sizes: tuple[int, ...] = (1,)  # solve latency per point, at these batches
+  # One task's solve at these horizons, in the closed loop's full plan buffer and in one cut
+  # to the horizon: the cost of a rollout that does not shrink with the horizon.
+  latency_horizons: tuple[int, ...] = ()
   latency_calls: int = 20
   # Skip a point whose episodes would take longer than this (s), estimated from its solve
   # latency at the study's batch; it is recorded as skipped with the estimate. 0: run all.
@@ -463,6 +466,8 @@ class SolverStudyConfig:
     _check(len(self.latency_batch_sizes) >= 1 and all(b >= 1 for b in self.latency_batch_sizes),
            "control.study.latency_batch_sizes", self.latency_batch_sizes,
            "need at least one batch size, each >= 1")
+    _check(all(h >= 1 for h in self.latency_horizons), "control.study.latency_horizons",
+           self.latency_horizons, "each must be >= 1")
     _check(self.latency_calls >= 1, "control.study.latency_calls", self.latency_calls,
            "must be positive")
     _check(self.max_point_s >= 0, "control.study.max_point_s", self.max_point_s,

@@ -94,13 +94,18 @@ def study_tasks(cfg: config_lib.Config, tasks_path: str | Path) -> dict[str, tas
 
 
 def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
-                  points: list[GridPoint], batch: int, horizon: int) -> dict[str, float]:
+                  points: list[GridPoint], batch: int, horizon: int,
+                  buffer: int | None = None) -> dict[str, float]:
   """Median ms of one MPC solve for ``batch`` tasks at each point (label -> ms), from one
   compiled solve whose solver and budget are traced arguments.
 
-  One task's solve keeps the rollout's activations (``remat=False``, the faster form when
-  they fit); a batch recomputes them as the episodes do (``control.remat``).
+  ``buffer``: the plan buffer's length (default ``horizon``); the rollout runs over all of
+  it whatever the horizon, so a buffer longer than the horizon shows what the fixed
+  buffer of the closed loop costs a shrinking horizon. One task's solve keeps the
+  rollout's activations (``remat=False``, the faster form when they fit); a batch
+  recomputes them as the episodes do (``control.remat``).
   """
+  buffer = horizon if buffer is None else buffer
   cc = cfg.control
   optimizers = tuple(dict.fromkeys(p.optimizer for p in points))
   max_steps = max(p.budget for p in points)
@@ -112,7 +117,7 @@ def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskS
   past = jnp.zeros((batch, h - 1, 3))
   pose = jnp.asarray(suite.start_ee_pose[idx])
   targets = jnp.asarray(suite.target_keypoints[idx])
-  actions = jnp.zeros((batch, horizon, 3))
+  actions = jnp.zeros((batch, buffer, 3))
   u_max = jnp.asarray(cfg.sim.u_max)
 
   def solve(hist, pa, po, tgt, act, value, steps, index):
@@ -134,8 +139,9 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
                     points: list[GridPoint], n_episodes: int, horizon: int, workdir: Path,
                     log=print) -> dict:
   """:func:`solve_latency` at ``control.study.latency_batch_sizes`` and at the study's
-  batch (``n_episodes``), kept in ``workdir/latency.json`` (``b<batch>`` -> point -> ms,
-  and the ``device``). What that file holds for this device and these points is read
+  batch (``n_episodes``), and for one task at each of ``control.study.latency_horizons``
+  in the full buffer and in one cut to it, kept in ``workdir/latency.json``
+  (``b<batch>`` or ``b1_h<horizon>_buffer<length>`` -> point -> ms, and the ``device``). What that file holds for this device and these points is read
   back, not measured again; a file from another device is measured again, since timings
   compare only on one device."""
   path = workdir / "latency.json"
@@ -151,6 +157,15 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
       log(f"solve latency at batch {b} ({time.perf_counter() - t0:.0f} s, compile included): "
           + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
       write_json(path, latency)
+  for h in cfg.control.study.latency_horizons:
+    # A shrinking horizon's solve with the closed loop's full buffer, and with a buffer
+    # cut to the horizon: what a compute that followed the horizon would save.
+    for key, buffer in ((f"b1_h{h}_buffer{horizon}", horizon), (f"b1_h{h}_buffer{h}", h)):
+      if key not in latency or set(latency[key]) != {p.label for p in points}:
+        latency[key] = solve_latency(models, cfg, suite, points, 1, h, buffer)
+        log(f"solve latency, one task, horizon {h} in a buffer of {buffer}: "
+            + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
+        write_json(path, latency)
   return latency
 
 
