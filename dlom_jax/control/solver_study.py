@@ -149,6 +149,7 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
   latency = json.loads(path.read_text()) if path.exists() else {}
   if latency.get("device") != device:
     latency = {"device": device}
+  latency["provenance"] = provenance()  # of the latest call that read or measured it
   for b in sorted(set(cfg.control.study.latency_batch_sizes) | {n_episodes}):
     key = f"b{b}"
     if key not in latency or set(latency[key]) != {p.label for p in points}:
