@@ -141,15 +141,20 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
   """:func:`solve_latency` at ``control.study.latency_batch_sizes`` and at the study's
   batch (``n_episodes``), and for one task at each of ``control.study.latency_horizons``
   in the full buffer and in one cut to it, kept in ``workdir/latency.json``
-  (``b<batch>`` or ``b1_h<horizon>_buffer<length>`` -> point -> ms, and the ``device``). What that file holds for this device and these points is read
-  back, not measured again; a file from another device is measured again, since timings
-  compare only on one device."""
+  (``b<batch>`` or ``b1_h<horizon>_buffer<length>`` -> point -> ms, the ``device`` and
+  the ``provenance`` of the call that measured last). What that file holds for this
+  device and these points is read back, not measured again; a file from another device
+  is measured again, since timings compare only on one device."""
   path = workdir / "latency.json"
   device = device_name()
   latency = json.loads(path.read_text()) if path.exists() else {}
   if latency.get("device") != device:
     latency = {"device": device}
-  latency["provenance"] = provenance()  # of the latest call that read or measured it
+
+  def save():  # with the provenance of the call that measured last
+    latency["provenance"] = provenance()
+    write_json(path, latency)
+
   for b in sorted(set(cfg.control.study.latency_batch_sizes) | {n_episodes}):
     key = f"b{b}"
     if key not in latency or set(latency[key]) != {p.label for p in points}:
@@ -157,7 +162,7 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
       latency[key] = solve_latency(models, cfg, suite, points, b, horizon)
       log(f"solve latency at batch {b} ({time.perf_counter() - t0:.0f} s, compile included): "
           + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
-      write_json(path, latency)
+      save()
   for h in cfg.control.study.latency_horizons:
     # A shrinking horizon's solve with the closed loop's full buffer, and with a buffer
     # cut to the horizon: what a compute that followed the horizon would save.
@@ -166,7 +171,7 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
         latency[key] = solve_latency(models, cfg, suite, points, 1, h, buffer)
         log(f"solve latency, one task, horizon {h} in a buffer of {buffer}: "
             + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
-        write_json(path, latency)
+        save()
   return latency
 
 
