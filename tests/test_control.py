@@ -303,7 +303,7 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   assert lines[0].startswith("resuming at control step 3")
   for key in ("rmse", "keypoints", "actions", "waypoint"):
     np.testing.assert_allclose(out[key], ref[key], atol=1e-6, err_msg=key)
-  assert whole.segment._cache_size() == 1  # the resumed carry did not compile it again
+  assert whole.segment.cache_size() == 1  # the resumed carry did not compile it again
   segments = cc.n_steps // 3
   assert [len(s) for s in seconds] == [1, segments - 1]  # the cut-off run's, then this one's
   # Each invocation's devices are kept beside its times (here both ran on this CPU).
@@ -487,6 +487,7 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
     assert run["strategy"] == "p_mpc_short" and run["paper"]["large"]["n"] == 2
     assert run["ms_per_control_step_one_task"] > 0 and run["device"]
   assert (tmp_path / "mpc_solvers.png").exists() and (tmp_path / "config.json").exists()
+  assert out["compiled_segment_programs"] == 1  # one program served every solver and budget
   # Each point matches its setting run alone, in a program of its own solver.
   cc = dataclasses.replace(cfg.control, grad_steps=2)
   alone = [strategy_setting("p_mpc_short", cc, "adam:0.01")]

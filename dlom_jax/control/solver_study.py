@@ -290,6 +290,8 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
                     for n, s in suites.items()},
          "models": model_dirs,
          "latency_ms": latency, "control_period_ms": 1e3 * cfg.sim.control_dt,
+         # Programs this call compiled for its points' segments (1: one served them all).
+         "compiled_segment_programs": program.segment.cache_size(),
          "definitions": DEFINITIONS, "runs": runs_table(results, latency, n_episodes)}
   write_json(workdir / "mpc_solvers.json", out)
   plot_study(out, workdir / "mpc_solvers.png")

@@ -350,6 +350,10 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
                                        in_axes=(0, 0, axes)), donate_argnums=0)
     return compiled[key](carry, way, hyper)
 
+  # How many programs the segment has compiled, over both forms (a resumed carry that
+  # compiled it again would show here).
+  segments.cache_size = lambda: sum(f._cache_size() for f in compiled.values())
+
   return EpisodesProgram(init, segments, seg, n_steps, max_horizon, settings, optimizers,
                          max_steps)
 
