@@ -475,7 +475,8 @@ def _suite(env, n, cfg):
 def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test_cfg, tmp_path,
                                                           monkeypatch):
   """The solver study runs each grid point through one compiled program with the point's
-  solver and budget shared by every setting: the same episodes as that setting alone."""
+  solver and budget shared by every setting: Adam's point is the same episodes as its
+  setting alone in a program of Adam only, and SGD's differs."""
   from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
   from dlom_jax.control import solver_study
   cfg = test_cfg
@@ -505,6 +506,12 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   assert again["runs"] == json.loads(json.dumps(out["runs"]))
   with pytest.raises(ValueError, match="'adam@2'"):
     solver_study.parse_point("adam@2")
+  with pytest.raises(ValueError, match="'adam:1e-2@2' is 'adam:0.01@2' again"):
+    solver_study.grid_points(("adam:0.01@2", "adam:1e-2@2"))
+  # Another success definition is another result: the points run again.
+  stricter = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, success_tol=0.001))
+  with pytest.raises(pytest.fail.Exception, match="reran"):
+    solver_study.run_study(stricter, tmp_path, controllers, {"paper": suite})
   from dlom_jax.report import _solver_lines
   rows = [line for line in _solver_lines(again, "") if line.startswith("| mppi:0.3 | 1 |")]
   assert len(rows) == 1 and "p_mpc_short" in rows[0]
@@ -524,6 +531,8 @@ def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controller
     program.hyper([dataclasses.replace(short, grad_steps=5)])
   with pytest.raises(ValueError, match="optimizer 'levenberg_marquardt' is not one of the program's"):
     program.hyper([dataclasses.replace(short, optimizer="levenberg_marquardt")])
+  with pytest.raises(ValueError, match="n_waypoints=3 exceeds the program's 1"):
+    program.hyper([dataclasses.replace(short, n_waypoints=3)])
   with pytest.raises(ValueError, match="planner 'exact'"):
     program.hyper([strategy_setting("hybrid_exact", cc, "adam:0.01")])
   with pytest.raises(ValueError, match="2 settings for a program of 1"):

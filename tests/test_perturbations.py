@@ -511,6 +511,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env
   assert noisy != pytest.approx(none, abs=1e-4)
   with pytest.raises(ValueError, match="'occluded=3'"):
     robustness.parse_level("occluded=3")
+  with pytest.raises(ValueError, match="'delay=1.5': delay counts control steps"):
+    robustness.parse_level("delay=1.5")
   from dlom_jax.report import _robustness_lines
   text = "\n".join(_robustness_lines(json.loads((tmp_path / "robustness.json").read_text()), ""))
   assert "| p_mpc_short | occluded_keypoints=2/force |" in text and "of 6 episodes" in text

@@ -502,13 +502,15 @@ class RobustnessConfig:
       body, _, estimate = text.partition("/")
       name, eq, value = body.partition("=")
       try:
-        ok = (body == "none" or (name in PERTURBATION_NAMES and eq and float(value) >= 0)) and (
+        ok = (body == "none" or (name in PERTURBATION_NAMES and eq and float(value) >= 0 and (
+            name not in ("occluded_keypoints", "delay") or float(value).is_integer()))) and (
             estimate in ("",) + ESTIMATES)
       except ValueError:
         ok = False
       _check(ok, "control.robustness.levels", self.levels,
              f"{text!r}: write none or NAME=VALUE[/ESTIMATE] with NAME of {PERTURBATION_NAMES}, "
-             f"VALUE >= 0 and ESTIMATE of {ESTIMATES}")
+             f"VALUE >= 0 (whole for occluded_keypoints and delay) and ESTIMATE of "
+             f"{ESTIMATES}")
     for s in self.strategies:
       _check(s in STRATEGY_NAMES, "control.robustness.strategies", self.strategies,
              f"{s!r} is not one of {STRATEGY_NAMES}")

@@ -50,6 +50,8 @@ PERTURBATIONS = {"keypoint_noise_mm": "keypoint_sigma_mm", "dropout": "dropout",
                  "stiffness_scale": "stiffness_scale", "damping_scale": "damping_scale",
                  "wrench_noise": "wrench_sigma"}
 
+INTEGER_LEVELS = {"occluded_keypoints": "keypoints", "delay": "control steps"}
+
 
 @dataclasses.dataclass(frozen=True)
 class Level:
@@ -98,9 +100,12 @@ def parse_level(text: str) -> Level:
     raise ValueError(f"level {text!r}: write NAME=VALUE[/ESTIMATE] with NAME one of "
                      f"{sorted(PERTURBATIONS)}, or none")
   try:
-    return Level(name, float(value), estimate)
+    level = float(value)
   except ValueError:
     raise ValueError(f"level {text!r}: {value!r} is not a number") from None
+  if name in INTEGER_LEVELS and level != int(level):
+    raise ValueError(f"level {text!r}: {name} counts {INTEGER_LEVELS[name]}, a whole number")
+  return Level(name, level, estimate)
 
 
 def robustness_curves(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | Path,
@@ -180,8 +185,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
       "models": model_dirs, "curves": curves,
       "soak": {"episodes": int(bad.size), "unstable": int(out["unstable"].sum()),
                "non_finite": int((~finite).sum()),
-               "flagged": [{"strategy": rows[s][0], "level": rows[s][1].label, "task": int(b)}
-                           for s, b in np.argwhere(bad)]},
+               "flagged": [{"strategy": rows[s][0], "level": rows[s][1].label,
+                            **_suite_task(slices, int(b))} for s, b in np.argwhere(bad)]},
       "timing": {"wall_s": wall, "segment_s": invocations,
                  "ms_per_control_step": (1e3 * statistics.median(steady) / cc.segment_steps
                                          if steady else None),
@@ -204,6 +209,14 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   plot_curves(results, workdir / "robustness.png")
   resume.unlink(missing_ok=True)
   return results
+
+
+def _suite_task(slices: dict[str, slice], b: int) -> dict:
+  """A task's place in the joined batch as its suite and index there."""
+  for name, sl in slices.items():
+    if sl.start <= b < sl.stop:
+      return {"suite": name, "task": b - sl.start}
+  raise IndexError(f"task {b} lies in no suite of {list(slices)}")
 
 
 def plot_curves(results: dict, path: Path) -> None:

@@ -24,7 +24,9 @@ is its command line.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -78,10 +80,23 @@ def parse_point(text: str) -> GridPoint:
 
 
 def point_settings(cc: config_lib.ControlConfig, point: GridPoint) -> list[Setting]:
-  """The study's strategies under ``point``'s solver and budget, labelled by strategy."""
-  cc = dataclasses.replace(cc, grad_steps=point.budget)
-  return [dataclasses.replace(strategy_setting(name, cc, point.solver), label=name)
+  """The study's strategies under ``point``'s solver, value and budget, labelled by
+  strategy."""
+  cc = dataclasses.replace(cc, grad_steps=point.budget, optimizer=point.optimizer,
+                           learning_rate=point.value)
+  return [dataclasses.replace(strategy_setting(name, cc), label=name)
           for name in cc.study.strategies]
+
+
+def grid_points(grid: tuple[str, ...]) -> list[GridPoint]:
+  """The grid's points, refusing two that are one point written twice (``adam:0.01@2``
+  and ``adam:1e-2@2``) or that share a label."""
+  points = [parse_point(p) for p in grid]
+  for i, p in enumerate(points):
+    for q, text in zip(points[:i], grid):
+      if p == q or p.label == q.label:
+        raise ValueError(f"grid point {grid[i]!r} is {text!r} again (label {p.label!r})")
+  return points
 
 
 def study_tasks(cfg: config_lib.Config, tasks_path: str | Path) -> dict[str, tasks_lib.TaskSuite]:
@@ -143,19 +158,22 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
   in the full buffer and in one cut to it, kept in ``workdir/latency.json``
   (``b<batch>`` or ``b1_h<horizon>_buffer<length>`` -> point -> ms, the ``device`` and
   the ``provenance`` of the call that measured last). What that file holds for this
-  device and these points is read back, not measured again; a file from another device
-  is measured again, since timings compare only on one device."""
+  device and these points is read back, not measured again; a file from another device,
+  or for another model, horizon, solver tuple, rollout form, tasks or XLA flags
+  (``inputs``), is measured again, since timings compare only on one device and setup."""
   path = workdir / "latency.json"
   device = device_name()
+  inputs = _latency_inputs(models, cfg, suite, points, horizon)
   latency = json.loads(path.read_text()) if path.exists() else {}
-  if latency.get("device") != device:
-    latency = {"device": device}
+  if latency.get("device") != device or latency.get("inputs") != inputs:
+    latency = {"device": device, "inputs": inputs}
 
   def save():  # with the provenance of the call that measured last
     latency["provenance"] = provenance()
     write_json(path, latency)
 
-  for b in sorted(set(cfg.control.study.latency_batch_sizes) | {n_episodes}):
+  # Batch 1 always: it is the study's x-axis (ms_per_control_step_one_task).
+  for b in sorted(set(cfg.control.study.latency_batch_sizes) | {1, n_episodes}):
     key = f"b{b}"
     if key not in latency or set(latency[key]) != {p.label for p in points}:
       t0 = time.perf_counter()
@@ -173,6 +191,36 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
             + ", ".join(f"{k} {v:.1f} ms" for k, v in latency[key].items()))
         save()
   return latency
+
+
+def _latency_inputs(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
+                    points: list[GridPoint], horizon: int) -> str:
+  """A digest of what the latency depends on besides the device and the points."""
+  h = hashlib.sha256(json.dumps([horizon, cfg.control.remat, cfg.control.unroll,
+                                 [p.optimizer for p in points],
+                                 os.environ.get("XLA_FLAGS", "")]).encode())
+  for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
+    h.update(np.asarray(leaf).tobytes())
+  for f in ("start_keypoints", "start_ee_pose", "target_keypoints"):
+    h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
+  return h.hexdigest()
+
+
+def point_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
+                      cfg: config_lib.Config, models: Models, program) -> str:
+  """What a point's saved episodes and summaries must match: the episodes' fingerprint,
+  the program's solver tuple and step bound (the carried solver state's layout), the
+  planners' parameters and the success definitions its summaries used."""
+  h = hashlib.sha256(episodes_fingerprint(settings, suite, cfg, models).encode())
+  h.update(json.dumps([list(program.optimizers), program.max_grad_steps,
+                       cfg.control.success_tol, cfg.control.success_hold_steps,
+                       cfg.control.abrupt_factor]).encode())
+  planners = [models.p2ft_params, models.f2pt_params]
+  if models.static is not None:
+    planners += [models.static.p2ft_params, models.static.f2pt_params]
+  for leaf in jax.tree_util.tree_leaves(planners):
+    h.update(np.asarray(leaf).tobytes())
+  return h.hexdigest()
 
 
 def _slug(point: GridPoint) -> str:
@@ -223,7 +271,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   workdir = Path(workdir)
   cc, study = cfg.control, cfg.control.study
   cli.write_config(cfg, workdir)
-  points = [parse_point(p) for p in study.grid]
+  points = grid_points(study.grid)
   env = DLOEnv(cfg.sim)
   base = point_settings(cc, points[0])
   joined = tasks_lib.join_suites(suites)
@@ -244,10 +292,12 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   results = []
   for point in points:
     settings = point_settings(cc, point)
-    fingerprint = episodes_fingerprint(settings, joined, cfg, models)
+    fingerprint = point_fingerprint(settings, joined, cfg, models, program)
     done = workdir / "points" / f"{_slug(point)}.json"
-    if done.exists() and json.loads(done.read_text()).get("fingerprint") == fingerprint:
-      results.append(json.loads(done.read_text()))
+    saved = json.loads(done.read_text()) if done.exists() else {}
+    # A skipped point is judged again: the limit or the device may have changed.
+    if saved.get("fingerprint") == fingerprint and not saved.get("skipped"):
+      results.append(saved)
       log(f"{point.label}: finished earlier ({display_path(done)})")
       continue
     estimate = latency[f"b{n_episodes}"][point.label] * cc.n_steps / 1e3
@@ -273,7 +323,8 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
            "ms_per_control_step_batched": (1e3 * statistics.median(steady) / cc.segment_steps
                                            if steady else None),
            "episodes": n_episodes, "device": device_name(),
-           "unstable_episodes": int(out["unstable"].sum()),
+           "unstable_episodes": {st.label: int(out["unstable"][i].sum())
+                                 for i, st in enumerate(settings)},
            "strategies": _summaries(out, settings, suites, joined, cfg)}
     write_json(done, row)
     resume.unlink(missing_ok=True)
@@ -290,7 +341,8 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
                     for n, s in suites.items()},
          "models": model_dirs,
          "latency_ms": latency, "control_period_ms": 1e3 * cfg.sim.control_dt,
-         # Programs this call compiled for its points' segments (1: one served them all).
+         # Programs this call compiled for its points' segments: 1, one served them all
+         # (0 when every point was read back from an earlier call).
          "compiled_segment_programs": program.segment.cache_size(),
          "definitions": DEFINITIONS, "runs": runs_table(results, latency, n_episodes)}
   write_json(workdir / "mpc_solvers.json", out)
@@ -334,7 +386,7 @@ def runs_table(results: list[dict], latency: dict, n_episodes: int) -> list[dict
     for strategy, suites in row["strategies"].items():
       runs.append({**common, "strategy": strategy,
                    "ms_per_control_step_batched": row["ms_per_control_step_batched"],
-                   "unstable_episodes": row["unstable_episodes"], **suites})
+                   "unstable_episodes": row["unstable_episodes"][strategy], **suites})
   return runs
 
 

@@ -249,6 +249,7 @@ class EpisodesProgram:
   settings: tuple[Setting, ...] = ()
   optimizers: tuple[str, ...] = ()
   max_grad_steps: int = 0
+  max_waypoints: int = 0
 
   def hyper(self, settings: list[Setting], shared_solver: bool = False) -> Hyper:
     """``settings`` (one per program setting, in its order) as this program's Hyper,
@@ -260,7 +261,8 @@ class EpisodesProgram:
         raise ValueError(f"setting {s.label!r}: planner {s.planner!r} (repair={s.repair}) where "
                          f"the program plans with {mine.planner!r} (repair={mine.repair})")
       for name, have, most in (("grad_steps", s.grad_steps, self.max_grad_steps),
-                               ("steps_per_waypoint", s.steps_per_waypoint, self.max_horizon)):
+                               ("steps_per_waypoint", s.steps_per_waypoint, self.max_horizon),
+                               ("n_waypoints", s.n_waypoints, self.max_waypoints)):
         if have > most:
           raise ValueError(f"setting {s.label!r}: {name}={have} exceeds the program's {most}")
     return stack_settings(settings, self.optimizers, shared_solver)
@@ -355,7 +357,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   segments.cache_size = lambda: sum(f._cache_size() for f in compiled.values())
 
   return EpisodesProgram(init, segments, seg, n_steps, max_horizon, settings, optimizers,
-                         max_steps)
+                         max_steps, max_way)
 
 
 def shard_tasks(tree: Any, devices: list | None) -> Any:
