@@ -512,6 +512,9 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   stricter = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, success_tol=0.001))
   with pytest.raises(pytest.fail.Exception, match="reran"):
     solver_study.run_study(stricter, tmp_path, controllers, {"paper": suite})
+  (tmp_path / "points" / "sgd_0.5_b1.json").write_text("{")
+  with pytest.raises(ValueError, match="sgd_0.5_b1.json: unreadable"):
+    solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
   from dlom_jax.report import _solver_lines
   rows = [line for line in _solver_lines(again, "") if line.startswith("| mppi:0.3 | 1 |")]
   assert len(rows) == 1 and "p_mpc_short" in rows[0]

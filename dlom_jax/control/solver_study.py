@@ -164,7 +164,7 @@ def measure_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
   path = workdir / "latency.json"
   device = device_name()
   inputs = _latency_inputs(models, cfg, suite, points, horizon)
-  latency = json.loads(path.read_text()) if path.exists() else {}
+  latency = _read_json(path) if path.exists() else {}
   if latency.get("device") != device or latency.get("inputs") != inputs:
     latency = {"device": device, "inputs": inputs}
 
@@ -223,6 +223,15 @@ def point_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   return h.hexdigest()
 
 
+def _read_json(path: Path) -> dict:
+  """A file this study wrote, or an error that names it."""
+  try:
+    return json.loads(path.read_text())
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{path}: unreadable ({e}); delete it to measure or run that part "
+                     "again") from None
+
+
 def _slug(point: GridPoint) -> str:
   return point.label.replace(":", "_").replace("@", "_b")
 
@@ -234,8 +243,7 @@ def _summaries(out: dict, settings: list[Setting], suites: dict, joined, cfg) ->
   rows = {}
   for s, setting in enumerate(settings):
     rows[setting.label] = {
-        name: {k: v for k, v in metrics.summarise({k: v[s, sl] for k, v in m.items()},
-                                                  suites[name].large).items()}
+        name: metrics.summarise({k: v[s, sl] for k, v in m.items()}, suites[name].large)
         for name, sl in tasks_lib.suite_slices(suites).items()}
   return rows
 
@@ -294,7 +302,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
     settings = point_settings(cc, point)
     fingerprint = point_fingerprint(settings, joined, cfg, models, program)
     done = workdir / "points" / f"{_slug(point)}.json"
-    saved = json.loads(done.read_text()) if done.exists() else {}
+    saved = _read_json(done) if done.exists() else {}
     # A skipped point is judged again: the limit or the device may have changed.
     if saved.get("fingerprint") == fingerprint and not saved.get("skipped"):
       results.append(saved)
