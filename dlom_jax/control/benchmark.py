@@ -356,6 +356,38 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   return merged
 
 
+def solve_inputs(suite: tasks_lib.TaskSuite, batch: int, history: int) -> tuple:
+  """A timed solve's inputs for ``batch`` tasks, the suite's starts and targets in turn:
+  (history (B, H, K, 2) of the start shape at rest, past actions (B, H-1, 3) of zeros,
+  the start pose (B, 3), the target (B, K, 2))."""
+  idx = np.arange(batch) % len(suite.start_keypoints)
+  return (jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], history, axis=1)),
+          jnp.zeros((batch, history - 1, 3)), jnp.asarray(suite.start_ee_pose[idx]),
+          jnp.asarray(suite.target_keypoints[idx]))
+
+
+def load_study_inputs(cfg: config_lib.Config, tasks_path: str | Path, suite_names,
+                      large_only: bool, needs_static: bool, transformers_dir=None,
+                      dynamics_dir=None, static_dir=None) -> tuple[Models, dict, dict]:
+  """What a study over the committed suites loads: (models, suites, where the models came
+  from). The models default to the preset's; ``needs_static`` refuses a missing
+  ``static_dir`` (the ``hybrid_static`` planner's pair). ``suite_names`` of the task file,
+  only their large tasks with ``large_only``."""
+  t_dir, d_dir = default_model_dirs(cfg.name)
+  if static_dir is None and needs_static:
+    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
+                     "directory (--static-transformers DIR)")
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
+  check_models(models, cfg)
+  suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), suite_names)
+  if large_only:
+    suites = {n: s.take(np.nonzero(s.large)[0]) for n, s in suites.items()}
+  dirs = {"transformers": display_path(transformers_dir or t_dir),
+          "dynamics": display_path(dynamics_dir or d_dir),
+          "static_transformers": display_path(static_dir) if static_dir else None}
+  return models, suites, dirs
+
+
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
                 setting: Setting, batch: int, remat: bool = True, unroll: int = 1) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks,
@@ -368,12 +400,7 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
   cc = cfg.control
   horizon = setting.steps_per_waypoint
   model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=unroll)
-  idx = np.arange(batch) % len(suite.start_keypoints)
-  h = models.dynamics.history
-  history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
-  past = jnp.zeros((batch, h - 1, 3))
-  pose = jnp.asarray(suite.start_ee_pose[idx])
-  targets = jnp.asarray(suite.target_keypoints[idx])
+  history, past, pose, targets = solve_inputs(suite, batch, models.dynamics.history)
   u_max = jnp.asarray(cfg.sim.u_max)
 
   def solve(hist, pa, po, tgt, actions):

@@ -35,13 +35,12 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.config import PerturbConfig
 from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.benchmark import (check_models, default_model_dirs, episodes_fingerprint,
-                                        load_models)
+from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
 from dlom_jax.control.perturbations import stack_perturbations
 from dlom_jax.control.strategies import (Models, episodes_program, run_episodes, stack_settings,
                                          strategy_setting)
 from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import display_path, provenance, save_figure, write_json
+from dlom_jax.utils import provenance, save_figure, write_json
 
 # A level's name (config.schema.PERTURBATION_NAMES) -> the PerturbConfig field it sets
 # (occluded_keypoints: a run of that many keypoints in the middle of the rod).
@@ -115,18 +114,11 @@ def robustness_curves(cfg: config_lib.Config, workdir: str | Path, tasks_path: s
   ``robustness.png`` to ``workdir``; returns the results. The models default to the
   preset's; ``static_dir``: the equilibrium-trained P2FT and F2PT (``hybrid_static``)."""
   rc = cfg.control.robustness
-  t_dir, d_dir = default_model_dirs(cfg.name)
-  if static_dir is None and "hybrid_static" in rc.strategies:
-    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
-                     "directory (--static-transformers DIR)")
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
-  check_models(models, cfg)
-  suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), rc.suites)
-  if rc.large_only:
-    suites = {n: s.take(np.nonzero(s.large)[0]) for n, s in suites.items()}
-  dirs = {"transformers": display_path(transformers_dir or t_dir),
-          "dynamics": display_path(dynamics_dir or d_dir),
-          "static_transformers": display_path(static_dir) if static_dir else None}
+  needs_static = any(strategy_setting(n, cfg.control).planner == "static"
+                     for n in rc.strategies)
+  models, suites, dirs = load_study_inputs(cfg, tasks_path, rc.suites, rc.large_only,
+                                           needs_static, transformers_dir, dynamics_dir,
+                                           static_dir)
   return run_curves(cfg, workdir, models, suites, dirs, log)
 
 

@@ -37,8 +37,8 @@ import numpy as np
 
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.benchmark import (check_models, default_model_dirs, episodes_fingerprint,
-                                        load_models)
+from dlom_jax.control.benchmark import (episodes_fingerprint, load_study_inputs,
+                                        solve_inputs)
 from dlom_jax.control.mpc import solve_actions
 from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
                                          strategy_setting)
@@ -99,15 +99,6 @@ def grid_points(grid: tuple[str, ...]) -> list[GridPoint]:
   return points
 
 
-def study_tasks(cfg: config_lib.Config, tasks_path: str | Path) -> dict[str, tasks_lib.TaskSuite]:
-  """The study's suites from the task file, only their large tasks with ``large_only``."""
-  study = cfg.control.study
-  suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), study.suites)
-  if study.large_only:
-    suites = {n: s.take(np.nonzero(s.large)[0]) for n, s in suites.items()}
-  return suites
-
-
 def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
                   points: list[GridPoint], batch: int, horizon: int,
                   buffer: int | None = None) -> dict[str, float]:
@@ -126,12 +117,7 @@ def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskS
   max_steps = max(p.budget for p in points)
   remat = cc.remat if batch > 1 else False
   model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=cc.unroll)
-  idx = np.arange(batch) % len(suite.start_keypoints)
-  h = model.history
-  history = jnp.asarray(np.repeat(suite.start_keypoints[idx][:, None], h, axis=1))
-  past = jnp.zeros((batch, h - 1, 3))
-  pose = jnp.asarray(suite.start_ee_pose[idx])
-  targets = jnp.asarray(suite.target_keypoints[idx])
+  history, past, pose, targets = solve_inputs(suite, batch, model.history)
   actions = jnp.zeros((batch, buffer, 3))
   u_max = jnp.asarray(cfg.sim.u_max)
 
@@ -258,17 +244,12 @@ def solver_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | 
   ``episodes=False`` measures the latency alone (``latency.json``), e.g. in a process of
   its own with XLA's GEMM autotuning, which the episodes turn off; a later call with
   episodes reads it back if it was measured on the same device."""
-  t_dir, d_dir = default_model_dirs(cfg.name)
-  base = point_settings(cfg.control, parse_point(cfg.control.study.grid[0]))
-  if static_dir is None and any(s.planner == "static" for s in base):
-    raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
-                     "directory (--static-transformers DIR)")
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
-  check_models(models, cfg)
-  dirs = {"transformers": display_path(transformers_dir or t_dir),
-          "dynamics": display_path(dynamics_dir or d_dir),
-          "static_transformers": display_path(static_dir) if static_dir else None}
-  return run_study(cfg, workdir, models, study_tasks(cfg, tasks_path), dirs, episodes, log)
+  study = cfg.control.study
+  base = point_settings(cfg.control, parse_point(study.grid[0]))
+  models, suites, dirs = load_study_inputs(
+      cfg, tasks_path, study.suites, study.large_only, any(s.planner == "static" for s in base),
+      transformers_dir, dynamics_dir, static_dir)
+  return run_study(cfg, workdir, models, suites, dirs, episodes, log)
 
 
 def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
