@@ -8,8 +8,8 @@ import pytest
 from dlom_jax.config import apply_overrides, get_preset
 from dlom_jax.control import metrics
 from dlom_jax.config import ConfigError
-from dlom_jax.control.tasks import (TaskError, check_target, load_suites, make_suites,
-                                    save_suites, select_suites, travel_steps)
+from dlom_jax.control.tasks import (TaskError, check_target, draw_equilibria, load_suites,
+                                    make_suites, save_suites, select_suites, travel_steps)
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +68,34 @@ def test_start_states_rebuild_the_equilibria(env, jit_step, suites):
   assert not bool(held.unstable)
 
 
+def test_the_exact_pool_is_the_simulators_equilibria(env, jit_step, test_cfg):
+  """control.tasks.source=exact: the static map's continuation finds the equilibria that
+  settling the simulator along the same paths finds, or reports the path as not ok."""
+  exact_cfg = apply_overrides(test_cfg, ["--control.tasks.source=exact"]).validate()
+  pool = test_cfg.control.tasks.pool
+  settled = draw_equilibria(env, test_cfg, 0, pool)
+  exact = draw_equilibria(env, exact_cfg, 0, pool)
+  both = settled["ok"] & exact["ok"]
+  # Paths that cross a fold: the simulated rod snaps to another branch, the continuation
+  # reports them. (On the test preset's 4 capsules about half of them do.)
+  assert both.sum() >= 4, (settled["ok"], exact["ok"])
+  np.testing.assert_allclose(exact["ee_pose"], settled["ee_pose"], atol=1e-4)  # the same poses
+  gap = np.linalg.norm(exact["keypoints"] - settled["keypoints"], axis=-1).max(-1)
+  assert gap[both].max() < 1e-3, gap[both]  # m
+  np.testing.assert_allclose(exact["qpos"][both], settled["qpos"][both], atol=5e-3)
+  np.testing.assert_allclose(exact["wrench"][both], settled["wrench"][both], atol=2e-3)
+  assert not exact["qvel"].any()
+  # In the simulator an exact state is at rest: holding still keeps its shape.
+  i = int(np.argmax(exact["ok"]))
+  state = env.state_from(*(exact[f][i] for f in ("qpos", "qvel", "ee_pose", "keypoints",
+                                                 "wrench")))
+  held = state
+  for _ in range(3):
+    held = jit_step(held, np.zeros(3, np.float32))
+  np.testing.assert_allclose(np.asarray(held.keypoints), exact["keypoints"][i], atol=1e-3)
+  assert not bool(held.unstable)
+
+
 def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   path = tmp_path / "tasks.npz"
   save_suites(path, suites, test_cfg)
@@ -78,9 +106,20 @@ def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   assert list(select_suites(loaded, ("paper",))) == ["paper"]
   with pytest.raises(TaskError, match="no extended suite"):
     select_suites({"paper": loaded["paper"]}, ("paper", "extended"))
-  other = apply_overrides(test_cfg, ["--control.tasks.seed=1"])
-  with pytest.raises(TaskError, match="different tasks config"):
-    load_suites(path, other)
+  for other in (["--control.tasks.seed=1"], ["--control.tasks.source=exact"]):
+    with pytest.raises(TaskError, match="different tasks config"):
+      load_suites(path, apply_overrides(test_cfg, other))
+  # A file written before a tasks field existed holds its default: the same draw.
+  import json
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  meta = json.loads(bytes(arrays["meta"]).decode())
+  del meta["tasks"]["source"]
+  arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+  older = tmp_path / "older.npz"
+  np.savez(older, **arrays)
+  np.testing.assert_array_equal(load_suites(older, test_cfg)["paper"].start_qpos,
+                                suites["paper"].start_qpos)
   path.write_bytes(b"not a task file")
   with pytest.raises(TaskError, match="not a readable task file"):
     load_suites(path, test_cfg)

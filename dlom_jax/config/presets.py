@@ -16,14 +16,13 @@ def _quick() -> Config:
   # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
   # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
-  # PPO trains for four iterations only: on a CPU its compiles alone take minutes, and
-  # here it has only to show that the RL stage runs. The 40-step episodes are too short
-  # for the large tasks (the gripper's travel alone takes longer), so none is filtered.
-  # The equilibrium search was the longest part of the shape-control and PPO stages on 2
-  # cores (its run, not its compile: about 3 minutes for 48 equilibria, 1.5 for 16), so
-  # the pools are small (24 equilibria for the suites, 8 for PPO) and the helper settles
-  # for 60 control steps, not 100: 16 of the suites' 24 settle either way, and 7 of PPO's
-  # 8 against all 8 (the unsettled ones are dropped).
+  # PPO trains for one iteration only (5,120 environment steps, about a minute on 2
+  # cores): here it has only to show that the RL stage runs. The 40-step episodes are too
+  # short for the large tasks (the gripper's travel alone takes longer), so none is
+  # filtered. The task pools' equilibria come from the static map's continuation
+  # (tasks.source=exact, 2 s), not from settling the simulator, which took 115 s of the
+  # shape-control stage and 55 s of PPO's on 2 cores; the helper's settling (60 control
+  # steps, not 100) serves the stages that still settle.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
@@ -40,8 +39,9 @@ def _quick() -> Config:
           grad_steps=2, segment_steps=20,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
-          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0)),
-      ppo=PPOConfig(num_timesteps=20_480, num_envs=128, episode_length=40, unroll_length=10,
+          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0,
+                                           source="exact")),
+      ppo=PPOConfig(num_timesteps=5_120, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=8, task_pool=4),
       # The static map's continuation (seconds: 941 of 1024 valid in 3.9 s on 2 cores), not

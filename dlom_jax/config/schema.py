@@ -324,9 +324,17 @@ class TasksConfig:
   # paper's 200 leaves the rest for the rod's path. Without it, 19 of the 110 tasks first
   # drawn for the paper preset needed more than 200 steps of gripper travel alone.
   max_travel_steps: int = 100
+  # How the pool's equilibria are found: "mjx", by settling the simulator along the path
+  # from the reset arc to each pose (DLOEnv.equilibria); "exact", by the static map's
+  # continuation along the same path (DLOEnv.static_equilibria), which agrees with it to
+  # about 0.02 mm, drops the poses whose path crosses a fold, and takes seconds on a CPU
+  # where settling takes minutes.
+  source: str = "mjx"
 
   def validate(self) -> None:
     _check(self.pool >= 2, "control.tasks.pool", self.pool, "need at least 2 equilibria")
+    _check(self.source in ("mjx", "exact"), "control.tasks.source", self.source,
+           "choose mjx or exact")
     _check(0 < self.small_min_rmse <= self.small_max_rmse < self.large_min_rmse,
            "control.tasks.small_max_rmse", self.small_max_rmse,
            "need 0 < small_min_rmse <= small_max_rmse < large_min_rmse")

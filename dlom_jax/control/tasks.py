@@ -34,7 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dlom_jax.config import Config, SimConfig, TasksConfig, to_dict
+from dlom_jax.config import (Config, ConfigError, DataConfig, SimConfig, TasksConfig, from_dict,
+                             to_dict)
 from dlom_jax.sim import DLOEnv, State, travel_steps, workspace_radius
 from dlom_jax.utils import atomic_file
 
@@ -160,7 +161,9 @@ def draw_equilibria(env: DLOEnv, cfg: Config, seed: int, n: int) -> dict[str, np
   near[:, 2] = np.clip(near[:, 2], -env.cfg.max_ee_angle, env.cfg.max_ee_angle)
   radius = np.linalg.norm(near[:, :2], axis=-1, keepdims=True)
   near[:, :2] *= np.minimum(1.0, workspace_radius(env.cfg) / radius)
-  states, ok = env.equilibria(np.concatenate([base, near]))
+  poses = np.concatenate([base, near])
+  states, ok = (env.static_equilibria(poses) if cfg.control.tasks.source == "exact"
+                else env.equilibria(poses))
   return {"qpos": np.asarray(states.data.qpos), "qvel": np.asarray(states.data.qvel),
           "ee_pose": np.asarray(states.ee_pose), "keypoints": np.asarray(states.keypoints),
           "wrench": np.asarray(states.wrench), "ok": ok}
@@ -237,8 +240,12 @@ def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
     raise TaskError(f"{path}: schema version {meta.get('schema_version')!r}, expected "
                     f"{SCHEMA_VERSION}")
   want = _identity(cfg)
-  for section in want:
-    if meta.get(section) != json.loads(json.dumps(want[section])):
+  for section, cls in (("sim", SimConfig), ("data", DataConfig), ("tasks", TasksConfig)):
+    try:  # a file from before a field was added holds its default
+      recorded = to_dict(from_dict(cls, meta.get(section)))
+    except ConfigError:
+      recorded = None
+    if json.loads(json.dumps(recorded)) != json.loads(json.dumps(want[section])):
       raise TaskError(f"{path}: drawn for a different {section} config; delete it or pass "
                       "the config it was made with")
   suites = {}

@@ -435,6 +435,37 @@ class DLOEnv:
     state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
     return state, np.asarray(settled) & ~np.asarray(state.unstable)
 
+  def static_equilibria(self, ee_poses: Any) -> tuple[State, np.ndarray]:
+    """:meth:`equilibria` by the static map, no simulator: the rest shapes (B, 3) -> (states,
+    ok (B,) bool) reached by the same straight path in pose space from the reset arc,
+    followed by :func:`dlom_jax.sim.statics.follow_path` in as many steps as the gripper's
+    travel takes. Not ok where a step did not converge (the path crosses a fold, where the
+    simulated rod would snap to another branch) or the end is unstable. The states are at
+    rest (zero velocity), like :meth:`state_from`'s; they match the simulator's settled
+    ones to about 0.02 mm. A state that is not ok has the requested pose and NaN elsewhere.
+    """
+    from dlom_jax.sim import statics
+
+    flat = check_pose(self.cfg, ee_poses).reshape(-1, 3)
+    start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
+    n_move = int(travel_steps(start, flat, self.cfg).max()) + 1
+    cfg = self.cfg
+
+    def fn(poses):
+      bends = jnp.full(poses.shape[:1], cfg.reset_bend, poses.dtype)
+      wrench, ok = statics.follow_path(cfg, bends, poses, n_move)
+      shape = statics.static_chain(cfg, wrench)
+      hinges = jnp.diff(shape.headings, axis=-1, prepend=jnp.zeros_like(shape.headings[..., :1]))
+      ok = ok & jnp.isfinite(wrench).all(-1)
+      ee_pose = jnp.where(ok[:, None], shape.ee_pose, poses)
+      qpos = jnp.concatenate([hinges, ee_pose - self._ee_offset], axis=-1)
+      states = jax.vmap(self.state_from)(qpos, jnp.zeros_like(qpos), ee_pose,
+                                         shape.keypoints, wrench)
+      return states, ok
+
+    states, ok = jax.jit(fn)(jnp.asarray(flat, jnp.float32))
+    return states, np.asarray(ok)
+
   def state_from(self, qpos: jax.Array, qvel: jax.Array, ee_pose: jax.Array,
                  keypoints: jax.Array, wrench: jax.Array) -> State:
     """Rebuilds a State from stored arrays (one state; vmap for a batch).
