@@ -15,7 +15,7 @@ def _quick() -> Config:
   # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
   # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
-  # episodes shorter, so that the whole pipeline runs in about 15 minutes on 2 cores.
+  # episodes shorter, so that the whole pipeline runs in about 11 minutes on 2 cores.
   # PPO trains for one iteration only (5,120 environment steps, about a minute on 2
   # cores): here it has only to show that the RL stage runs. The 40-step episodes are too
   # short for the large tasks (the gripper's travel alone takes longer), so none is
