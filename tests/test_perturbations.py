@@ -516,3 +516,34 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env
   from dlom_jax.report import _robustness_lines
   text = "\n".join(_robustness_lines(json.loads((tmp_path / "robustness.json").read_text()), ""))
   assert "| p_mpc_short | occluded_keypoints=2/force |" in text and "of 6 episodes" in text
+
+
+def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
+  """The RL baseline's episodes (run_policy_episode) take the same levels: off, the episode
+  of today bit for bit; on, the policy acts on what it measured and the test rod moves."""
+  from dlom_jax.control import run_policy_episode
+  k = test_cfg.sim.n_keypoints
+  _, starts, targets = tasks
+
+  def policy(obs):  # a stand-in: move the rod's centroid toward the target's
+    here = obs[:2 * k].reshape(k, 2).mean(0)
+    goal = obs[2 * k:4 * k].reshape(k, 2).mean(0)
+    return jnp.concatenate([10.0 * (goal - here), jnp.zeros(1)])
+
+  names = ("off", "noise", "occlusion", "delay1", "rod")
+  levels = pt.stack_perturbations([ROWS[n] for n in names], k)
+  episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, 5, perturb=lv, task=i)
+  out = jax.jit(jax.vmap(lambda lv: jax.vmap(episode, (None, 0, 0, 0))(
+      lv, starts, targets, jnp.arange(2))))(levels)
+  plain = jax.jit(jax.vmap(lambda s, t: run_policy_episode(env, policy, s, t, 5)))(
+      starts, targets)
+  for key in plain:
+    np.testing.assert_array_equal(out[key][0], plain[key], err_msg=key)
+  for i, name in enumerate(names[1:], 1):
+    assert not np.array_equal(out["rmse"][i], out["rmse"][0]), name
+  # One step of delay: the gripper holds still until the first command arrives, then
+  # executes each one a step late (the rod differs, so only the first is compared).
+  delayed = out["actions"][names.index("delay1")]
+  np.testing.assert_array_equal(delayed[:, 0], 0.0)
+  np.testing.assert_allclose(delayed[:, 1], plain["actions"][:, 0], atol=1e-6)
+  assert not out["unstable"].any()

@@ -43,7 +43,9 @@ from dlom_jax.config import STRATEGY_NAMES, ControlConfig
 from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
                                           episode_segment, shape_rmse)
 from dlom_jax.control.mpc import solver_names
-from dlom_jax.control.perturbations import Perturbation, stack_perturbations
+from dlom_jax.control.perturbations import (Perturbation, check_estimate, delay_command,
+                                            episode_key, init_perturb_state, measure,
+                                            stack_perturbations)
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
@@ -544,26 +546,52 @@ def check_models(models: Models, n_keypoints: int) -> None:
                        f"{n_keypoints}: load models trained on this preset's data")
 
 
-def policy_observation(sim: State, target: jax.Array, include_wrench: bool = True) -> jax.Array:
-  """A goal-conditioned policy's input: [keypoints (2K), target (2K), wrench (3, optional)]."""
+def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True) -> jax.Array:
+  """A goal-conditioned policy's input: [keypoints (2K), target (2K), wrench (3, optional)]
+  of ``sim``, a simulator State or a closed-loop Observation (what the policy measured)."""
   parts = [sim.keypoints.reshape(-1), target.reshape(-1)]
   return jnp.concatenate(parts + ([sim.wrench] if include_wrench else []))
 
 
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
-                       target: jax.Array, n_steps: int, include_wrench: bool = True) -> dict:
+                       target: jax.Array, n_steps: int, include_wrench: bool = True,
+                       perturb: Perturbation | None = None, task: jax.Array | int = 0) -> dict:
   """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
 
   ``policy(observation) -> u`` (3,) in m/s and rad/s, clipped to u_max by the simulator;
-  the observation is :func:`policy_observation`.
+  the observation is :func:`policy_observation`. ``perturb`` (one row of levels,
+  :mod:`dlom_jax.control.perturbations`) perturbs it as it does the MPC's closed loop: the
+  test rod, delayed commands, and the policy's keypoints and wrench measured through the
+  noise, occlusion and the estimate of missing keypoints; ``task`` indexes the draws
+  (:func:`dlom_jax.control.perturbations.episode_key`). The outputs are the true rod's.
   """
-  def step(sim, _):
-    sim = env.step(sim, policy(policy_observation(sim, target, include_wrench)))
-    out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
-           "actions": sim.applied_u}
-    return sim, out
+  plant = SimPlant(env)
+  sensing = None
+  if perturb is not None:
+    check_estimate(perturb, True)
+    plant = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale)
+    start = plant.start(start)
+    sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task),
+                                      plant.observe(start))
+  else:
+    obs = plant.observe(start)
 
-  final, out = jax.lax.scan(step, start, None, length=n_steps)
+  def step(carry, _):
+    sim, obs, p = carry
+    u = policy(policy_observation(obs, target, include_wrench))
+    if p is None:
+      sim, obs = plant.step(sim, u)
+    else:
+      executed, pending = delay_command(p.pending, u, p.levels.delay)
+      sim, true = plant.step(sim, executed)
+      key, sub = jax.random.split(p.key)
+      obs, seen = measure(p.levels, sub, true, p.seen, plant.static_shape)
+      p = p.replace(key=key, seen=seen, pending=pending)
+    out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
+           "actions": sim.applied_u, "wrench": sim.wrench}
+    return (sim, obs, p), out
+
+  (final, _, _), out = jax.lax.scan(step, (start, obs, sensing), None, length=n_steps)
   out["unstable"] = final.unstable
   return out
 
