@@ -465,6 +465,15 @@ def test_the_benchmark_perturbs_its_episodes_only_when_a_level_is_on(monkeypatch
                                                    "perturb": config.to_dict(ROWS["bias"])}])
 
 
+def _centroid_policy(k):
+  """A stand-in for a learned policy: move the rod's centroid toward the target's."""
+  def policy(obs):
+    here = obs[:2 * k].reshape(k, 2).mean(0)
+    goal = obs[2 * k:4 * k].reshape(k, 2).mean(0)
+    return jnp.concatenate([10.0 * (goal - here), jnp.zeros(1)])
+  return policy
+
+
 def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env, tasks,
                                                                            test_cfg, tmp_path):
   """The robustness run's rows are its levels' perturbations: its unperturbed row is the
@@ -490,14 +499,26 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env
                     np.asarray(starts.ee_pose), np.asarray(starts.keypoints),
                     np.asarray(starts.wrench), np.asarray(targets), np.zeros((n, 3), np.float32),
                     np.zeros((n, 3), np.float32), np.ones(n, bool), rmse.astype(np.float32))
-  out = robustness.run_curves(test_cfg, tmp_path, models, {"paper": suite})
+  policy = _centroid_policy(k)
+  out = robustness.run_curves(test_cfg, tmp_path, models, {"paper": suite}, policy=policy)
   rc = test_cfg.control.robustness
-  assert [c["label"] for c in out["curves"]] == list(rc.levels)
+  assert [(c["strategy"], c["label"]) for c in out["curves"]] == (
+      [("p_mpc_short", lv) for lv in rc.levels] + [("rl", lv) for lv in rc.levels])
+  # The policy's unperturbed row is its plain episode; its noisy row differs.
+  from dlom_jax.control import run_policy_episode
+  plain_rl = jax.vmap(lambda s, t: run_policy_episode(env, policy, s, t, test_cfg.control.n_steps))(
+      starts, targets)
+  rl = [c for c in out["curves"] if c["strategy"] == "rl"]
+  assert rl[0]["paper"]["all"]["final_rmse_mm_mean"] == pytest.approx(
+      1e3 * float(plain_rl["rmse"][:, -1].mean()), abs=1e-4)
+  assert rl[1]["paper"]["all"]["final_rmse_mm_mean"] != pytest.approx(
+      rl[0]["paper"]["all"]["final_rmse_mm_mean"], abs=1e-4)
+  out["curves"] = out["curves"][:len(rc.levels)]  # the MPC's rows, checked below
   occl = out["curves"][2]
   assert (occl["perturbation"], occl["level"], occl["estimate"]) == ("occluded_keypoints", 2,
                                                                      "force")
   assert occl["perturb"]["occlusion_length"] == 2 and occl["perturb"]["occlusion_start"] == 1
-  assert out["soak"]["episodes"] == len(rc.levels) * n
+  assert out["soak"]["episodes"] == 2 * len(rc.levels) * n  # the policy's episodes too
   assert (tmp_path / "robustness.png").exists()
   # The reference row is the unperturbed episode.
   cc = test_cfg.control
@@ -515,7 +536,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env
     robustness.parse_level("delay=1.5")
   from dlom_jax.report import _robustness_lines
   text = "\n".join(_robustness_lines(json.loads((tmp_path / "robustness.json").read_text()), ""))
-  assert "| p_mpc_short | occluded_keypoints=2/force |" in text and "of 6 episodes" in text
+  assert "| p_mpc_short | occluded_keypoints=2/force |" in text and "of 12 episodes" in text
+  assert "| rl | none |" in text
 
 
 def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
@@ -525,11 +547,7 @@ def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
   k = test_cfg.sim.n_keypoints
   _, starts, targets = tasks
 
-  def policy(obs):  # a stand-in: move the rod's centroid toward the target's
-    here = obs[:2 * k].reshape(k, 2).mean(0)
-    goal = obs[2 * k:4 * k].reshape(k, 2).mean(0)
-    return jnp.concatenate([10.0 * (goal - here), jnp.zeros(1)])
-
+  policy = _centroid_policy(k)
   names = ("off", "noise", "occlusion", "delay1", "rod")
   levels = pt.stack_perturbations([ROWS[n] for n in names], k)
   episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, 5, perturb=lv, task=i)

@@ -502,6 +502,9 @@ class RobustnessConfig:
   suites: tuple[str, ...] = ("extended",)
   large_only: bool = True  # run only the suites' large tasks
   seed: int = 0  # of the noise and dropout draws
+  # A PPO run's directory (its checkpoints/, e.g. WORKDIR/control/ppo of train_ppo): its
+  # newest policy joins the curves as the strategy "rl". Empty: the MPC strategies alone.
+  ppo: str = ""
 
   def validate(self) -> None:
     _check(len(self.levels) >= 1 and len(set(self.levels)) == len(self.levels),

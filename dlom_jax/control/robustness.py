@@ -28,6 +28,7 @@ import statistics
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,8 +38,9 @@ from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
 from dlom_jax.control.perturbations import stack_perturbations
-from dlom_jax.control.strategies import (Models, episodes_program, run_episodes, stack_settings,
-                                         strategy_setting)
+from dlom_jax.control.strategies import (Models, episodes_program, run_episodes,
+                                         run_policy_episode, stack_settings, strategy_setting,
+                                         to_numpy)
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import provenance, save_figure, write_json
 
@@ -112,20 +114,29 @@ def robustness_curves(cfg: config_lib.Config, workdir: str | Path, tasks_path: s
                       log=print) -> dict:
   """Runs every strategy under every level and writes ``robustness.json`` and
   ``robustness.png`` to ``workdir``; returns the results. The models default to the
-  preset's; ``static_dir``: the equilibrium-trained P2FT and F2PT (``hybrid_static``)."""
+  preset's; ``static_dir``: the equilibrium-trained P2FT and F2PT (``hybrid_static``);
+  ``control.robustness.ppo``: a PPO run whose newest policy joins as ``rl``."""
   rc = cfg.control.robustness
   needs_static = any(strategy_setting(n, cfg.control).planner == "static"
                      for n in rc.strategies)
   models, suites, dirs = load_study_inputs(cfg, tasks_path, rc.suites, rc.large_only,
                                            needs_static, transformers_dir, dynamics_dir,
                                            static_dir)
-  return run_curves(cfg, workdir, models, suites, dirs, log)
+  policy = None
+  if rc.ppo:
+    from dlom_jax.rl import ppo
+    policy = ppo.load_policy(rc.ppo, cfg)
+    dirs = {**(dirs or {}), "ppo": str(ppo.latest_checkpoint(rc.ppo))}
+  return run_curves(cfg, workdir, models, suites, dirs, log, policy=policy)
 
 
 def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                suites: dict[str, tasks_lib.TaskSuite], model_dirs: dict | None = None,
-               log=print) -> dict:
-  """:func:`robustness_curves` on loaded ``models`` and ``suites`` (name -> TaskSuite)."""
+               log=print, policy=None) -> dict:
+  """:func:`robustness_curves` on loaded ``models`` and ``suites`` (name -> TaskSuite).
+  ``policy(observation) -> u``, a learned policy (the RL baseline,
+  :func:`dlom_jax.control.strategies.run_policy_episode`), adds the strategy ``rl`` under
+  every level, on the same tasks and draws."""
   workdir = Path(workdir)
   cc, rc = cfg.control, cfg.control.robustness
   cli.write_config(cfg, workdir)
@@ -150,9 +161,26 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                                   resume=resume, fingerprint=h.hexdigest(), log=log,
                                   perturb=perturb)
   wall = time.perf_counter() - t0
+  keys = ("rmse", "keypoints", "actions", "wrench", "unstable")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cc, out["unstable"],
                               out["predicted"])
+  row_metrics = [{key: v[s] for key, v in m.items()} for s in range(len(rows))]
+  out = {key: out[key] for key in keys}
+  if policy is not None:  # one vmapped program: every level, every task
+    levels_only = stack_perturbations([lv.config(k, rc.seed) for lv in levels], k)
+    episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, cc.n_steps,
+                                                     cfg.ppo.include_wrench, perturb=lv, task=i)
+    t1 = time.perf_counter()
+    rl = to_numpy(jax.jit(jax.vmap(lambda lv: jax.vmap(episode, (None, 0, 0, 0))(
+        lv, joined.start_states(env), jnp.asarray(joined.target_keypoints),
+        jnp.arange(len(joined)))))(levels_only))
+    wall += time.perf_counter() - t1
+    m = metrics.episode_metrics(rl["rmse"], rl["keypoints"], rl["actions"],
+                                joined.start_keypoints[None], cfg.sim, cc, rl["unstable"])
+    row_metrics += [{key: v[s] for key, v in m.items()} for s in range(len(levels))]
+    rows = rows + [("rl", lv) for lv in levels]
+    out = {key: np.concatenate([out[key], rl[key]]) for key in keys}
   peak = np.max(np.linalg.norm(out["wrench"][..., :2], axis=-1), axis=-1)  # (S, B) N
   slices = tasks_lib.suite_slices(suites)
   curves = []
@@ -161,7 +189,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
              "estimate": lv.estimate, "label": lv.label,
              "perturb": config_lib.to_dict(lv.config(k, rc.seed))}
     for suite, sl in slices.items():
-      entry[suite] = metrics.summarise({key: v[s, sl] for key, v in m.items()},
+      entry[suite] = metrics.summarise({key: v[sl] for key, v in row_metrics[s].items()},
                                        suites[suite].large)
       entry[suite]["peak_clamp_force_n_median"] = float(np.median(peak[s, sl]))
       entry[suite]["peak_clamp_force_n_max"] = float(np.max(peak[s, sl]))
