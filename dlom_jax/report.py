@@ -76,17 +76,22 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
   if ext:
     lines += ["", "Extended suite (95% intervals):", "",
               "| strategy | tasks | success | interval | held success | mean RMSE (mm) | "
-              "interval |", "| --- | --- | --- | --- | --- | --- | --- |"]
+              "interval | peak clamp force, median / max (N) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, s in ext.items():
       a = s["all"]
       held = _fmt(a.get("held_success_rate"), ".0%")
+      peak = (f"{_fmt(a['peak_clamp_force_n_median'])} / {_fmt(a['peak_clamp_force_n_max'])}"
+              if "peak_clamp_force_n_median" in a else "–")
       lines.append(f"| {name} | {a['n']} | {a['success_rate']:.0%} | "
                    f"{_fmt(a['success_ci95'], '.2f')} | {held} "
                    f"| {_fmt(a['final_rmse_mm_mean'], '.1f')} | "
-                   f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} |")
+                   f"{_fmt(a['final_rmse_mm_ci95'], '.1f')} | {peak} |")
     lines += ["", "Held success: below the threshold at each of the last "
-              f"{sc.get('success_hold_steps', hold)} control steps "
-              "(– where the run predates it)."]
+              f"{sc.get('success_hold_steps', hold)} control steps; peak clamp force: each "
+              "episode's largest |[Fx, Fy]| of the true wrench, what the tension guard "
+              f"(control.max_tension = {sc.get('max_tension', 0):g} N, 0: off) bounds (– where "
+              "the run predates them)."]
   failed = {name: s["all"] for name, s in ext.items()
             if "failed_plan_rmse_mm_median" in s.get("all", {})}
   if failed:
@@ -177,13 +182,13 @@ def _robustness_lines(rb: dict, d: str) -> list[str]:
   suite = next(iter(rb["suites"]))
   soak = rb["soak"]
   lines = ["## Robustness (ours)", "", _prov(rb), "",
-           f"| strategy | perturbation | {suite} large | held | peak clamp force, median (N) |",
-           "| --- | --- | --- | --- | --- |"]
+           f"| strategy | perturbation | {suite} large | held | peak clamp force, median "
+           "(N) |", "| --- | --- | --- | --- | --- |"]
   for c in rb["curves"]:
     large = c[suite].get("large", {})
     lines.append(f"| {c['strategy']} | {c['label']} | {_fmt(large.get('success_rate'), '.1%')} "
                  f"| {_fmt(large.get('held_success_rate'), '.1%')} | "
-                 f"{_fmt(c[suite]['peak_clamp_force_n_median'], '.3g')} |")
+                 f"{_fmt(large.get('peak_clamp_force_n_median'), '.3g')} |")
   lines += ["", f"Soak: {soak['unstable']} unstable and {soak['non_finite']} non-finite of "
             f"{soak['episodes']} episodes in one program (each counted as a failure).", "",
             f"![robustness]({d}robustness.png)", ""]

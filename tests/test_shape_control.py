@@ -48,6 +48,9 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
         assert row["success"] == (row["final_rmse_mm"] < 1e3 * cfg.control.success_tol)
         assert row["final_rmse_mm"] == pytest.approx(row["rmse_mm_curve"][-1], abs=0.01)
       assert entry["all"]["success_rate"] == pytest.approx(np.mean([r["success"] for r in rows]))
+      # Each episode's peak clamp force (the true wrench's largest |[Fx, Fy]|) is kept.
+      assert 0 < entry["all"]["peak_clamp_force_n_median"] <= entry["all"][
+          "peak_clamp_force_n_max"] < 10.0
       large = [r for r in rows if r["large"]]
       if large:
         assert entry["large"]["success_rate"] == pytest.approx(
@@ -78,7 +81,8 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   assert np.isfinite(sweep["timing"]["wall_s"])
   report = (tmp_path / "REPORT.md").read_text()
   for section in ("## Data", "## Representation transformers", "## Shape control",
-                  "## MPC sweep", "| hybrid |", "| hybrid_anchored |", "commit `"):
+                  "## MPC sweep", "| hybrid |", "| hybrid_anchored |", "commit `",
+                  "control.max_tension = 0 N"):
     assert section in report, section
   assert "No result file was found for: dynamics models (prediction), PPO baseline." in report
   # The latency alone, on a saved suite: no simulator, no equilibrium search.

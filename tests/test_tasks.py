@@ -185,6 +185,20 @@ def test_metrics_on_hand_made_episodes():
   np.testing.assert_array_equal(m["success"], [False, False])
   summary = metrics.summarise(m, np.array([True, True]))
   assert summary["all"]["unstable_episodes"] == 1 and summary["all"]["final_rmse_mm_mean"] == 30.0
+  # The peak clamp force: the largest |[Fx, Fy]| of the episode (Mz is no force); an
+  # unstable episode's is left out.
+  wrench = np.zeros((2, t, 3))
+  wrench[0, 2] = [0.3, -0.4, 5.0]
+  wrench[1, 4] = [0.0, 0.2, 0.0]
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, wrench=wrench)
+  np.testing.assert_allclose(m["peak_clamp_force_n"], [0.5, 0.2])
+  summary = metrics.summarise(m, np.array([True, True]))["all"]
+  assert (summary["peak_clamp_force_n_median"], summary["peak_clamp_force_n_max"]) == (
+      pytest.approx(0.35), pytest.approx(0.5))
+  m = metrics.episode_metrics(rmse, kp, actions, start, sim, cc, np.array([True, False]),
+                              wrench=wrench)
+  assert metrics.summarise(m, np.array([True, True]))["all"]["peak_clamp_force_n_max"] == \
+      pytest.approx(0.2)
   # The plans' own predicted error: K keypoints each 3 mm off the goal is an RMSE of 3 mm,
   # averaged over the episode's last tenth (here its last step).
   predicted = np.full((2, t), k * 0.003 ** 2)

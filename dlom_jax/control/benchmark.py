@@ -539,7 +539,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
-                              out["predicted"])
+                              out["predicted"], out.get("wrench"))
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,

@@ -308,10 +308,11 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
                     jnp.where(switch, c.waypoint + 1, c.waypoint),
                     jnp.where(switch | renew, 0, c.on_waypoint + 1), solver, p)
     out = {"rmse": shape_rmse(obs.keypoints, target), "keypoints": obs.keypoints,
-           "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted}
+           "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted,
+           "wrench": obs.wrench}  # the plant's true wrench (a ModelPlant's: zeros)
     if p is not None:
       out.update(measured_keypoints=measured.keypoints, measured_wrench=measured.wrench,
-                 wrench=obs.wrench, commands=u)
+                 commands=u)
     return nxt, out
 
   return jax.lax.scan(step, carry, None, length=n_steps)

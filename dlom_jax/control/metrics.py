@@ -34,14 +34,17 @@ from dlom_jax.config import ControlConfig, SimConfig
 def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray,
                     start_keypoints: np.ndarray, sim: SimConfig, cc: ControlConfig,
                     unstable: np.ndarray | None = None,
-                    predicted: np.ndarray | None = None) -> dict:
+                    predicted: np.ndarray | None = None,
+                    wrench: np.ndarray | None = None) -> dict:
   """Per-episode metrics for arrays with any leading axes (...).
 
   rmse (..., T) m, keypoints (..., T, K, 2), actions (..., T, 3) as applied,
   start_keypoints (..., K, 2) (broadcastable), unstable (...) the simulator's flag,
   predicted (..., T) the MPC's own final shape error (m², summed over keypoints) for
-  its optimised plan, if it has one. An unstable episode counts as a failure; its final
-  RMSE is NaN (left out of means). Returns arrays of shape (...).
+  its optimised plan, if it has one, and wrench (..., T, 3) the true clamp wrench, whose
+  largest force |[Fx, Fy]| over the episode is ``peak_clamp_force_n`` (N; what the tension
+  guard bounds). An unstable episode counts as a failure; its final RMSE and peak force
+  are NaN (left out of means). Returns arrays of shape (...).
   """
   rmse = np.asarray(rmse, np.float64)
   bad = np.zeros(rmse.shape[:-1], bool) if unstable is None else np.asarray(unstable, bool)
@@ -64,6 +67,9 @@ def episode_metrics(rmse: np.ndarray, keypoints: np.ndarray, actions: np.ndarray
          "max_move_ratio": np.where(bad, np.nan, ratio.max(axis=-1)), "unstable": bad}
   if predicted is not None:
     out["plan_rmse_mm"] = np.where(bad, np.nan, plan_rmse_mm(predicted, keypoints.shape[-2]))
+  if wrench is not None:
+    force = np.linalg.norm(np.asarray(wrench, np.float64)[..., :2], axis=-1).max(axis=-1)
+    out["peak_clamp_force_n"] = np.where(bad, np.nan, force)
   return out
 
 
@@ -129,6 +135,11 @@ def summarise(m: dict, large: np.ndarray) -> dict:
       held = int(m["held_success"][sel].sum())
       out[name]["held_success_rate"] = held / n
       out[name]["held_success_ci95"] = wilson_interval(held, n)
+    if "peak_clamp_force_n" in m:
+      peak = m["peak_clamp_force_n"][sel]
+      peak = peak[np.isfinite(peak)]
+      out[name]["peak_clamp_force_n_median"] = float(np.median(peak)) if peak.size else None
+      out[name]["peak_clamp_force_n_max"] = float(peak.max()) if peak.size else None
     failed = sel & ~m["success"] & np.isfinite(m["final_rmse_mm"])
     if "plan_rmse_mm" in m and failed.any():
       out[name]["failed_episodes"] = int(failed.sum())

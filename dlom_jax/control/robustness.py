@@ -164,7 +164,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   keys = ("rmse", "keypoints", "actions", "wrench", "unstable")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cc, out["unstable"],
-                              out["predicted"])
+                              out["predicted"], out["wrench"])
   row_metrics = [{key: v[s] for key, v in m.items()} for s in range(len(rows))]
   out = {key: out[key] for key in keys}
   if policy is not None:  # one vmapped program: every level, every task
@@ -177,11 +177,11 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
         jnp.arange(len(joined)))))(levels_only))
     wall += time.perf_counter() - t1
     m = metrics.episode_metrics(rl["rmse"], rl["keypoints"], rl["actions"],
-                                joined.start_keypoints[None], cfg.sim, cc, rl["unstable"])
+                                joined.start_keypoints[None], cfg.sim, cc, rl["unstable"],
+                                wrench=rl["wrench"])
     row_metrics += [{key: v[s] for key, v in m.items()} for s in range(len(levels))]
     rows = rows + [("rl", lv) for lv in levels]
     out = {key: np.concatenate([out[key], rl[key]]) for key in keys}
-  peak = np.max(np.linalg.norm(out["wrench"][..., :2], axis=-1), axis=-1)  # (S, B) N
   slices = tasks_lib.suite_slices(suites)
   curves = []
   for s, (name, lv) in enumerate(rows):
@@ -191,8 +191,6 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
     for suite, sl in slices.items():
       entry[suite] = metrics.summarise({key: v[sl] for key, v in row_metrics[s].items()},
                                        suites[suite].large)
-      entry[suite]["peak_clamp_force_n_median"] = float(np.median(peak[s, sl]))
-      entry[suite]["peak_clamp_force_n_max"] = float(np.max(peak[s, sl]))
     curves.append(entry)
   finite = np.isfinite(out["rmse"]).all(axis=-1)
   bad = out["unstable"] | ~finite
@@ -222,7 +220,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                       "(the visible ones), force (the static shape at the measured wrench, "
                       "agreed with the visible ones)",
           "peak_clamp_force_n": "per episode, the largest |[Fx, Fy]| of the true clamp wrench "
-                                "over its control steps (N); median and max over the tasks",
+                                "over its control steps (N); median and max over the tasks "
+                                "(stable episodes)",
           "soak": "every episode whose simulator became unstable or whose RMSE became "
                   "non-finite, named; none is dropped from the rates (they count as failures)"}}
   write_json(workdir / "robustness.json", results)

@@ -225,7 +225,7 @@ def _slug(point: GridPoint) -> str:
 def _summaries(out: dict, settings: list[Setting], suites: dict, joined, cfg) -> dict:
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control,
-                              out["unstable"], out["predicted"])
+                              out["unstable"], out["predicted"], out.get("wrench"))
   rows = {}
   for s, setting in enumerate(settings):
     rows[setting.label] = {

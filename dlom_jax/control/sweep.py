@@ -83,7 +83,8 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   resume = workdir / "sweep.resume.npz"
   out, timing = run_settings(env, models, settings, suite, cfg, resume)
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              suite.start_keypoints[None], cfg.sim, cfg.control, out["unstable"])
+                              suite.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
+                              wrench=out.get("wrench"))
   rows = []
   for s, setting in enumerate(settings):
     summary = metrics.summarise({k: v[s] for k, v in m.items()}, suite.large)

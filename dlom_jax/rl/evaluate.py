@@ -43,7 +43,8 @@ def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -
     suite = suites[name]
     out = {k: v[sl] for k, v in every.items()}
     m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                                suite.start_keypoints, cfg.sim, cfg.control, out["unstable"])
+                                suite.start_keypoints, cfg.sim, cfg.control, out["unstable"],
+                                wrench=out["wrench"])
     entry = metrics.summarise(m, suite.large)
     entry["unstable_episodes"] = int(out["unstable"].sum())
     if name == "paper":
