@@ -474,10 +474,11 @@ def _centroid_policy(k):
   return policy
 
 
-def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env, tasks,
-                                                                           test_cfg, tmp_path):
+def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
+    env, tasks, test_cfg, tmp_path, monkeypatch):
   """The robustness run's rows are its levels' perturbations: its unperturbed row is the
-  unperturbed episode, each perturbed row differs, and every episode is in the soak count."""
+  unperturbed episode, each perturbed row differs, and every episode is in the soak count:
+  one that went unstable is named, not dropped."""
   from dlom_jax.control import Models, episodes_program, run_episodes, stack_settings
   from dlom_jax.control import robustness, strategy_setting
   from dlom_jax.control.tasks import TaskSuite
@@ -500,8 +501,22 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(env
                     np.asarray(starts.wrench), np.asarray(targets), np.zeros((n, 3), np.float32),
                     np.zeros((n, 3), np.float32), np.ones(n, bool), rmse.astype(np.float32))
   policy = _centroid_policy(k)
+  real_run = robustness.run_episodes
+
+  def tearing(*args, **kwargs):  # the last row's second task tears its weld
+    out, invocations = real_run(*args, **kwargs)
+    assert not out["unstable"].any()
+    out["unstable"] = out["unstable"].copy()
+    out["unstable"][-1, 1] = True
+    return out, invocations
+  monkeypatch.setattr(robustness, "run_episodes", tearing)
   out = robustness.run_curves(test_cfg, tmp_path, models, {"paper": suite}, policy=policy)
   rc = test_cfg.control.robustness
+  assert out["soak"]["unstable"] == 1 and out["soak"]["non_finite"] == 0
+  assert out["soak"]["flagged"] == [{"strategy": "p_mpc_short", "level": rc.levels[-1],
+                                     "suite": "paper", "task": 1}]
+  torn = out["curves"][len(rc.levels) - 1]["paper"]["all"]
+  assert torn["unstable_episodes"] == 1 and torn["success_rate"] <= 0.5  # a failure
   assert [(c["strategy"], c["label"]) for c in out["curves"]] == (
       [("p_mpc_short", lv) for lv in rc.levels] + [("rl", lv) for lv in rc.levels])
   # The policy's unperturbed row is its plain episode; its noisy row differs.
