@@ -202,6 +202,39 @@ def tension_guard(u: jax.Array, ee_pose: jax.Array, wrench: jax.Array,
   return jnp.concatenate([xy, u[2:]])
 
 
+def perturbed_start(plant: SimPlant | ModelPlant, start: Any, perturb: Perturbation | None,
+                    task: jax.Array | int = 0) -> tuple[Any, Any, PerturbState | None, Any]:
+  """(plant, start, sensing, the controller's first observation) of an episode perturbed
+  by ``perturb`` (one row of levels; None: unperturbed, everything as given): the plant's
+  test rod, the start as that rod senses it (:meth:`SimPlant.start`), the perturbations'
+  state and a full first view through them, whose draws' key is :func:`episode_key` of the
+  levels' seed and ``task``."""
+  if perturb is None:
+    return plant, start, None, plant.observe(start)
+  check_estimate(perturb, plant.static_shape is not None)
+  plant = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale)
+  start = plant.start(start)
+  sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task),
+                                    plant.observe(start))
+  return plant, start, sensing, obs
+
+
+def perturbed_step(plant: SimPlant | ModelPlant, state: Any, u: jax.Array,
+                   sensing: PerturbState | None) -> tuple[Any, Any, Any, PerturbState | None]:
+  """One control step of ``plant`` under the command ``u`` (3,) through the perturbations
+  of ``sensing`` (None: none): (state, the true observation, the controller's measurement
+  of it, sensing). The command is executed ``delay`` steps late; the measurement has the
+  noise, the missing keypoints and their estimate."""
+  if sensing is None:
+    state, obs = plant.step(state, u)
+    return state, obs, obs, None
+  executed, pending = delay_command(sensing.pending, u, sensing.levels.delay)
+  state, obs = plant.step(state, executed)
+  key, sub = jax.random.split(sensing.key)
+  measured, seen = measure(sensing.levels, sub, obs, sensing.seen, plant.static_shape)
+  return state, obs, measured, sensing.replace(key=key, seen=seen, pending=pending)
+
+
 def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
                  max_horizon: int, *, history: jax.Array | None = None,
                  past_actions: jax.Array | None = None,
@@ -219,13 +252,7 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
   measurement (a full view), and the draws' key is :func:`episode_key` of the levels' seed
   and ``task`` (the task's index in its batch).
   """
-  sensing = None
-  if perturb is not None:
-    check_estimate(perturb, plant.static_shape is not None)
-    start = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale).start(start)
-  obs = plant.observe(start)
-  if perturb is not None:
-    sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task), obs)
+  _, start, sensing, obs = perturbed_start(plant, start, perturb, task)
   if history is None:
     history = jnp.repeat(obs.keypoints[None], history_length, axis=0)
   if past_actions is None:
@@ -285,16 +312,7 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
         optimizer_index=hyper.optimizer, state=c.solver)
     u = (actions[0] if not max_tension
          else tension_guard(actions[0], c.obs.ee_pose, c.obs.wrench, max_tension))
-    p = c.perturb
-    if p is None:
-      state, obs = plant.step(c.plant, u)
-      measured = obs
-    else:
-      executed, pending = delay_command(p.pending, u, p.levels.delay)
-      state, obs = plant.step(c.plant, executed)
-      key, sub = jax.random.split(p.key)
-      measured, seen = measure(p.levels, sub, obs, p.seen, plant.static_shape)
-      p = p.replace(key=key, seen=seen, pending=pending)
+    state, obs, measured, p = perturbed_step(plant, c.plant, u, c.perturb)
     history = jnp.concatenate([c.history[1:], measured.keypoints[None]])
     past = jnp.concatenate([c.past_actions[1:], measured.applied_u[None]])
     timed_out = c.on_waypoint + 1 >= hyper.steps_per_waypoint

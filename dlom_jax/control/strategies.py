@@ -41,11 +41,10 @@ import numpy as np
 
 from dlom_jax.config import STRATEGY_NAMES, ControlConfig
 from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
-                                          episode_segment, shape_rmse)
+                                          episode_segment, perturbed_start, perturbed_step,
+                                          shape_rmse)
 from dlom_jax.control.mpc import solver_names
-from dlom_jax.control.perturbations import (Perturbation, check_estimate, delay_command,
-                                            episode_key, init_perturb_state, measure,
-                                            stack_perturbations)
+from dlom_jax.control.perturbations import Perturbation, stack_perturbations
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
@@ -565,31 +564,15 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
   noise, occlusion and the estimate of missing keypoints; ``task`` indexes the draws
   (:func:`dlom_jax.control.perturbations.episode_key`). The outputs are the true rod's.
   """
-  plant = SimPlant(env)
-  sensing = None
-  if perturb is not None:
-    check_estimate(perturb, True)
-    plant = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale)
-    start = plant.start(start)
-    sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task),
-                                      plant.observe(start))
-  else:
-    obs = plant.observe(start)
+  plant, start, sensing, obs = perturbed_start(SimPlant(env), start, perturb, task)
 
   def step(carry, _):
-    sim, obs, p = carry
+    sim, obs, sensing = carry
     u = policy(policy_observation(obs, target, include_wrench))
-    if p is None:
-      sim, obs = plant.step(sim, u)
-    else:
-      executed, pending = delay_command(p.pending, u, p.levels.delay)
-      sim, true = plant.step(sim, executed)
-      key, sub = jax.random.split(p.key)
-      obs, seen = measure(p.levels, sub, true, p.seen, plant.static_shape)
-      p = p.replace(key=key, seen=seen, pending=pending)
+    sim, _, obs, sensing = perturbed_step(plant, sim, u, sensing)
     out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
            "actions": sim.applied_u, "wrench": sim.wrench}
-    return (sim, obs, p), out
+    return (sim, obs, sensing), out
 
   (final, _, _), out = jax.lax.scan(step, (start, obs, sensing), None, length=n_steps)
   out["unstable"] = final.unstable
