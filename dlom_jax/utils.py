@@ -34,7 +34,16 @@ def mjx_xla_flags() -> None:
   """
   flags = os.environ.get("XLA_FLAGS", "")
   if "xla_gpu_autotune_level" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_autotune_level=0").strip()
+    os.environ["XLA_FLAGS"] = (flags + " " + _MJX_FLAG).strip()
+
+
+_MJX_FLAG = "--xla_gpu_autotune_level=0"
+
+
+def user_xla_flags() -> str:
+  """XLA_FLAGS without the flag :func:`mjx_xla_flags` adds: what the user set, so that a
+  timing measured in a process of its own (with autotuning) still matches the episodes'."""
+  return " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f != _MJX_FLAG)
 
 
 def concrete(x: Any, dtype: Any = None) -> Any:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -502,6 +503,12 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   assert sgd["final_rmse_mm_mean"] != pytest.approx(adam["final_rmse_mm_mean"], abs=1e-3)
   # A finished study reads its points back instead of running them again.
   monkeypatch.setattr(solver_study, "run_episodes", lambda *a, **k: pytest.fail("reran"))
+  # So does its latency, also in an episodes' process, whose MJX compile flag it ignores.
+  from dlom_jax.utils import mjx_xla_flags
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored afterwards
+  mjx_xla_flags()
+  assert "autotune" in os.environ["XLA_FLAGS"]
+  monkeypatch.setattr(solver_study, "solve_latency", lambda *a, **k: pytest.fail("remeasured"))
   again = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
   assert again["runs"] == json.loads(json.dumps(out["runs"]))
   with pytest.raises(ValueError, match="'adam@2'"):

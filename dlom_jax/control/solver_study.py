@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import statistics
 import time
 from pathlib import Path
@@ -44,7 +43,8 @@ from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_
                                          strategy_setting)
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import Workspace
-from dlom_jax.utils import call_times_ms, display_path, provenance, save_figure, write_json
+from dlom_jax.utils import (call_times_ms, display_path, provenance, save_figure,
+                            user_xla_flags, write_json)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,7 +184,7 @@ def _latency_inputs(models: Models, cfg: config_lib.Config, suite: tasks_lib.Tas
   """A digest of what the latency depends on besides the device and the points."""
   h = hashlib.sha256(json.dumps([horizon, cfg.control.remat, cfg.control.unroll,
                                  [p.optimizer for p in points],
-                                 os.environ.get("XLA_FLAGS", "")]).encode())
+                                 user_xla_flags()]).encode())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
     h.update(np.asarray(leaf).tobytes())
   for f in ("start_keypoints", "start_ee_pose", "target_keypoints"):
