@@ -511,6 +511,15 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   monkeypatch.setattr(solver_study, "solve_latency", lambda *a, **k: pytest.fail("remeasured"))
   again = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
   assert again["runs"] == json.loads(json.dumps(out["runs"]))
+  # A stopped run reports what it finished, running nothing, the rest listed as not run.
+  (tmp_path / "points" / "sgd_0.5_b1.json").rename(tmp_path / "sgd.json")
+  part = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite}, finished_only=True)
+  assert part["runs"][0] == again["runs"][0] and part["finished_only"]
+  assert part["runs"][1]["skipped"] == "not run: the run stopped before this point"
+  (tmp_path / "sgd.json").rename(tmp_path / "points" / "sgd_0.5_b1.json")
+  with pytest.raises(FileNotFoundError, match="no latency measured"):
+    solver_study.run_study(cfg, tmp_path / "empty", controllers, {"paper": suite},
+                           finished_only=True)
   with pytest.raises(ValueError, match="'adam@2'"):
     solver_study.parse_point("adam@2")
   with pytest.raises(ValueError, match="'adam:1e-2@2' is 'adam:0.01@2' again"):

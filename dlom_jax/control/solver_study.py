@@ -236,30 +236,31 @@ def _summaries(out: dict, settings: list[Setting], suites: dict, joined, cfg) ->
 
 def solver_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | Path,
                  transformers_dir=None, dynamics_dir=None, static_dir=None,
-                 episodes: bool = True, log=print) -> dict:
+                 episodes: bool = True, finished_only: bool = False, log=print) -> dict:
   """Runs the study's grid and writes ``mpc_solvers.json`` and ``mpc_solvers.png`` to
   ``workdir``; returns the results. ``tasks_path``: the committed task file (the suites
   the benchmark ran). The models default to the preset's (``pretrained/`` for the paper
   preset); ``static_dir``: the equilibrium-trained P2FT and F2PT, for ``hybrid_static``.
   ``episodes=False`` measures the latency alone (``latency.json``), e.g. in a process of
   its own with XLA's GEMM autotuning, which the episodes turn off; a later call with
-  episodes reads it back if it was measured on the same device."""
+  episodes reads it back if it was measured on the same device. ``finished_only`` runs
+  and measures nothing: it writes the two files from the points a stopped run finished
+  and its ``latency.json``, on any device, and lists the other points as not run."""
   study = cfg.control.study
   base = point_settings(cfg.control, parse_point(study.grid[0]))
   models, suites, dirs = load_study_inputs(
       cfg, tasks_path, study.suites, study.large_only, any(s.planner == "static" for s in base),
       transformers_dir, dynamics_dir, static_dir)
-  return run_study(cfg, workdir, models, suites, dirs, episodes, log)
+  return run_study(cfg, workdir, models, suites, dirs, episodes, finished_only, log)
 
 
 def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
               suites: dict[str, tasks_lib.TaskSuite], model_dirs: dict | None = None,
-              episodes: bool = True, log=print) -> dict:
+              episodes: bool = True, finished_only: bool = False, log=print) -> dict:
   """:func:`solver_study` on loaded ``models`` and ``suites`` (name -> TaskSuite);
   ``model_dirs`` is recorded as where the models came from."""
   workdir = Path(workdir)
   cc, study = cfg.control, cfg.control.study
-  cli.write_config(cfg, workdir)
   points = grid_points(study.grid)
   env = DLOEnv(cfg.sim)
   base = point_settings(cc, points[0])
@@ -267,7 +268,18 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   n_episodes = len(base) * len(joined)
   horizon = max(s.steps_per_waypoint for s in base)
 
-  latency = measure_latency(models, cfg, joined, points, n_episodes, horizon, workdir, log)
+  if finished_only:
+    path = workdir / "latency.json"
+    if not path.exists():
+      raise FileNotFoundError(f"{path}: no latency measured; --finished-only reports a run "
+                              "that measured it (run the study, or --latency-only, first)")
+    latency = _read_json(path)
+    missing = [p.label for p in points if p.label not in latency.get("b1", {})]
+    if missing:
+      raise ValueError(f"{path}: no latency for {missing}; it was measured for another grid")
+  else:
+    cli.write_config(cfg, workdir)
+    latency = measure_latency(models, cfg, joined, points, n_episodes, horizon, workdir, log)
   if not episodes:
     return {"latency_ms": latency}
   program = episodes_program(env, models, base, n_steps=cc.n_steps,
@@ -288,6 +300,14 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
     if saved.get("fingerprint") == fingerprint and not saved.get("skipped"):
       results.append(saved)
       log(f"{point.label}: finished earlier ({display_path(done)})")
+      continue
+    if finished_only:
+      why = ("not run: the run stopped before this point" if not saved else
+             "not run: a skipped point" if saved.get("skipped") else
+             "not run: its saved episodes are for other inputs")
+      results.append({"point": point.label, "fingerprint": fingerprint, "skipped": True,
+                      "why": saved.get("why", why) if saved.get("skipped") else why})
+      log(f"{point.label}: {why}")
       continue
     estimate = latency[f"b{n_episodes}"][point.label] * cc.n_steps / 1e3
     if study.max_point_s and estimate > study.max_point_s:
@@ -323,7 +343,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
                                for suite, r in rows.items() if "large" in r)
         for name, rows in row["strategies"].items()))
 
-  out = {"provenance": provenance(), "preset": cfg.name,
+  out = {"provenance": provenance(), "preset": cfg.name, "finished_only": finished_only,
          "study": config_lib.to_dict(study), "n_steps": cc.n_steps,
          "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
          "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum())}
