@@ -516,6 +516,11 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   part = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite}, finished_only=True)
   assert part["runs"][0] == again["runs"][0] and part["finished_only"]
   assert part["runs"][1]["skipped"] == "not run: the run stopped before this point"
+  # As does a call told to run other points only.
+  others = dataclasses.replace(cfg, control=dataclasses.replace(
+      cfg.control, study=dataclasses.replace(cfg.control.study, run_points=(grid[0],))))
+  assert solver_study.run_study(others, tmp_path, controllers, {"paper": suite})["runs"] == \
+      part["runs"]
   (tmp_path / "sgd.json").rename(tmp_path / "points" / "sgd_0.5_b1.json")
   with pytest.raises(FileNotFoundError, match="no latency measured"):
     solver_study.run_study(cfg, tmp_path / "empty", controllers, {"paper": suite},

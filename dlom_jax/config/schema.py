@@ -449,8 +449,14 @@ class SolverStudyConfig:
   # Skip a point whose episodes would take longer than this (s), estimated from its solve
   # latency at the study's batch; it is recorded as skipped with the estimate. 0: run all.
   max_point_s: float = 0.0
+  # The grid points this call may run (empty: all of them): the others are read back if
+  # an earlier call finished them, else listed as not run, so a study too long for one
+  # time-limited call is run a few points per call, in any order.
+  run_points: tuple[str, ...] = ()
 
   def validate(self) -> None:
+    _check(set(self.run_points) <= set(self.grid), "control.study.run_points", self.run_points,
+           f"must name points of control.study.grid {self.grid}")
     _check(len(self.grid) >= 1 and len(set(self.grid)) == len(self.grid), "control.study.grid",
            self.grid, "need at least one point, each once")
     for point in self.grid:

@@ -301,7 +301,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
       results.append(saved)
       log(f"{point.label}: finished earlier ({display_path(done)})")
       continue
-    if finished_only:
+    if finished_only or (study.run_points and point.label not in study.run_points):
       why = ("not run: the run stopped before this point" if not saved else
              "not run: a skipped point" if saved.get("skipped") else
              "not run: its saved episodes are for other inputs")
