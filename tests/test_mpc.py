@@ -75,7 +75,10 @@ def test_levenberg_marquardt_solves_a_linear_least_squares_in_one_step():
   # The step is the minimum-norm one: spread evenly over the horizon's steps.
   np.testing.assert_allclose(np.asarray(one[:H]), np.tile([0.02, -0.016, 0.06], (H, 1)),
                              atol=1e-6)
-  assert float(state[0]) == pytest.approx(1 / 3)  # a kept step shrinks the damping
+  # A kept step shrinks the damping, but never below its starting value.
+  assert float(state[0]) == 1.0
+  _, shrunk, _ = _solve("levenberg_marquardt", 1e-6, 1, target, state=(jnp.asarray(4.0),))
+  assert float(shrunk[0]) == pytest.approx(4 / 3)
 
 
 def test_levenberg_marquardt_ends_on_the_bound_of_an_unreachable_target():

@@ -23,8 +23,9 @@ The solvers (:data:`OPTIMIZERS`; each ``"name:value"`` of ``control.solvers``):
   Gauss-Newton system in the 2K-dimensional residual space,
   ``du = -Jᵀ (J Jᵀ + λ s I)⁻¹ r`` (J from 2K vector-Jacobian products through the rollout,
   in units of u_max; s = trace(J Jᵀ) / 2K), and keeps it only if the error falls; λ
-  shrinks after a kept step and grows after a refused one, and is carried across control
-  steps; the value is the starting λ. Written here rather than taken from optimistix,
+  shrinks after a kept step, though never below its starting value, and grows after a
+  refused one, and is carried across control steps; the value is the starting (and
+  least) λ. Written here rather than taken from optimistix,
   whose least-squares solvers know no bounds on u and run their own stopping loop, where
   the MPC needs a projected step under a fixed, traced budget;
 * ``mppi``: model-predictive path integral control over the same learned model,
@@ -57,7 +58,10 @@ OPTIMIZERS = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
 _OPTAX = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax.sgd(lr, 0.9)}
 MPPI_SAMPLES = 64  # sequences per MPPI iteration, the unperturbed one included
 MPPI_TEMPERATURE = 0.1  # of the samples' mean cost above the best one's
-_LM_RANGE = (1e-6, 1e6)  # λ, relative to trace(J Jᵀ) / 2K
+# λ as a factor of its starting value. It never falls below that value: carried across
+# control steps, a λ free to shrink falls to nothing, and at a short horizon an undamped
+# Gauss-Newton step can chase the learned model's error with the whole action bound.
+_LM_RANGE = (1.0, 1e6)
 
 
 def check_horizon(horizon: Any, buffer: int) -> None:
