@@ -158,8 +158,12 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
            "| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
            "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
            "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
+  for r in ms.get("skipped", []):
+    lines.append(f"| {r['solver']} | {r['budget']} | {r['why']} | "
+                 f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
+                 + " – |" * len(suites))
   for r in ms["runs"]:
-    if not r.get("strategy"):
+    if not r.get("strategy"):  # a skipped point, in files from before the skipped list
       lines.append(f"| {r['solver']} | {r['budget']} | skipped: {r['skipped']} | "
                    f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
                    + " – |" * len(suites))

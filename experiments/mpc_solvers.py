@@ -58,6 +58,8 @@ def main(argv=None) -> None:
                         for s in out["suites"] if s in run and "large" in run[s])
       print(f"{run['solver']}@{run['budget']} {run['strategy']}: "
             f"{run['ms_per_control_step_one_task']:.1f} ms for one task; {cells}")
+  for point in out["skipped"]:
+    print(f"{point['solver']}@{point['budget']}: {point['why']}")
   print(f"wrote {workdir / 'mpc_solvers.json'}")
 
 

@@ -514,13 +514,15 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   # A stopped run reports what it finished, running nothing, the rest listed as not run.
   (tmp_path / "points" / "sgd_0.5_b1.json").rename(tmp_path / "sgd.json")
   part = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite}, finished_only=True)
-  assert part["runs"][0] == again["runs"][0] and part["finished_only"]
-  assert part["runs"][1]["skipped"] == "not run: the run stopped before this point"
+  assert part["runs"] == [r for r in again["runs"] if r["optimizer"] != "sgd"]
+  assert part["finished_only"]
+  assert part["skipped"][0]["why"] == "not run: the run stopped before this point"
+  assert part["skipped"][0]["solver"] == "sgd:0.5"
   # As does a call told to run other points only.
   others = dataclasses.replace(cfg, control=dataclasses.replace(
       cfg.control, study=dataclasses.replace(cfg.control.study, run_points=(grid[0],))))
-  assert solver_study.run_study(others, tmp_path, controllers, {"paper": suite})["runs"] == \
-      part["runs"]
+  other = solver_study.run_study(others, tmp_path, controllers, {"paper": suite})
+  assert (other["runs"], other["skipped"]) == (part["runs"], part["skipped"])
   (tmp_path / "sgd.json").rename(tmp_path / "points" / "sgd_0.5_b1.json")
   with pytest.raises(FileNotFoundError, match="no latency measured"):
     solver_study.run_study(cfg, tmp_path / "empty", controllers, {"paper": suite},

@@ -353,7 +353,8 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
          # Programs this call compiled for its points' segments: 1, one served them all
          # (0 when every point was read back from an earlier call).
          "compiled_segment_programs": program.segment.cache_size(),
-         "definitions": DEFINITIONS, "runs": runs_table(results, latency, n_episodes)}
+         "definitions": DEFINITIONS}
+  out["runs"], out["skipped"] = runs_table(results, latency, n_episodes)
   write_json(workdir / "mpc_solvers.json", out)
   plot_study(out, workdir / "mpc_solvers.png")
   return out
@@ -379,10 +380,11 @@ DEFINITIONS = {
 }
 
 
-def runs_table(results: list[dict], latency: dict, n_episodes: int) -> list[dict]:
-  """One entry per point and strategy: solver, strategy, budget, latencies and each suite's
-  summaries (``<suite>.large.success_rate`` and so on); skipped points keep their reason."""
-  runs = []
+def runs_table(results: list[dict], latency: dict, n_episodes: int) -> tuple[list, list]:
+  """(runs, skipped). runs: one entry per point run and strategy: solver, strategy, budget,
+  latencies and each suite's summaries (``<suite>.large.success_rate`` and so on);
+  skipped: one per point skipped or not run, with its latencies and its reason."""
+  runs, skipped = [], []
   for row in results:
     point = parse_point(row["point"])
     common = {"solver": point.solver, "optimizer": point.optimizer, "budget": point.budget,
@@ -390,13 +392,13 @@ def runs_table(results: list[dict], latency: dict, n_episodes: int) -> list[dict
               "ms_per_solve_batched": latency.get(f"b{n_episodes}", {}).get(point.label),
               "device": row.get("device"), "latency_device": latency.get("device")}
     if row.get("skipped"):
-      runs.append({**common, "strategy": None, "skipped": row["why"]})
+      skipped.append({**common, "why": row["why"]})
       continue
     for strategy, suites in row["strategies"].items():
       runs.append({**common, "strategy": strategy,
                    "ms_per_control_step_batched": row["ms_per_control_step_batched"],
                    "unstable_episodes": row["unstable_episodes"][strategy], **suites})
-  return runs
+  return runs, skipped
 
 
 def plot_study(results: dict, path: Path) -> None:
@@ -406,7 +408,7 @@ def plot_study(results: dict, path: Path) -> None:
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  runs = [r for r in results["runs"] if r.get("strategy")]
+  runs = results["runs"]
   suites = [s for s in results["suites"] if any(s in r and "large" in r[s] for r in runs)]
   fig, axes = plt.subplots(1, max(1, len(suites)), figsize=(5.2 * max(1, len(suites)), 4.0),
                            squeeze=False)
