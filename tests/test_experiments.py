@@ -19,7 +19,9 @@ def test_experiment_prints_its_usage(name):
   out = subprocess.run([sys.executable, "-m", f"experiments.{name}", "--help"], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr[-2000:]
-  assert "usage:" in out.stdout and ("--preset" in out.stdout or name == "merge_shape_control")
+  # These two read their config from their inputs (the results merged, the dataset).
+  assert "usage:" in out.stdout and ("--preset" in out.stdout
+                                     or name in ("merge_shape_control", "occlusion_fill"))
 
 
 def test_a_mistyped_flag_of_an_experiment_is_an_error_that_names_it():

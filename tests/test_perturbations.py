@@ -200,6 +200,32 @@ def test_missing_keypoints_are_filled_from_the_visible_ones_and_from_the_force()
                  perturb=pt.perturbation(dataclasses.replace(tail, estimate="force"), 5))
 
 
+def test_the_fill_errors_measure_each_estimate_against_the_truth():
+  """On a rod at rest the static map is the truth: the force estimate's error is nil and
+  vision alone's is not; a learned map that knows the shape is scored as exact too."""
+  sim = config.get_preset("test").sim
+  wrench = jnp.array([[0.0, 1e-3, 2e-4], [0.0, -5e-4, -1e-4]])
+  true = np.asarray(statics.keypoints_from_wrench(sim, wrench))
+  occluded = np.array([False, True, True, False, False])
+
+  class Oracle:  # a learned F2PT that knows the shape
+    def predict(self, params, w):
+      return statics.keypoints_from_wrench(sim, w)
+
+  errors = pt.occlusion_fill_errors(sim, true, wrench, occluded, (Oracle(), None))
+  assert set(errors) == {"interpolate", "force", "static_map", "f2pt", "f2pt_alone"}
+  for name in ("force", "static_map", "f2pt", "f2pt_alone"):
+    assert errors[name].shape == (2,) and errors[name].max() < 1e-3, name
+  assert errors["interpolate"].min() > 1.0  # mm: a bent rod is no straight line
+  # A biased wrench moves both force estimates off the truth.
+  off = pt.occlusion_fill_errors(sim, true, wrench + jnp.array([0.0, 3e-4, 0.0]), occluded)
+  assert off["static_map"].min() > 1.0 and off["force"].min() > 1.0
+  with pytest.raises(ValueError, match=r"occluded \[1, 1, 1, 1, 1\]"):
+    pt.occlusion_fill_errors(sim, true, wrench, np.ones(5, bool))
+  with pytest.raises(ValueError, match=r"wrench \(3,\)"):
+    pt.occlusion_fill_errors(sim, true, wrench[0], occluded)
+
+
 # ------------------------------------------------------------------ in the closed loop
 @pytest.fixture(scope="module")
 def tasks(env, jit_reset, jit_rollout):

@@ -36,6 +36,7 @@ off passes the true value through unchanged, bit for bit.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import jax
@@ -244,3 +245,105 @@ def rod_model(env: Any, stiffness_scale: jax.Array, damping_scale: jax.Array,
   return model.replace(
       jnt_stiffness=model.jnt_stiffness.at[:n].multiply(stiffness_scale),
       dof_damping=model.dof_damping.at[:n].multiply(damping_scale))
+
+
+def occlusion_fill_errors(sim: Any, keypoints: Any, wrench: Any, occluded: Any,
+                          f2pt: tuple[Any, Any] | None = None, batch: int = 4096) -> dict:
+  """How far each estimate of occluded keypoints lies from the truth, on frames of a rod.
+
+  ``sim`` the SimConfig of the rod, ``keypoints`` (N, K, 2) its true keypoints (m),
+  ``wrench`` (N, 3) its clamp wrench as sensed, ``occluded`` (K,) bool the keypoints the
+  camera misses, ``f2pt`` an optional learned (RepresentationModel, params) wrench ->
+  shape map. Returns, per estimate, the per-frame mean distance (mm) over the occluded
+  keypoints, (N,): ``interpolate`` (the visible keypoints alone), ``force`` (the exact
+  static shape at the wrench, its residual interpolated from the visible keypoints, the
+  closed loop's ``force`` estimate), ``static_map`` (that shape alone) and, with
+  ``f2pt``, ``f2pt`` and ``f2pt_alone`` likewise with the learned map.
+  """
+  from dlom_jax.sim import statics
+
+  keypoints = np.asarray(keypoints, np.float32)
+  wrench = np.asarray(wrench, np.float32)
+  occluded = np.asarray(occluded, bool)
+  if keypoints.ndim != 3 or keypoints.shape[-1] != 2 or wrench.shape != (len(keypoints), 3):
+    raise ValueError(f"keypoints {keypoints.shape} and wrench {wrench.shape}: need (N, K, 2) "
+                     "and (N, 3)")
+  if occluded.shape != keypoints.shape[1:2] or not occluded.any() or occluded.all():
+    raise ValueError(f"occluded {occluded.astype(int).tolist()}: need one flag per keypoint "
+                     f"({keypoints.shape[1]}), some but not all of them set")
+  missing = jnp.asarray(occluded)
+  fill = jax.jit(jax.vmap(lambda kp, ref: fill_missing(kp, missing, ref)))
+  exact = jax.jit(lambda w: statics.keypoints_from_wrench(sim, w))
+
+  def error(estimate):
+    d = np.linalg.norm(np.asarray(estimate) - keypoints[lo:hi], axis=-1)
+    return 1e3 * d[:, occluded].mean(axis=-1)
+
+  out: dict[str, list] = {}
+  for lo in range(0, len(keypoints), batch):
+    hi = min(lo + batch, len(keypoints))
+    kp, w = jnp.asarray(keypoints[lo:hi]), jnp.asarray(wrench[lo:hi])
+    refs = {"": None, "force": exact(w)}
+    if f2pt is not None:
+      model, params = f2pt
+      refs["f2pt"] = model.predict(params, w)
+    for name, ref in refs.items():
+      if ref is None:
+        out.setdefault("interpolate", []).append(error(fill(kp, jnp.zeros_like(kp))))
+        continue
+      out.setdefault(name, []).append(error(fill(kp, ref)))
+      out.setdefault("static_map" if name == "force" else f"{name}_alone", []).append(error(ref))
+  return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_dir: Any = None,
+                         max_frames: int = 20000, seed: int = 0) -> dict:
+  """:func:`occlusion_fill_errors` on up to ``max_frames`` frames (drawn with ``seed``) of
+  a collected dataset's test split, ``n_occluded`` keypoints hidden in the middle of the
+  rod as the robustness run hides them, with the F2PT of ``transformers_dir`` if given.
+
+  Returns the median and mean error (mm) of each estimate over all frames and over each
+  quartile of the frame's rod speed (the largest keypoint speed between it and the next
+  frame): a moving rod's wrench carries a viscous part that the static map does not.
+  """
+  from dlom_jax.data.dataset import load_dataset
+  from dlom_jax.models import representation
+
+  data = load_dataset(dataset_path)
+  cfg = data.config
+  k = cfg.sim.n_keypoints
+  if not 1 <= n_occluded <= k - 2:
+    raise ValueError(f"n_occluded={n_occluded}: hide 1 to {k - 2} of the {k} keypoints "
+                     "(the clamped one and another stay visible)")
+  occluded = np.zeros(k, bool)
+  start = (k - n_occluded) // 2
+  occluded[start:start + n_occluded] = True
+  test = data.splits()["test"]
+  kp = data["keypoints"][test]  # (n, T+1, K, 2)
+  speed = np.linalg.norm(np.diff(kp, axis=1), axis=-1).max(axis=-1) / cfg.sim.control_dt
+  frames = np.stack(np.meshgrid(np.arange(len(test)), np.arange(kp.shape[1] - 1),
+                                indexing="ij"), -1).reshape(-1, 2)
+  rng = np.random.default_rng(seed)
+  if len(frames) > max_frames:
+    frames = frames[np.sort(rng.choice(len(frames), max_frames, replace=False))]
+  i, t = frames[:, 0], frames[:, 1]
+  f2pt = (representation.load_model(Path(transformers_dir) / "f2pt") if transformers_dir
+          else None)
+  if f2pt is not None and f2pt[0].name != "f2pt":
+    raise ValueError(f"{transformers_dir}/f2pt holds a {f2pt[0].name!r} model, not an F2PT")
+  errors = occlusion_fill_errors(cfg.sim, kp[i, t], data["wrench"][test][i, t], occluded, f2pt)
+  v = speed[i, t]
+  edges = np.quantile(v, [0.0, 0.25, 0.5, 0.75, 1.0])
+  bins = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, 3)
+
+  def summary(sel):
+    return {name: {"median_mm": float(np.median(e[sel])), "mean_mm": float(np.mean(e[sel]))}
+            for name, e in errors.items()}
+
+  return {"dataset": str(dataset_path), "n_frames": int(len(frames)),
+          "n_trajectories": int(len(test)), "occluded_keypoints": np.nonzero(occluded)[0].tolist(),
+          "n_keypoints": k, "stiffness_range": [float(data["stiffness"][test].min()),
+                                                 float(data["stiffness"][test].max())],
+          "all": summary(np.ones(len(v), bool)),
+          "by_speed": [{"speed_m_per_s": [float(edges[b]), float(edges[b + 1])],
+                        **summary(bins == b)} for b in range(4)]}

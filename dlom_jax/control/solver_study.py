@@ -403,7 +403,7 @@ def runs_table(results: list[dict], latency: dict, n_episodes: int) -> tuple[lis
 
 def plot_study(results: dict, path: Path) -> None:
   """Success on each suite's large tasks against one task's solve latency: one curve per
-  solver and strategy (held success dotted)."""
+  solver and strategy (held success dotted, with crosses)."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -427,7 +427,7 @@ def plot_study(results: dict, path: Path) -> None:
       ax.plot(x, 100 * np.asarray(y), styles[strategy], color=colours[solver],
               label=f"{strategy}, {solver}")
       if all(h is not None for h in held):
-        ax.plot(x, 100 * np.asarray(held), ":", color=colours[solver], lw=0.8)
+        ax.plot(x, 100 * np.asarray(held), ":x", color=colours[solver], lw=0.8, ms=4)
     ax.axvline(results["control_period_ms"], color="k", lw=0.6, ls=":")
     ax.set(xscale="log", xlabel="one task's MPC solve per control step (ms)",
            ylabel="large-task success (%)", title=f"{suite} suite ({results['suites'][suite]['n_large']} large)",
