@@ -154,14 +154,17 @@ def _latency_lines(lat: dict, heading: str) -> list[str]:
 def _solver_lines(ms: dict, d: str) -> list[str]:
   """The report's section for mpc_solvers.json (experiments.mpc_solvers)."""
   suites = list(ms["suites"])
-  lines = ["## MPC solvers at equal compute (ours)", "", _prov(ms), "",
-           "| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
-           "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
-           "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
-  for r in ms.get("skipped", []):
-    lines.append(f"| {r['solver']} | {r['budget']} | {r['why']} | "
-                 f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
-                 + " – |" * len(suites))
+  lines = ["## MPC solvers at equal compute (ours)", "", _prov(ms), ""]
+  if ms.get("finished_only"):
+    lat = ms["latency_ms"].get("provenance", {})
+    devices = sorted({r["device"] for r in ms["runs"] if r.get("device")})
+    lines += [f"Written from a stopped run's finished points (`--finished-only`): their "
+              f"episodes ran on {', '.join(devices) or 'no device'}, the latency at commit "
+              f"`{str(lat.get('commit', '?'))[:7]}` on {ms['latency_ms'].get('device', '?')}.",
+              ""]
+  lines += ["| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
+            "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
+            "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
   for r in ms["runs"]:
     if not r.get("strategy"):  # a skipped point, in files from before the skipped list
       lines.append(f"| {r['solver']} | {r['budget']} | skipped: {r['skipped']} | "
@@ -175,6 +178,10 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
                  f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | "
                  f"{_fmt(r.get('ms_per_control_step_batched'), '.0f')} | "
                  + " | ".join(cells) + " |")
+  for r in ms.get("skipped", []):
+    lines.append(f"| {r['solver']} | {r['budget']} | {r['why']} | "
+                 f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
+                 + " – |" * len(suites))
   n = ", ".join(f"{s}: {v['n_large']} large of {v['n_tasks']}" for s, v in ms["suites"].items())
   lines += ["", f"Tasks: {n}. Budget: iterations per control step.", "",
             f"![solvers]({d}mpc_solvers.png)", ""]
