@@ -209,8 +209,8 @@ def test_the_fill_errors_measure_each_estimate_against_the_truth():
   occluded = np.array([False, True, True, False, False])
 
   class Oracle:  # a learned F2PT that knows the shape
-    def predict(self, params, w):
-      return statics.keypoints_from_wrench(sim, w)
+    def predict(self, params, w):  # flat, as an F2PT's output is
+      return statics.keypoints_from_wrench(sim, w).reshape(len(w), -1)
 
   errors = pt.occlusion_fill_errors(sim, true, wrench, occluded, (Oracle(), None))
   assert set(errors) == {"interpolate", "force", "static_map", "f2pt", "f2pt_alone"}

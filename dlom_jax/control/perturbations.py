@@ -286,7 +286,7 @@ def occlusion_fill_errors(sim: Any, keypoints: Any, wrench: Any, occluded: Any,
     refs = {"": None, "force": exact(w)}
     if f2pt is not None:
       model, params = f2pt
-      refs["f2pt"] = model.predict(params, w)
+      refs["f2pt"] = jnp.reshape(model.predict(params, w), kp.shape)  # F2PT gives (N, 2K)
     for name, ref in refs.items():
       if ref is None:
         out.setdefault("interpolate", []).append(error(fill(kp, jnp.zeros_like(kp))))
