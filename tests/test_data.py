@@ -290,3 +290,17 @@ def test_coverage_measures():
   loop = np.array([[0, 0], [1, 0], [1, 1], [0.5, -0.5]], float)
   assert not self_intersects(straight) and not self_intersects(u_shape)
   assert self_intersects(loop)
+
+
+def test_the_occlusion_fill_study_scores_every_estimate_on_the_test_frames(dataset_dir, ds):
+  from dlom_jax.control.perturbations import occlusion_fill_study
+  out = occlusion_fill_study(dataset_dir, 2)
+  test = ds.splits()["test"]
+  assert out["n_trajectories"] == len(test) and out["n_frames"] == len(test) * ds.n_steps
+  assert out["occluded_keypoints"] == [1, 2]  # the middle two of the test preset's five
+  assert set(out["all"]) == {"interpolate", "force", "static_map"}
+  for row in [out["all"]] + out["by_speed"]:
+    assert all(np.isfinite(v["median_mm"]) and v["median_mm"] > 0 for v in row.values()
+               if isinstance(v, dict))
+  with pytest.raises(ValueError, match="n_occluded=4: hide 1 to 3 of the 5 keypoints"):
+    occlusion_fill_study(dataset_dir, 4)

@@ -301,6 +301,7 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
   """:func:`occlusion_fill_errors` on up to ``max_frames`` frames (drawn with ``seed``) of
   a collected dataset's test split, ``n_occluded`` keypoints hidden in the middle of the
   rod as the robustness run hides them, with the F2PT of ``transformers_dir`` if given.
+  The static map is the dataset's preset rod's, whatever rod each trajectory had.
 
   Returns the median and mean error (mm) of each estimate over all frames and over each
   quartile of the frame's rod speed (the largest keypoint speed between it and the next
@@ -310,6 +311,9 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
   from dlom_jax.models import representation
 
   data = load_dataset(dataset_path)
+  if data.kind != "trajectories":
+    raise ValueError(f"{dataset_path}: a dataset of {data.kind}; the fill is measured on "
+                     "moving rods, a dataset of trajectories (experiments.collect_data)")
   cfg = data.config
   k = cfg.sim.n_keypoints
   if not 1 <= n_occluded <= k - 2:
