@@ -165,11 +165,13 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
   lines += ["| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
             "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
             "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
+  def not_run(r: dict, why: str) -> str:
+    return (f"| {r['solver']} | {r['budget']} | {why} | "
+            f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |" + " – |" * len(suites))
+
   for r in ms["runs"]:
     if not r.get("strategy"):  # a skipped point, in files from before the skipped list
-      lines.append(f"| {r['solver']} | {r['budget']} | skipped: {r['skipped']} | "
-                   f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
-                   + " – |" * len(suites))
+      lines.append(not_run(r, f"skipped: {r['skipped']}"))
       continue
     cells = [f"{_fmt(r[s]['large']['success_rate'], '.1%')} "
              f"({_fmt(r[s]['large'].get('held_success_rate'), '.1%')})"
@@ -178,10 +180,7 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
                  f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | "
                  f"{_fmt(r.get('ms_per_control_step_batched'), '.0f')} | "
                  + " | ".join(cells) + " |")
-  for r in ms.get("skipped", []):
-    lines.append(f"| {r['solver']} | {r['budget']} | {r['why']} | "
-                 f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
-                 + " – |" * len(suites))
+  lines += [not_run(r, r["why"]) for r in ms.get("skipped", [])]
   n = ", ".join(f"{s}: {v['n_large']} large of {v['n_tasks']}" for s, v in ms["suites"].items())
   lines += ["", f"Tasks: {n}. Budget: iterations per control step.", "",
             f"![solvers]({d}mpc_solvers.png)", ""]

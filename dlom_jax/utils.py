@@ -24,6 +24,9 @@ def enable_compilation_cache(path: str | None = None) -> None:
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+_MJX_FLAG = "--xla_gpu_autotune_level=0"  # what mjx_xla_flags adds
+
+
 def mjx_xla_flags() -> None:
   """Adds XLA flags that shorten GPU compiles of MJX programs, unless XLA_FLAGS sets them.
 
@@ -35,9 +38,6 @@ def mjx_xla_flags() -> None:
   flags = os.environ.get("XLA_FLAGS", "")
   if "xla_gpu_autotune_level" not in flags:
     os.environ["XLA_FLAGS"] = (flags + " " + _MJX_FLAG).strip()
-
-
-_MJX_FLAG = "--xla_gpu_autotune_level=0"
 
 
 def user_xla_flags() -> str:

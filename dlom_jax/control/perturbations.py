@@ -247,6 +247,12 @@ def rod_model(env: Any, stiffness_scale: jax.Array, damping_scale: jax.Array,
       dof_damping=model.dof_damping.at[:n].multiply(damping_scale))
 
 
+def middle_run_start(n_keypoints: int, length: int) -> int:
+  """The first keypoint of a run of ``length`` in the middle of the rod: where the
+  robustness run and the fill study hide keypoints."""
+  return (n_keypoints - length) // 2
+
+
 def occlusion_fill_errors(sim: Any, keypoints: Any, wrench: Any, occluded: Any,
                           f2pt: tuple[Any, Any] | None = None, batch: int = 4096) -> dict:
   """How far each estimate of occluded keypoints lies from the truth, on frames of a rod.
@@ -275,24 +281,22 @@ def occlusion_fill_errors(sim: Any, keypoints: Any, wrench: Any, occluded: Any,
   fill = jax.jit(jax.vmap(lambda kp, ref: fill_missing(kp, missing, ref)))
   exact = jax.jit(lambda w: statics.keypoints_from_wrench(sim, w))
 
-  def error(estimate):
-    d = np.linalg.norm(np.asarray(estimate) - keypoints[lo:hi], axis=-1)
+  def error(estimate, truth):
+    d = np.linalg.norm(np.asarray(estimate) - truth, axis=-1)
     return 1e3 * d[:, occluded].mean(axis=-1)
 
   out: dict[str, list] = {}
   for lo in range(0, len(keypoints), batch):
-    hi = min(lo + batch, len(keypoints))
-    kp, w = jnp.asarray(keypoints[lo:hi]), jnp.asarray(wrench[lo:hi])
-    refs = {"": None, "force": exact(w)}
+    truth = keypoints[lo:lo + batch]
+    kp, w = jnp.asarray(truth), jnp.asarray(wrench[lo:lo + batch])
+    out.setdefault("interpolate", []).append(error(fill(kp, jnp.zeros_like(kp)), truth))
+    maps = {"force": ("static_map", exact(w))}  # estimate: (the map alone, its shape)
     if f2pt is not None:
-      model, params = f2pt
-      refs["f2pt"] = jnp.reshape(model.predict(params, w), kp.shape)  # F2PT gives (N, 2K)
-    for name, ref in refs.items():
-      if ref is None:
-        out.setdefault("interpolate", []).append(error(fill(kp, jnp.zeros_like(kp))))
-        continue
-      out.setdefault(name, []).append(error(fill(kp, ref)))
-      out.setdefault("static_map" if name == "force" else f"{name}_alone", []).append(error(ref))
+      model, params = f2pt  # an F2PT gives (N, 2K)
+      maps["f2pt"] = ("f2pt_alone", jnp.reshape(model.predict(params, w), kp.shape))
+    for name, (alone, shape) in maps.items():
+      out.setdefault(name, []).append(error(fill(kp, shape), truth))
+      out.setdefault(alone, []).append(error(shape, truth))
   return {k: np.concatenate(v) for k, v in out.items()}
 
 
@@ -320,7 +324,7 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
     raise ValueError(f"n_occluded={n_occluded}: hide 1 to {k - 2} of the {k} keypoints "
                      "(the clamped one and another stay visible)")
   occluded = np.zeros(k, bool)
-  start = (k - n_occluded) // 2
+  start = middle_run_start(k, n_occluded)
   occluded[start:start + n_occluded] = True
   test = data.splits()["test"]
   kp = data["keypoints"][test]  # (n, T+1, K, 2)

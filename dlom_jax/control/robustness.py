@@ -37,7 +37,7 @@ from dlom_jax.config import PerturbConfig
 from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
-from dlom_jax.control.perturbations import stack_perturbations
+from dlom_jax.control.perturbations import middle_run_start, stack_perturbations
 from dlom_jax.control.strategies import (Models, episodes_program, run_episodes,
                                          run_policy_episode, stack_settings, strategy_setting,
                                          to_numpy)
@@ -76,7 +76,8 @@ class Level:
     field = PERTURBATIONS[self.perturbation]
     if field == "occlusion_length":
       k = int(self.level)
-      return PerturbConfig(occlusion_length=k, occlusion_start=(n_keypoints - k) // 2,
+      return PerturbConfig(occlusion_length=k,
+                           occlusion_start=middle_run_start(n_keypoints, k),
                            estimate=self.estimate, seed=seed)
     if field == "wrench_sigma":  # one level for all three: N, N and (times 0.1 m) N m
       value = (self.level, self.level, 0.1 * self.level)

@@ -303,10 +303,10 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
       continue
     if finished_only or (study.run_points and point.label not in study.run_points):
       why = ("not run: the run stopped before this point" if not saved else
-             "not run: a skipped point" if saved.get("skipped") else
+             saved["why"] if saved.get("skipped") else
              "not run: its saved episodes are for other inputs")
       results.append({"point": point.label, "fingerprint": fingerprint, "skipped": True,
-                      "why": saved.get("why", why) if saved.get("skipped") else why})
+                      "why": why})
       log(f"{point.label}: {why}")
       continue
     estimate = latency[f"b{n_episodes}"][point.label] * cc.n_steps / 1e3
