@@ -25,6 +25,7 @@ ROWS = {
     "noise_seed1": PerturbConfig(keypoint_sigma_mm=2.0, seed=1),
     "occlusion": PerturbConfig(occlusion_start=2, occlusion_length=2),
     "occlusion_force": PerturbConfig(occlusion_start=2, occlusion_length=2, estimate="force"),
+    "occlusion_f2pt": PerturbConfig(occlusion_start=2, occlusion_length=2, estimate="f2pt"),
     "dropout": PerturbConfig(dropout=0.5),
     "bias": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # |F| = 1 N > MAX_TENSION
     "delay1": PerturbConfig(delay=1),
@@ -265,7 +266,7 @@ def episodes(env, tasks, test_cfg):
   out, _ = run_episodes(program, starts, targets, hyper, perturb=levels)
   rerun = lambda: run_episodes(program, starts, targets, hyper, perturb=levels)[0]
   return {"plain": plain, "out": out, "rerun": rerun, "program": program, "hyper": hyper,
-          "levels": levels}
+          "levels": levels, "models": models, "starts": starts, "env": env}
 
 
 def row(out, name):
@@ -336,6 +337,26 @@ def test_the_loop_fills_occluded_keypoints_from_the_measured_wrench(episodes, te
   # Not the held first view: the estimate follows the sensed wrench as the rod moves.
   held = row(episodes["out"], "occlusion")["measured_keypoints"]
   assert np.abs(r["measured_keypoints"][:, 1:, run] - held[:, 1:, run]).max() > 1e-3
+
+
+def test_the_loop_fills_occluded_keypoints_from_the_learned_f2pt(episodes):
+  """The ``f2pt`` estimate is the moving-rod F2PT's shape at the measured wrench, agreed
+  with the visible keypoints; a plant given no F2PT refuses it."""
+  run = np.zeros(5, bool)
+  run[2:4] = True
+  r = row(episodes["out"], "occlusion_f2pt")
+  np.testing.assert_array_equal(r["measured_keypoints"][:, :, ~run], r["keypoints"][:, :, ~run])
+  models = episodes["models"]
+  learned = jax.vmap(jax.vmap(models.learned_shape))(jnp.asarray(r["measured_wrench"]))
+  want = jax.vmap(jax.vmap(lambda kp, ref: pt.fill_missing(kp, jnp.asarray(run), ref)))(
+      jnp.asarray(r["measured_keypoints"]), learned)
+  np.testing.assert_allclose(r["measured_keypoints"], want, atol=1e-6)
+  force = row(episodes["out"], "occlusion_force")["measured_keypoints"]
+  assert np.abs(r["measured_keypoints"][:, :, run] - force[:, :, run]).max() > 1e-3
+  start = jax.tree_util.tree_map(lambda x: x[0], episodes["starts"])
+  with pytest.raises(ValueError, match="estimate='f2pt': this plant was given no learned F2PT"):
+    episode_init(SimPlant(episodes["env"]), start, 3, 3,
+                 perturb=pt.perturbation(ROWS["occlusion_f2pt"], 5))
 
 
 def test_the_loop_and_its_tension_guard_read_the_biased_wrench(episodes, tasks, test_cfg):

@@ -347,8 +347,9 @@ class TasksConfig:
 # dlom_jax.control.perturbations.MAX_DELAY (kept here so that the config imports no JAX code).
 MAX_DELAY = 2
 # How the controller fills a missing keypoint (control.perturb.estimate); see
-# dlom_jax.control.perturbations.fill_missing.
-ESTIMATES = ("hold", "interpolate", "force")
+# dlom_jax.control.perturbations.fill_missing: hold the last value, vision alone, the
+# exact static shape at the measured wrench, or the learned F2PT's shape at it.
+ESTIMATES = ("hold", "interpolate", "force", "f2pt")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -502,7 +503,8 @@ class RobustnessConfig:
   # keypoints are filled, default hold) or "none", the unperturbed reference.
   levels: tuple[str, ...] = ("none", "keypoint_noise_mm=2", "keypoint_noise_mm=5",
                              "occluded_keypoints=3", "occluded_keypoints=3/force",
-                             "stiffness_scale=0.5", "stiffness_scale=2")
+                             "occluded_keypoints=3/f2pt", "stiffness_scale=0.5",
+                             "stiffness_scale=2")
   strategies: tuple[str, ...] = ("p_mpc_short", "hybrid_static")
   solver: str = "adam:0.01"  # "optimizer:value", every setting's
   suites: tuple[str, ...] = ("extended",)

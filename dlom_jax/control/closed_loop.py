@@ -25,7 +25,7 @@ without it the loop is the unperturbed one.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -77,12 +77,15 @@ class SimPlant:
   """The MJX simulator as the plant; its state is a :class:`dlom_jax.sim.env.State`.
 
   ``model``: the MJX model of its rod, when not ``env``'s (a test rod, :meth:`with_rod`);
-  ``stiffness_scale``: that rod's bending stiffness over ``env``'s.
+  ``stiffness_scale``: that rod's bending stiffness over ``env``'s; ``learned_shape``:
+  a learned F2PT's map wrench (3,) -> keypoints (K, 2), for the perturbations' ``f2pt``
+  estimate of missing keypoints (:func:`dlom_jax.control.perturbations.measure`).
   """
 
   env: DLOEnv
   model: Any = None
   stiffness_scale: Any = None
+  learned_shape: Callable[[jax.Array], jax.Array] | None = None
 
   @property
   def u_max(self) -> jax.Array:
@@ -99,7 +102,7 @@ class SimPlant:
     """The same simulator with the test rod (scalars, possibly traced): see
     :func:`dlom_jax.control.perturbations.rod_model`."""
     return SimPlant(self.env, rod_model(self.env, stiffness_scale, damping_scale),
-                    stiffness_scale)
+                    stiffness_scale, self.learned_shape)
 
   def static_shape(self, wrench: jax.Array) -> jax.Array:
     """The training rod's static shape at ``wrench`` (3,): keypoints (K, 2), the exact map
@@ -155,7 +158,7 @@ class ModelPlant:
                          "whose stiffness or damping could change; use the simulator (SimPlant)")
     return self
 
-  static_shape = None  # it senses no wrench: no shape from force
+  static_shape = learned_shape = None  # it senses no wrench: no shape from force
 
   def start(self, state: tuple) -> tuple:
     return state
@@ -211,7 +214,7 @@ def perturbed_start(plant: SimPlant | ModelPlant, start: Any, perturb: Perturbat
   levels' seed and ``task``."""
   if perturb is None:
     return plant, start, None, plant.observe(start)
-  check_estimate(perturb, plant.static_shape is not None)
+  check_estimate(perturb, plant.static_shape is not None, plant.learned_shape is not None)
   plant = plant.with_rod(perturb.stiffness_scale, perturb.damping_scale)
   start = plant.start(start)
   sensing, obs = init_perturb_state(perturb, episode_key(perturb.seed, task),
@@ -231,7 +234,8 @@ def perturbed_step(plant: SimPlant | ModelPlant, state: Any, u: jax.Array,
   executed, pending = delay_command(sensing.pending, u, sensing.levels.delay)
   state, obs = plant.step(state, executed)
   key, sub = jax.random.split(sensing.key)
-  measured, seen = measure(sensing.levels, sub, obs, sensing.seen, plant.static_shape)
+  measured, seen = measure(sensing.levels, sub, obs, sensing.seen, plant.static_shape,
+                           plant.learned_shape)
   return state, obs, measured, sensing.replace(key=key, seen=seen, pending=pending)
 
 

@@ -21,7 +21,9 @@ A missing keypoint is filled by ``estimate`` (:func:`fill_missing`): by default 
 its last measured value (noise included), so the controller sees a stale keypoint, not a
 gap, and its model and switching test read it as measured; ``interpolate`` uses the visible
 keypoints alone; ``force`` takes the rod's static shape at the measured wrench and moves
-it to agree with the visible keypoints (shape from force and partial vision). The episode
+it to agree with the visible keypoints (shape from force and partial vision); ``f2pt``
+does the same with the learned F2PT's shape at that wrench, a map trained on moving rods,
+whose wrench carries the viscous part that the static shape lacks. The episode
 starts from one full view of the rod at rest (noise applies, dropout and occlusion do
 not), so every keypoint has a value to hold from the start. The gripper's pose and applied
 velocity are the robot's own, and stay exact.
@@ -158,7 +160,8 @@ def fill_missing(measured: jax.Array, missing: jax.Array,
 
 def measure(levels: Perturbation, key: jax.Array, obs: Any,
             seen: jax.Array | None = None,
-            static_shape: Callable[[jax.Array], jax.Array] | None = None
+            static_shape: Callable[[jax.Array], jax.Array] | None = None,
+            learned_shape: Callable[[jax.Array], jax.Array] | None = None
             ) -> tuple[Any, jax.Array]:
   """The controller's measurement of the plant's true observation ``obs``
   (:class:`dlom_jax.control.closed_loop.Observation`, keypoints (K, 2)); returns (measured
@@ -168,9 +171,9 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
   ``seen`` (K, 2) holds what a missing keypoint shows under the ``hold`` estimate; without
   it the rod is seen whole (the episode's first view), with noise only.
   ``static_shape(wrench (3,)) -> (K, 2)``, the rod's static map, serves the ``force``
-  estimate (:func:`fill_missing`); a plant without one holds instead (see
-  :func:`check_estimate`). A level that is off leaves its part of the observation bit for
-  bit as it was.
+  estimate (:func:`fill_missing`) and ``learned_shape``, the same from a learned F2PT, the
+  ``f2pt`` estimate; a plant without them holds instead (see :func:`check_estimate`). A
+  level that is off leaves its part of the observation bit for bit as it was.
   """
   k_noise, k_drop, k_wrench = jax.random.split(key, 3)
   wrench = obs.wrench
@@ -188,21 +191,29 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
     n = true.shape[-2]
     missing = occluded(levels, n) | (jax.random.uniform(k_drop, (n,)) < levels.dropout)
     held = jnp.where(missing[:, None], seen, noisy)
-    force = (held if static_shape is None
-             else fill_missing(noisy, missing, static_shape(wrench).astype(noisy.dtype)))
+    from_map = lambda shape: (held if shape is None else fill_missing(
+        noisy, missing, shape(wrench).astype(noisy.dtype)))
     # Every estimate is computed and one is selected: the choice is traced, so one program
-    # sweeps it with the levels.
-    keypoints = jnp.stack([held, fill_missing(noisy, missing), force])[levels.estimate]
+    # sweeps it with the levels. The order is ESTIMATES'.
+    keypoints = jnp.stack([held, fill_missing(noisy, missing), from_map(static_shape),
+                           from_map(learned_shape)])[levels.estimate]
   return obs.replace(keypoints=keypoints, wrench=wrench), keypoints
 
 
-def check_estimate(levels: Perturbation, has_static_map: bool) -> None:
-  """Refuses the ``force`` estimate, where concrete, for a plant that has no static map
-  (the learned model as the plant senses no wrench)."""
+def check_estimate(levels: Perturbation, has_static_map: bool,
+                   has_learned_map: bool = False) -> None:
+  """Refuses, where concrete, the ``force`` estimate for a plant that has no static map
+  (the learned model as the plant senses no wrench) and the ``f2pt`` estimate for one
+  given no learned F2PT."""
   values = concrete(levels.estimate)
-  if values is not None and not has_static_map and (values == ESTIMATES.index("force")).any():
+  if values is None:
+    return
+  if not has_static_map and (values == ESTIMATES.index("force")).any():
     raise ValueError("estimate='force': this plant senses no wrench and has no static map "
                      "to estimate the shape from; use the simulator (SimPlant)")
+  if not has_learned_map and (values == ESTIMATES.index("f2pt")).any():
+    raise ValueError("estimate='f2pt': this plant was given no learned F2PT to estimate the "
+                     "shape from (SimPlant(env, learned_shape=...)), or senses no wrench")
 
 
 def init_perturb_state(levels: Perturbation, key: jax.Array, obs: Any) -> tuple[PerturbState,

@@ -7,10 +7,10 @@ Each entry of ``control.robustness.levels`` names one perturbation at one level
 ``control.robustness.strategies`` runs under every level on the chosen suites in the MJX
 simulator, as one program: the levels are traced rows of
 :mod:`dlom_jax.control.perturbations`, one per setting. Occlusions hide a contiguous run in
-the middle of the rod. The suffix ``/interpolate`` or ``/force`` sets how missing keypoints
-are filled (default ``hold``, the last measured values): ``force`` is the static shape at
-the measured wrench agreed with the visible keypoints, where the wrench is what keeps the
-controller informed.
+the middle of the rod. The suffix ``/interpolate``, ``/force`` or ``/f2pt`` sets how
+missing keypoints are filled (default ``hold``, the last measured values): ``force`` is the
+static shape at the measured wrench agreed with the visible keypoints, ``f2pt`` the
+moving-rod F2PT's shape at it, where the wrench is what keeps the controller informed.
 
 :func:`robustness_curves` writes ``robustness.json`` (``curves``: strategy, perturbation,
 level, estimate and each suite's summaries, with the peak clamp force of each episode's
@@ -171,7 +171,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   if policy is not None:  # one vmapped program: every level, every task
     levels_only = stack_perturbations([lv.config(k, rc.seed) for lv in levels], k)
     episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, cc.n_steps,
-                                                     cfg.ppo.include_wrench, perturb=lv, task=i)
+                                                     cfg.ppo.include_wrench, perturb=lv, task=i,
+                                                     learned_shape=models.learned_shape)
     t1 = time.perf_counter()
     rl = to_numpy(jax.jit(jax.vmap(lambda lv: jax.vmap(episode, (None, 0, 0, 0))(
         lv, joined.start_states(env), jnp.asarray(joined.target_keypoints),
@@ -219,7 +220,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                    "the probability that a keypoint is missing",
           "estimate": "how missing keypoints are filled: hold (last measured), interpolate "
                       "(the visible ones), force (the static shape at the measured wrench, "
-                      "agreed with the visible ones)",
+                      "agreed with the visible ones), f2pt (the same with the moving-rod "
+                      "F2PT's shape at the measured wrench)",
           "peak_clamp_force_n": "per episode, the largest |[Fx, Fy]| of the true clamp wrench "
                                 "over its control steps (N); median and max over the tasks "
                                 "(stable episodes)",

@@ -222,6 +222,11 @@ class Models:
                                 ExactRepresentation("exact_f2pt", env.cfg), None)
     raise ValueError(f"planner {name!r}: choose one of {PLANNERS}")
 
+  def learned_shape(self, wrench: jax.Array) -> jax.Array:
+    """The moving-rod F2PT's shape at ``wrench`` (3,): keypoints (K, 2), the closed loop's
+    ``f2pt`` estimate of missing keypoints (:class:`dlom_jax.control.closed_loop.SimPlant`)."""
+    return jnp.reshape(self.f2pt.predict(self.f2pt_params, wrench), (-1, 2))
+
 
 @dataclasses.dataclass(frozen=True)
 class EpisodesProgram:
@@ -289,7 +294,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   max_way = max(s.n_waypoints for s in settings)
   optimizers = tuple(dict.fromkeys(optimizer_names(list(settings)) + tuple(optimizers or ())))
   solver_names(optimizers)
-  plant = SimPlant(env)
+  plant = SimPlant(env, learned_shape=models.learned_shape)
   model = dataclasses.replace(models.dynamics.for_plant(env.workspace), unroll=unroll)
 
   @functools.lru_cache(maxsize=None)
@@ -554,7 +559,8 @@ def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True)
 
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
                        target: jax.Array, n_steps: int, include_wrench: bool = True,
-                       perturb: Perturbation | None = None, task: jax.Array | int = 0) -> dict:
+                       perturb: Perturbation | None = None, task: jax.Array | int = 0,
+                       learned_shape: Callable[[jax.Array], jax.Array] | None = None) -> dict:
   """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
 
   ``policy(observation) -> u`` (3,) in m/s and rad/s, clipped to u_max by the simulator;
@@ -562,9 +568,11 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
   :mod:`dlom_jax.control.perturbations`) perturbs it as it does the MPC's closed loop: the
   test rod, delayed commands, and the policy's keypoints and wrench measured through the
   noise, occlusion and the estimate of missing keypoints; ``task`` indexes the draws
-  (:func:`dlom_jax.control.perturbations.episode_key`). The outputs are the true rod's.
+  (:func:`dlom_jax.control.perturbations.episode_key`); ``learned_shape`` serves the
+  ``f2pt`` estimate (:meth:`Models.learned_shape`). The outputs are the true rod's.
   """
-  plant, start, sensing, obs = perturbed_start(SimPlant(env), start, perturb, task)
+  plant, start, sensing, obs = perturbed_start(SimPlant(env, learned_shape=learned_shape),
+                                               start, perturb, task)
 
   def step(carry, _):
     sim, obs, sensing = carry
