@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test,rl]'
 	touch $(STAMP)
 
+# Two jobs: independent stages run side by side, one per core (compiles use one core each).
 demo: $(STAMP)
-	$(PY) -m experiments.reproduce --preset quick --workdir runs/quick
+	$(PY) -m experiments.reproduce --preset quick --workdir runs/quick --jobs 2
 
 # Two workers: XLA compiles one program per core, and compiling is most of the suite's time.
 # Whole files go to one worker, so a module's compiled fixtures are built once.

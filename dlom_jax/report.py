@@ -205,6 +205,32 @@ def _robustness_lines(rb: dict, d: str) -> list[str]:
   return lines
 
 
+def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
+  """What a preset smaller than the paper's can show, and which large tasks it solved."""
+  if cfg.name == "paper":
+    return []
+  cc = cfg.control
+  travel = (f" whose gripper travel at u_max takes at most {cc.tasks.max_travel_steps} of them"
+            if cc.tasks.max_travel_steps else "")
+  lines = ["## What this preset shows", "",
+           f"The `{cfg.name}` preset is the pipeline in miniature: a rod of "
+           f"{cfg.sim.n_capsules} capsules, models trained for {cfg.dynamics.train.steps} "
+           f"(dynamics) and {cfg.transformers.train.steps} (transformers) steps, and episodes "
+           f"of {cc.n_steps} control steps on tasks{travel}. It shows that every stage runs "
+           "end to end and resumes, and whether the controllers can solve a task with such "
+           "models. Its rates are not the paper's: those need the paper preset on a GPU.", ""]
+  sc, _ = _load(workdir, "control", "shape_control.json")
+  if sc:
+    solved = [f"`{name}` {round(r['large']['success_rate'] * r['large']['n'])} of "
+              f"{r['large']['n']} ({suite} suite)"
+              for suite, entry in sc["suites"].items()
+              for name, r in entry["strategies"].items()
+              if r.get("large", {}).get("success_rate")]
+    lines += [("Large tasks solved in this run: " + ", ".join(solved) + "."
+               if solved else "No strategy solved a large task in this run."), ""]
+  return lines
+
+
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
@@ -213,6 +239,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
                if (workdir / "config.json").exists() else
                "The results come from separate runs; each section names its command, commit, "
                "device and date, and each run's config is in its JSON."), ""]
+  lines += _scope_lines(cfg, workdir)
   col, _ = _load(workdir, ".", f"collect_{cfg.name}.json")
   if col:
     d, t = col["dataset"], col["timing_s"]

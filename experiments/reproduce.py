@@ -1,11 +1,11 @@
 """The whole pipeline, stage by stage, resumable, with a generated report.
 
     python -m experiments.reproduce --preset paper|quick|test [--workdir DIR]
-        [--stages collect,transformers,...] [any --section.field=value]
+        [--stages collect,transformers,...] [--jobs N] [any --section.field=value]
     python -m experiments.reproduce --preset paper --workdir results --stages report
 
 Stages, in order: collect, transformers, equilibria, statics, dynamics, prediction,
-shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
+tasks, shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
 ``DIR/stages.json`` once done; after a failure or a time limit the same command resumes.
 ``DIR/REPORT.md`` sets every result beside the paper's. The second form draws the report
 alone over a folder that holds the result files of separate runs side by side, such as
@@ -29,6 +29,9 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--stages", default=",".join(STAGES),
                       help=f"comma-separated subset of {','.join(STAGES)}")
   parser.add_argument("--no-progress", action="store_true")
+  parser.add_argument("--jobs", type=int, default=1,
+                      help="stages run at once, each in its own process as soon as the ones "
+                      "it reads are done (2 on a 2-core CPU: compiles use one core each)")
 
 
 def main(argv=None) -> None:
@@ -47,7 +50,7 @@ def main(argv=None) -> None:
     print(f"wrote {workdir / 'REPORT.md'}")
     return
   try:
-    reproduce(cfg, workdir, stages, progress=not args.no_progress)
+    reproduce(cfg, workdir, stages, progress=not args.no_progress, jobs=args.jobs)
   except StageError as e:
     traceback.print_exception(e.__cause__)
     print(f"error: {e}", file=sys.stderr)

@@ -17,7 +17,7 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
       "--transformers.models=p2ft,f2pt", "--transformers.train.steps=50",
       "--transformers.train.eval_every=50", "--dynamics.models=ea_pe_gat",
       "--dynamics.train.steps=50"]).validate()
-  stages = ("collect", "transformers", "dynamics", "shape_control", "sweep", "report")
+  stages = ("collect", "transformers", "dynamics", "tasks", "shape_control", "sweep", "report")
   real_sweep = sweep_mpc.sweep
 
   def broken(*args, **kwargs):
@@ -135,6 +135,45 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   assert "## Data" not in text and "data (collect), transformers" in text
 
 
+def test_parallel_stages_wait_for_what_they_read():
+  from dlom_jax import pipeline
+  # Sequential order never runs a stage before one it reads.
+  for i, stage in enumerate(pipeline.STAGES):
+    assert set(pipeline.DEPENDS[stage]) <= set(pipeline.STAGES[:i]), stage
+  assert set(pipeline.DEPENDS) == set(pipeline.STAGES)
+  waiting = list(pipeline.STAGES)
+  assert pipeline.ready_stages(waiting, []) == ["collect", "equilibria", "tasks"]
+  waiting = [s for s in waiting if s not in ("collect", "equilibria", "tasks")]
+  # The RL baseline needs only the tasks: it runs beside the data collection.
+  assert pipeline.ready_stages(waiting, ["collect"]) == ["ppo"]
+  waiting.remove("ppo")
+  assert pipeline.ready_stages(waiting, []) == ["transformers", "dynamics"]
+  assert pipeline.ready_stages(["statics", "prediction", "shape_control", "sweep", "report"],
+                               ["transformers"]) == ["prediction"]
+  # Stages the run was not asked for are not waited for.
+  assert pipeline.ready_stages(["shape_control", "report"], []) == ["shape_control"]
+
+
+def test_parallel_stages_run_in_processes_and_a_failure_stops_the_rest(tmp_path):
+  """Two jobs: the equilibrium dataset is found in a process of its own while the
+  prediction stage fails in another (no dynamics models); the failure is recorded, the
+  finished stage kept with the run's own command line, and the report, which reads both,
+  never starts."""
+  from dlom_jax import pipeline
+  from dlom_jax.utils import provenance
+  cfg = apply_overrides(get_preset("test"), ["--equilibria.source=exact"]).validate()
+  with pytest.raises(pipeline.StageError, match="stage 'prediction' failed"):
+    pipeline.reproduce(cfg, tmp_path, ("equilibria", "prediction", "report"), jobs=2)
+  record = json.loads((tmp_path / "stages.json").read_text())
+  assert record["failed"]["stage"] == "prediction" and list(record["done"]) == ["equilibria"]
+  assert record["done"]["equilibria"]["wall_s"] > 0
+  written = json.loads((tmp_path / "equilibria" / "equilibria_test.json").read_text())
+  assert written["provenance"]["command"] == provenance()["command"]  # not the worker's
+  assert not (tmp_path / "REPORT.md").exists()
+  with pytest.raises(ValueError, match="jobs=0"):
+    pipeline.reproduce(cfg, tmp_path, ("tasks",), jobs=0)
+
+
 def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_path):
   from dlom_jax.control.strategies import Setting
   from dlom_jax.control import benchmark
@@ -158,6 +197,12 @@ def test_programs_per_horizon_merge_back_in_the_settings_order(monkeypatch, tmp_
   np.testing.assert_array_equal(out["rmse"][:, 0, 0], [1.0, 2.0, 3.0, 4.0])
   assert out["waypoints"].shape == (4, 2, 4, 1, 2)  # padded to the most waypoints
   assert timing["wall_s"] == 2.0 and timing["episodes"] == 8
+  calls.clear()  # control.one_program: every setting in one program, the longest horizon's
+  out, timing = benchmark.run_by_horizon(None, None, settings, None, None,
+                                         tmp_path / "episodes", one_program=True)
+  assert calls == [(["a", "b", "c", "d"], "episodes_h200.resume.npz")]
+  np.testing.assert_array_equal(out["rmse"][:, 0, 0], [1.0, 2.0, 3.0, 4.0])
+  assert list(timing["programs"]) == ["h200"]
 
 
 def test_sweep_grid_skips_repeats_of_position_only_rows():
@@ -279,3 +324,22 @@ def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):
   (tmp_path / "stages.json").write_text(json.dumps({"config": old, "done": {}}))
   with pytest.raises(pipeline.StageError, match="cannot read"):
     pipeline.reproduce(cfg, tmp_path, stages=("report",), progress=False)
+
+
+def test_a_small_presets_report_says_what_it_shows_and_what_it_solved(tmp_path):
+  from dlom_jax.report import _scope_lines
+  report = lambda cfg, workdir: "\n".join(_scope_lines(cfg, workdir))
+  cfg = get_preset("quick")
+  large = lambda rate: {"large": {"n": 8, "success_rate": rate}}
+  results = {"suites": {"paper": {"strategies": {"p_mpc": large(0.0)}},
+                        "extended": {"strategies": {"hybrid": large(0.0), "p_mpc": large(0.125)}}}}
+  (tmp_path / "control").mkdir()
+  (tmp_path / "control" / "shape_control.json").write_text(json.dumps(results))
+  text = report(cfg, tmp_path)
+  assert "## What this preset shows" in text and "a rod of 6 capsules" in text
+  assert "at most 30 of them" in text  # the quick tasks' travel bound
+  assert "Large tasks solved in this run: `p_mpc` 1 of 8 (extended suite)." in text
+  results["suites"]["extended"]["strategies"]["p_mpc"] = large(0.0)
+  (tmp_path / "control" / "shape_control.json").write_text(json.dumps(results))
+  assert "No strategy solved a large task in this run." in report(cfg, tmp_path)
+  assert "## What this preset shows" not in report(get_preset("paper"), tmp_path)

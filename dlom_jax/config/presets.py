@@ -15,35 +15,38 @@ def _quick() -> Config:
   # Six capsules: on XLA's CPU backend a vmapped MJX step of a chain of 8 or more runs
   # ~100x slower than of 6 (not so on the GPU), and the quick preset must batch. The
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
-  # episodes shorter, so that the whole pipeline runs in about 11 minutes on 2 cores.
+  # episodes shorter, so that the whole pipeline runs in under 8 minutes on 2 cores
+  # (make demo: two stages at a time, 192 trajectories, the transformers trained for 1,000
+  # steps and the strategies in one program, control.one_program, to save compiles).
   # PPO trains for one iteration only (5,120 environment steps, about a minute on 2
-  # cores): here it has only to show that the RL stage runs. The 40-step episodes are too
-  # short for the large tasks (the gripper's travel alone takes longer), so none is
-  # filtered. The task pools' equilibria come from the static map's continuation
+  # cores): here it has only to show that the RL stage runs. The episodes last 40 steps,
+  # so the tasks are those whose gripper travel at u_max takes at most 30 of them
+  # (tasks.max_travel_steps); a pool of 256 poses holds enough large ones among those.
+  # The task pools' equilibria come from the static map's continuation
   # (tasks.source=exact, 2 s), not from settling the simulator, which took 115 s of the
   # shape-control stage and 55 s of PPO's on 2 cores; the helper's settling (60 control
   # steps, not 100) serves the stages that still settle.
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
-      data=DataConfig(n_trajectories=256, n_steps=60, chunk_trajectories=128),
+      data=DataConfig(n_trajectories=192, n_steps=60, chunk_trajectories=96),
       transformers=TransformersConfig(
           vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
-          train=TrainConfig(steps=2_000, eval_every=500, val_samples=4_096)),
+          train=TrainConfig(steps=1_000, eval_every=500, val_samples=4_096)),
       dynamics=DynamicsConfig(
           latent=64, mlp_layers=2, transformer_depth=1, transformer_heads=4,
           transformer_mlp_dim=128, eval_horizon=20, bench_calls=50,
           train=TrainConfig(steps=1_000, batch_size=64, eval_every=500, val_samples=2_048)),
       control=ControlConfig(
           n_steps=40, success_hold_steps=10, steps_per_waypoint=10, p_mpc_horizon=40,
-          grad_steps=2, segment_steps=20,
+          grad_steps=2, segment_steps=20, one_program=True,
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
-          bench_calls=5, tasks=TasksConfig(pool=12, n_extended=10, max_travel_steps=0,
+          bench_calls=5, tasks=TasksConfig(pool=256, n_extended=10, max_travel_steps=30,
                                            source="exact")),
       ppo=PPOConfig(num_timesteps=5_120, num_envs=128, episode_length=40, unroll_length=10,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
-                    num_eval_envs=8, task_pool=4),
+                    num_eval_envs=4, task_pool=4),
       # The static map's continuation (seconds: 941 of 1024 valid in 3.9 s on 2 cores), not
       # MJX settling (7 minutes for 256 on 2 cores, most of the demo's equilibria stage).
       equilibria=EquilibriaConfig(n_equilibria=1024, chunk_equilibria=1024, settle_steps=60,

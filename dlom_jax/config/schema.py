@@ -587,6 +587,10 @@ class ControlConfig:
   # lax.scan that many steps (fewer loop iterations per solve, a longer compile).
   remat: bool = True
   unroll: int = 1
+  # experiments.shape_control runs one program per MPC horizon, so that Hybrid's short
+  # horizon does not pay for P-MPC's long one; true runs every strategy in one program over
+  # the longest, one compile instead of several (on a CPU the compiles are the larger cost).
+  one_program: bool = False
   # Control steps per call of the compiled closed loop; the run saves its state after
   # each, so a long benchmark can stop (a time limit) and resume. Must divide n_steps.
   segment_steps: int = 25

@@ -193,9 +193,11 @@ def resume_file(stem: Path, horizon: int) -> Path:
 
 def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
                    suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
-                   resume_stem: Path | None = None) -> tuple[dict, dict]:
+                   resume_stem: Path | None = None, one_program: bool = False
+                   ) -> tuple[dict, dict]:
   """:func:`run_settings` once per horizon (``steps_per_waypoint``), merged in the order of
-  ``settings``; returns (out, timing).
+  ``settings``; returns (out, timing). ``one_program``: once, over the longest horizon
+  (``control.one_program``).
 
   One program rolls every setting's model out over the longest horizon among them, so
   the 50-step Hybrid batched with the 200-step P-MPC would pay for 200 steps; a program
@@ -207,6 +209,8 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   groups: dict[int, list[int]] = {}
   for i, setting in enumerate(settings):
     groups.setdefault(setting.steps_per_waypoint, []).append(i)
+  if one_program:
+    groups = {max(groups): list(range(len(settings)))}
   outs, run_order, timing = [], [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
   for h, idx in sorted(groups.items()):
     run_order += idx
@@ -536,7 +540,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
       return {"mpc_step_ms": latency}
   elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
     latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
-  out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes")
+  out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes",
+                               cfg.control.one_program)
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                               joined.start_keypoints[None], cfg.sim, cfg.control, out["unstable"],
                               out["predicted"], out.get("wrench"))
