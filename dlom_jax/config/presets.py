@@ -18,8 +18,9 @@ def _quick() -> Config:
   # episodes shorter, so that the whole pipeline runs in under 8 minutes on 2 cores
   # (make demo: two stages at a time, 192 trajectories, the transformers trained for 1,000
   # steps and the strategies in one program, control.one_program, to save compiles).
-  # PPO trains for one iteration only (5,120 environment steps, about a minute on 2
-  # cores): here it has only to show that the RL stage runs. The episodes last 40 steps,
+  # PPO trains for one iteration only (2,560 environment steps on 20-step episodes; each
+  # batched step of the simulator costs about half a second on 2 cores, whatever the
+  # batch): here it has only to show that the RL stage runs. The episodes last 40 steps,
   # so the tasks are those whose gripper travel at u_max takes at most 30 of them
   # (tasks.max_travel_steps); a pool of 256 poses holds enough large ones among those.
   # The task pools' equilibria come from the static map's continuation
@@ -44,7 +45,7 @@ def _quick() -> Config:
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
           bench_calls=5, tasks=TasksConfig(pool=256, n_extended=10, max_travel_steps=30,
                                            source="exact")),
-      ppo=PPOConfig(num_timesteps=5_120, num_envs=128, episode_length=40, unroll_length=10,
+      ppo=PPOConfig(num_timesteps=2_560, num_envs=128, episode_length=20, unroll_length=5,
                     batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
                     num_eval_envs=4, task_pool=4),
       # The static map's continuation (seconds: 941 of 1024 valid in 3.9 s on 2 cores), not
