@@ -24,6 +24,8 @@ import concurrent.futures
 import importlib.util
 import json
 import multiprocessing
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -106,8 +108,6 @@ def _stage_process(stage: str, cfg: config_lib.Config, workdir: Path, cache_dir:
                    argv: list[str]) -> tuple[str | None, float]:
   """A stage in a process of its own (``jobs`` > 1): (its note, its wall time in s).
   ``argv``: the command line of the run, which the stage's provenance records."""
-  import os
-  import sys
   sys.argv, sys.orig_argv = argv[1:], argv
   # Two processes on one GPU must not each take most of its memory up front.
   os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -184,7 +184,6 @@ def _run_parallel(todo: list[str], jobs: int, cfg: config_lib.Config, workdir: P
   """The stages of ``todo``, each in a fresh process once its dependencies among them are
   done, at most ``jobs`` at once. After a failure no stage starts; those running finish."""
   import jax
-  import sys
   cache_dir = jax.config.jax_compilation_cache_dir
   argv = list(getattr(sys, "orig_argv", sys.argv))
   waiting, running, error = list(todo), {}, None
