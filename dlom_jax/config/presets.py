@@ -17,7 +17,9 @@ def _quick() -> Config:
   # dynamics models are narrower than the paper's (64 wide, one attention layer) and the
   # episodes shorter, so that the whole pipeline runs in under 8 minutes on 2 cores
   # (make demo: two stages at a time, 192 trajectories, the transformers trained for 1,000
-  # steps and the strategies in one program, control.one_program, to save compiles).
+  # steps and the strategies in one program, control.one_program, to save compiles). The
+  # 192 trajectories are one chunk: on 2 cores a batched step of 192 rods costs 1.3 times
+  # one of 96 (1.34 s and 1.0 s), so two chunks of 96 took half as long again.
   # PPO trains for one iteration only (2,560 environment steps on 20-step episodes; each
   # batched step of the simulator costs about half a second on 2 cores, whatever the
   # batch): here it has only to show that the RL stage runs. The episodes last 40 steps,
@@ -30,7 +32,7 @@ def _quick() -> Config:
   return Config(
       name="quick",
       sim=SimConfig(n_capsules=6, n_keypoints=7, equilibrium_settle_steps=60),
-      data=DataConfig(n_trajectories=192, n_steps=60, chunk_trajectories=96),
+      data=DataConfig(n_trajectories=192, n_steps=60, chunk_trajectories=192),
       transformers=TransformersConfig(
           vit_depth=2, dit_depth=2, dit_steps=50, bench_calls=100, bench_budget_s=5.0,
           train=TrainConfig(steps=1_000, eval_every=500, val_samples=4_096)),
