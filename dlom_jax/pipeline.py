@@ -1,13 +1,13 @@
 """The whole pipeline, stage by stage, resumable, with a generated report.
 
-Stages, in order: ``collect`` (the dataset), ``transformers`` (P2FT, F2PT and the
-alternatives), ``equilibria`` (the equilibrium dataset), ``statics`` (P2FT and F2PT trained
-on it), ``dynamics`` (the five dynamics models), ``prediction`` (their multi-step errors),
-``tasks`` (the task suites, ``control/tasks.npz``), ``shape_control`` (the strategies on
-them), ``sweep`` (the MPC grid), ``ppo`` (the RL baseline; skipped with a message without
-the ``rl`` extra) and ``report``. :func:`reproduce` runs each under its work directory and
-records it in ``stages.json`` once done, with its wall time. A stage that fails stops the
-run with its error, and the same call resumes: finished stages are skipped, and the
+Stages, in order: ``collect`` (the dataset), ``dynamics`` (the five dynamics models),
+``transformers`` (P2FT, F2PT and the alternatives), ``equilibria`` (the equilibrium
+dataset), ``statics`` (P2FT and F2PT trained on it), ``prediction`` (the dynamics models'
+multi-step errors), ``tasks`` (the task suites, ``control/tasks.npz``), ``shape_control``
+(the strategies on them), ``sweep`` (the MPC grid), ``ppo`` (the RL baseline; skipped with
+a message without the ``rl`` extra) and ``report``. :func:`reproduce` runs each under its
+work directory and records it in ``stages.json`` once done, with its wall time. A stage
+that fails stops the run with its error, and the same call resumes: finished stages are skipped, and the
 unfinished one picks up from its own checkpoints (dataset chunks, training checkpoints,
 closed-loop segments). The report (:func:`dlom_jax.report.report`) sets every result
 beside the paper's. ``python -m experiments.reproduce`` is its command line.
@@ -34,7 +34,10 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.report import report
 from dlom_jax.utils import atomic_write_text, utc_now
 
-STAGES = ("collect", "transformers", "equilibria", "statics", "dynamics", "prediction",
+# With jobs > 1 the stages that may start do so in this order: the dynamics models come
+# before the transformers because they head the run's longest path (collect, dynamics,
+# shape_control).
+STAGES = ("collect", "dynamics", "transformers", "equilibria", "statics", "prediction",
           "tasks", "shape_control", "sweep", "ppo", "report")
 # The stages whose outputs each stage reads; a stage waits only for those of them that the
 # run was asked for.

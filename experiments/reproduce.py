@@ -1,10 +1,10 @@
 """The whole pipeline, stage by stage, resumable, with a generated report.
 
     python -m experiments.reproduce --preset paper|quick|test [--workdir DIR]
-        [--stages collect,transformers,...] [--jobs N] [any --section.field=value]
+        [--stages collect,dynamics,...] [--jobs N] [any --section.field=value]
     python -m experiments.reproduce --preset paper --workdir results --stages report
 
-Stages, in order: collect, transformers, equilibria, statics, dynamics, prediction,
+Stages, in order: collect, dynamics, transformers, equilibria, statics, prediction,
 tasks, shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
 ``DIR/stages.json`` once done; after a failure or a time limit the same command resumes.
 ``DIR/REPORT.md`` sets every result beside the paper's. The second form draws the report

@@ -147,7 +147,8 @@ def test_parallel_stages_wait_for_what_they_read():
   # The RL baseline needs only the tasks: it runs beside the data collection.
   assert pipeline.ready_stages(waiting, ["collect"]) == ["ppo"]
   waiting.remove("ppo")
-  assert pipeline.ready_stages(waiting, []) == ["transformers", "dynamics"]
+  # The dynamics models, which head the longest path, start first.
+  assert pipeline.ready_stages(waiting, []) == ["dynamics", "transformers"]
   assert pipeline.ready_stages(["statics", "prediction", "shape_control", "sweep", "report"],
                                ["transformers"]) == ["prediction"]
   # Stages the run was not asked for are not waited for.
