@@ -7,9 +7,9 @@ multi-step errors), ``tasks`` (the task suites, ``control/tasks.npz``), ``shape_
 (the strategies on them), ``sweep`` (the MPC grid), ``ppo`` (the RL baseline; skipped with
 a message without the ``rl`` extra) and ``report``. :func:`reproduce` runs each under its
 work directory and records it in ``stages.json`` once done, with its wall time. A stage
-that fails stops the run with its error, and the same call resumes: finished stages are skipped, and the
-unfinished one picks up from its own checkpoints (dataset chunks, training checkpoints,
-closed-loop segments). The report (:func:`dlom_jax.report.report`) sets every result
+that fails stops the run with its error, and the same call resumes: finished stages are
+skipped, and the unfinished one picks up from its own checkpoints (dataset chunks,
+training checkpoints, closed-loop segments). The report (:func:`dlom_jax.report.report`) sets every result
 beside the paper's. ``python -m experiments.reproduce`` is its command line.
 
 With ``jobs`` > 1 the stages run in that many processes at once, each starting as soon as
