@@ -790,12 +790,19 @@ class BenchConfig:
   # the steady state.
   scaling_sweep_segments: int = 3
   scaling_train_steps: int = 500  # training: steps of the warm-up chunk and of the timed one
+  # experiments.bench_perf: the closed loop runs this many segments of
+  # control.segment_steps per form, the first with the compile; and whether it times the
+  # preset's dataset collected cold.
+  perf_segments: int = 3
+  perf_dataset: bool = True
 
   def validate(self) -> None:
     for name in ("scaling_data_factor", "scaling_task_factor", "scaling_train_steps"):
       _check(getattr(self, name) >= 1, f"bench.{name}", getattr(self, name), "must be positive")
     _check(self.scaling_sweep_segments >= 0, "bench.scaling_sweep_segments",
            self.scaling_sweep_segments, "must be non-negative")
+    _check(self.perf_segments >= 2, "bench.perf_segments", self.perf_segments,
+           "need 2 or more: the first holds the compile")
 
 
 @dataclasses.dataclass(frozen=True)

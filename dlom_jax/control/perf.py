@@ -1,0 +1,166 @@
+"""Where users wait, timed in one run: the closed loop's control step, the compile of its
+programs and the paper dataset's cold collection, each in a ``before`` and an ``after``
+form (``perf.json``, ``perf.md``). ``python -m experiments.bench_perf`` is its command line.
+
+``before`` is the form in which Table I's episodes ran when this bench was written: the
+MPC's rollout rematerialised and not unrolled (``control.remat=true``,
+``control.unroll=1``). ``after`` is the form the run's config names (``control.remat``,
+``control.unroll``) for the batched program; one task's episode keeps its activations
+(``remat=False``), which fit at batch 1. Where both forms are the same program, the
+figure is measured once and ``same_program`` says so. Nothing here enables the persistent
+compile cache, so every compile is cold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import statistics
+import tempfile
+from pathlib import Path
+
+from dlom_jax import config as config_lib
+from dlom_jax.control import tasks as tasks_lib
+from dlom_jax.control.benchmark import run_settings
+from dlom_jax.control.strategies import Models, strategy_setting
+from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import atomic_write_text, provenance, write_json
+
+KEYS = ("closed_loop_ms_per_step_one_task", "closed_loop_s_per_step_table1_hybrid",
+        "mjx_compile_s_max", "paper_dataset_cold_s", "demo_cpu_s", "device")
+
+DEFINITIONS = {
+    "closed_loop_ms_per_step_one_task":
+        "one task's episode (the first task of the suites, the hybrid strategy): median wall "
+        "ms of one control step, the MPC's solve and the simulator's step, over the segments "
+        "after the first (which holds the compile), inside the episodes' own program",
+    "closed_loop_s_per_step_table1_hybrid":
+        "Table I's Hybrid program over every task of the suites at once: median wall s of "
+        "one batched control step, over the segments after the first",
+    "mjx_compile_s_max":
+        "the longest compile among this run's MJX programs (the closed-loop programs and the "
+        "collection's chunk program): its first call's wall time less a steady call's, with "
+        "no persistent compile cache",
+    "paper_dataset_cold_s":
+        "the preset's dataset (data.n_trajectories x data.n_steps) collected into an empty "
+        "directory: wall s from the call to the last chunk on disk, compile included, with "
+        "no persistent compile cache",
+    "demo_cpu_s":
+        "make demo on 2 CPU cores from a fresh clone (install excluded), from the span of its "
+        "stage record (stages.json) named by --demo-before / --demo-after; null when none is "
+        "named (a GPU run cannot time it)",
+}
+
+BEFORE = (True, 1)  # (remat, unroll) of the episodes when this bench was written
+
+
+def _segment_figures(timing: dict) -> tuple[float, float]:
+  """(steady s per segment, compile s) from run_settings' timing of one fresh run."""
+  (segments,) = timing["segment_s"]
+  if len(segments) < 2:
+    raise ValueError(f"the closed loop ran {len(segments)} segment(s): need 2 or more to "
+                     "tell the compile from a steady step (bench.perf_segments)")
+  steady = statistics.median(segments[1:])
+  return steady, segments[0] - steady
+
+
+def closed_loop_cost(env: DLOEnv, models: Models, suite: tasks_lib.TaskSuite,
+                     cfg: config_lib.Config, remat: bool, unroll: int) -> dict:
+  """One fresh run of the hybrid strategy's episodes over ``suite`` in the given rollout
+  form, ``bench.perf_segments`` segments of ``control.segment_steps``: s per control step
+  (steady) and the program's compile s."""
+  seg = cfg.control.segment_steps
+  cc = dataclasses.replace(cfg.control, remat=remat, unroll=unroll,
+                           n_steps=seg * cfg.bench.perf_segments)
+  setting = strategy_setting("hybrid", cc)
+  _, timing = run_settings(env, models, [setting], suite, dataclasses.replace(cfg, control=cc))
+  steady, compile_s = _segment_figures(timing)
+  return {"s_per_control_step": steady / seg, "compile_s": compile_s, "tasks": len(suite),
+          "remat": remat, "unroll": unroll, "segment_s": timing["segment_s"][0]}
+
+
+def paper_dataset_cold(cfg: config_lib.Config) -> dict:
+  """The preset's dataset collected into a fresh temporary directory (then deleted)."""
+  from dlom_jax.data.collect import collect
+  with tempfile.TemporaryDirectory() as tmp:
+    stats = collect(cfg, Path(tmp) / "dataset", progress=False)
+  return {"total_s": stats.total_s, "compile_s": stats.compile_s,
+          "trajectories": cfg.data.n_trajectories, "steps": cfg.data.n_steps}
+
+
+def demo_seconds(record: str | Path) -> float:
+  """The wall span of a run's stage record: its last stage's end less the earliest start."""
+  done = json.loads(Path(record).read_text()).get("done")
+  if not done:
+    raise ValueError(f"{record}: not a stage record with finished stages (stages.json)")
+  if any("wall_s" not in v for v in done.values()):
+    raise ValueError(f"{record}: a stage lacks its wall_s (recorded before it was kept)")
+  ends = {k: datetime.datetime.fromisoformat(v["at"]).timestamp() for k, v in done.items()}
+  return max(ends.values()) - min(ends[k] - v["wall_s"] for k, v in done.items())
+
+
+def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.TaskSuite],
+         workdir: str | Path, demo_before: str | None = None,
+         demo_after: str | None = None) -> dict:
+  """Runs every measurement; writes ``perf.json`` (rewritten after each, so a cut-off run
+  keeps what it measured) and ``perf.md``; returns the summary."""
+  workdir = Path(workdir)
+  env = DLOEnv(cfg.sim)
+  joined = tasks_lib.join_suites(suites)
+  after = (cfg.control.remat, cfg.control.unroll)
+  out = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
+         "forms": {"before": {"remat": BEFORE[0], "unroll": BEFORE[1]},
+                   "after": {"remat": after[0], "unroll": after[1],
+                             "one_task": {"remat": False, "unroll": after[1]}}},
+         "runs": {}, "before": {}, "after": {}}
+  save = lambda: write_json(workdir / "perf.json", out)
+  runs = out["runs"]
+  one = joined.take([0])
+  runs["one_task_before"] = closed_loop_cost(env, models, one, cfg, *BEFORE)
+  save()
+  runs["one_task_after"] = closed_loop_cost(env, models, one, cfg, False, after[1])
+  save()
+  runs["table1_before"] = closed_loop_cost(env, models, joined, cfg, *BEFORE)
+  save()
+  if after != BEFORE:
+    runs["table1_after"] = closed_loop_cost(env, models, joined, cfg, *after)
+  save()
+  if cfg.bench.perf_dataset:
+    runs["dataset"] = paper_dataset_cold(cfg)
+  save()
+  table_after = runs.get("table1_after", runs["table1_before"])
+  for form, one_run, table in (("before", runs["one_task_before"], runs["table1_before"]),
+                               ("after", runs["one_task_after"], table_after)):
+    compiles = [one_run["compile_s"], table["compile_s"]]
+    if "dataset" in runs:
+      compiles.append(runs["dataset"]["compile_s"])
+    record = demo_before if form == "before" else demo_after
+    out[form] = {
+        "closed_loop_ms_per_step_one_task": 1e3 * one_run["s_per_control_step"],
+        "closed_loop_s_per_step_table1_hybrid": table["s_per_control_step"],
+        "mjx_compile_s_max": max(compiles),
+        "paper_dataset_cold_s": runs["dataset"]["total_s"] if "dataset" in runs else None,
+        "demo_cpu_s": demo_seconds(record) if record else None,
+        "device": ", ".join(out["provenance"]["device"]["devices"])}
+  out["same_program"] = {"closed_loop_s_per_step_table1_hybrid": after == BEFORE,
+                         "paper_dataset_cold_s": True}
+  save()
+  atomic_write_text(workdir / "perf.md", perf_table(out))
+  return out
+
+
+def perf_table(out: dict) -> str:
+  """``perf.md``: one row per figure, before, after and their ratio."""
+  lines = [f"# Where users wait (`{out['preset']}` preset)", "",
+           f"`{out['provenance']['command']}` · commit `{out['provenance']['commit'][:7]}` · "
+           f"{out['provenance']['device'].get('backend', '')} · {out['provenance']['date']}", "",
+           "| figure | before | after | after / before |", "| --- | --- | --- | --- |"]
+  for key in KEYS[:-1]:
+    b, a = out["before"].get(key), out["after"].get(key)
+    ratio = f"{a / b:.2f}" if a is not None and b else "–"
+    same = " (one program)" if out.get("same_program", {}).get(key) else ""
+    fmt = lambda v: "–" if v is None else f"{v:.3g}"
+    lines.append(f"| `{key}`{same} | {fmt(b)} | {fmt(a)} | {ratio} |")
+  lines += ["", "Definitions:", ""] + [f"- `{k}`: {v}" for k, v in out["definitions"].items()]
+  return "\n".join(lines) + "\n"

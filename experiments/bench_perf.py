@@ -1,0 +1,49 @@
+"""Where users wait: the closed loop's control step for one task and for Table I's Hybrid
+batch, the MPC programs' compile and the dataset's cold collection, before and after.
+
+    python -m experiments.bench_perf --preset paper --tasks results/tasks_paper.npz
+        [--workdir results] [--demo-before STAGES_JSON] [--demo-after STAGES_JSON]
+        [--control.unroll=4] ...
+
+Writes ``DIR/perf.json`` (``before``, ``after``, ``runs``, ``definitions``) and
+``DIR/perf.md`` (:func:`dlom_jax.control.perf.perf`). Run it alone on the device: its
+figures are wall times. It enables no persistent compile cache, so compiles are cold.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dlom_jax import cli
+from dlom_jax.control.benchmark import load_study_inputs
+from dlom_jax.control.perf import perf
+from dlom_jax.utils import mjx_xla_flags
+
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+  cli.model_flags(parser, static=False)
+  cli.tasks_flag(parser)
+  for when in ("before", "after"):
+    parser.add_argument(f"--demo-{when}", default=None,
+                        help=f"stage record (stages.json) of a make demo run {when} the change")
+
+
+def main(argv=None) -> None:
+  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.tasks is None:
+    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  mjx_xla_flags()
+  workdir = Path(args.workdir or f"runs/bench_perf_{cfg.name}")
+  cli.write_config(cfg, workdir)
+  models, suites, _ = load_study_inputs(cfg, args.tasks, cfg.control.suites, large_only=False,
+                                        needs_static=False, transformers_dir=args.transformers,
+                                        dynamics_dir=args.dynamics)
+  out = perf(cfg, models, suites, workdir, args.demo_before, args.demo_after)
+  for form in ("before", "after"):
+    print(form, {k: v for k, v in out[form].items() if k != "device"})
+  print(f"wrote {workdir / 'perf.json'} and {workdir / 'perf.md'}")
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,100 @@
+"""The speed bench's figures: each form timed by its own closed-loop run, the compile told
+from the steady steps, the demo's time from its stage record (no compile: the closed loop
+and the collection are stood in for)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dlom_jax.control import perf
+from dlom_jax.control.tasks import TaskSuite
+
+COMPILE_S, DATASET = 7.0, {"total_s": 50.0, "compile_s": 30.0, "trajectories": 1, "steps": 1}
+
+
+def _suite(name: str, n: int) -> TaskSuite:
+  z = lambda *shape: np.zeros((n,) + shape, np.float32)
+  return TaskSuite(name, z(6), z(6), z(3), z(5, 2), z(3), z(5, 2), z(3), z(3),
+                   np.ones(n, bool), z())
+
+
+@pytest.fixture
+def runs(monkeypatch):
+  """Stands in for the closed loop: a step costs 1 ms per task, twice that rematerialised,
+  less with each unroll; the first segment adds the compile."""
+  calls = []
+
+  def run_settings(env, models, settings, suite, cfg, resume=None, devices=None):
+    cc = cfg.control
+    calls.append({"tasks": len(suite), "remat": cc.remat, "unroll": cc.unroll,
+                  "n_steps": cc.n_steps, "strategy": settings[0].label})
+    step = 1e-3 * len(suite) * (2 if cc.remat else 1) / cc.unroll
+    n_seg = cc.n_steps // cc.segment_steps
+    seg = step * cc.segment_steps
+    return {}, {"segment_s": [[COMPILE_S + seg] + [seg] * (n_seg - 1)]}
+
+  monkeypatch.setattr(perf, "run_settings", run_settings)
+  monkeypatch.setattr(perf, "paper_dataset_cold", lambda cfg: dict(DATASET))
+  return calls
+
+
+def _record(path, stages):
+  path.write_text(json.dumps({"config": {}, "done": stages}))
+  return path
+
+
+def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
+    runs, test_cfg, tmp_path):
+  cfg = dataclasses.replace(test_cfg, control=dataclasses.replace(test_cfg.control, unroll=2))
+  suites = {"paper": _suite("paper", 3), "extended": _suite("extended", 4)}
+  before = _record(tmp_path / "before.json", {
+      "a": {"at": "2026-12-15T10:00:10+00:00", "wall_s": 10.0},
+      "b": {"at": "2026-12-15T10:05:00+00:00", "wall_s": 200.0}})
+  after = _record(tmp_path / "after.json", {
+      "a": {"at": "2026-12-15T11:00:30+00:00", "wall_s": 30.0}})
+  out = perf.perf(cfg, None, suites, tmp_path, str(before), str(after))
+  steps = cfg.control.segment_steps * cfg.bench.perf_segments
+  # One task before (rematerialised, not unrolled) and after (activations kept, the config's
+  # unroll); the batch of all 7 tasks in both forms, which differ here.
+  assert runs == [
+      {"tasks": 1, "remat": True, "unroll": 1, "n_steps": steps, "strategy": "hybrid"},
+      {"tasks": 1, "remat": False, "unroll": 2, "n_steps": steps, "strategy": "hybrid"},
+      {"tasks": 7, "remat": True, "unroll": 1, "n_steps": steps, "strategy": "hybrid"},
+      {"tasks": 7, "remat": True, "unroll": 2, "n_steps": steps, "strategy": "hybrid"}]
+  b, a = out["before"], out["after"]
+  assert b["closed_loop_ms_per_step_one_task"] == pytest.approx(2.0)
+  assert a["closed_loop_ms_per_step_one_task"] == pytest.approx(0.5)
+  assert b["closed_loop_s_per_step_table1_hybrid"] == pytest.approx(0.014)
+  assert a["closed_loop_s_per_step_table1_hybrid"] == pytest.approx(0.007)
+  assert out["runs"]["one_task_before"]["compile_s"] == pytest.approx(COMPILE_S)
+  assert b["mjx_compile_s_max"] == a["mjx_compile_s_max"] == DATASET["compile_s"]
+  assert b["paper_dataset_cold_s"] == a["paper_dataset_cold_s"] == DATASET["total_s"]
+  # The span of each record: from the earliest start (10:00:00) to the last end.
+  assert b["demo_cpu_s"] == pytest.approx(300.0) and a["demo_cpu_s"] == pytest.approx(30.0)
+  assert not out["same_program"]["closed_loop_s_per_step_table1_hybrid"]
+  saved = json.loads((tmp_path / "perf.json").read_text())
+  assert set(saved["before"]) == set(saved["after"]) == set(perf.KEYS)
+  table = (tmp_path / "perf.md").read_text()
+  assert "| `closed_loop_ms_per_step_one_task` | 2 | 0.5 | 0.25 |" in table
+  assert "| `demo_cpu_s` | 300 | 30 | 0.10 |" in table
+
+
+def test_a_batch_form_unchanged_is_timed_once_and_said_so(runs, test_cfg, tmp_path):
+  out = perf.perf(test_cfg, None, {"paper": _suite("paper", 2)}, tmp_path)
+  assert [r["tasks"] for r in runs] == [1, 1, 2]
+  assert out["same_program"]["closed_loop_s_per_step_table1_hybrid"]
+  assert (out["before"]["closed_loop_s_per_step_table1_hybrid"]
+          == out["after"]["closed_loop_s_per_step_table1_hybrid"])
+  assert out["before"]["demo_cpu_s"] is None
+  assert "| `closed_loop_s_per_step_table1_hybrid` (one program) |" in (
+      tmp_path / "perf.md").read_text()
+
+
+def test_a_stage_record_without_wall_times_or_too_few_segments_is_refused(tmp_path):
+  old = _record(tmp_path / "old.json", {"a": {"at": "2026-12-15T10:00:10+00:00"}})
+  with pytest.raises(ValueError, match="old.json: a stage lacks its wall_s"):
+    perf.demo_seconds(old)
+  with pytest.raises(ValueError, match="ran 1 segment"):
+    perf._segment_figures({"segment_s": [[3.0]]})
