@@ -170,11 +170,14 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> None:
-  """Saves a matplotlib figure as PNG atomically and closes it."""
+  """Saves a matplotlib figure as PNG atomically and closes it. The PNG's ``Description``
+  text holds the :func:`provenance` (JSON) of the run that drew it, so a figure copied
+  away from its results still names its command, commit, device and date."""
   import matplotlib.pyplot as plt
 
+  meta = {"Software": "dlom_jax", "Description": json.dumps(provenance(), default=str)}
   with atomic_file(path, "wb") as f:
-    fig.savefig(f, format="png", dpi=dpi)
+    fig.savefig(f, format="png", dpi=dpi, metadata=meta)
   plt.close(fig)
 
 

@@ -29,3 +29,21 @@ def test_a_mistyped_flag_of_an_experiment_is_an_error_that_names_it():
                         "--bench-onyl"], cwd=ROOT, capture_output=True, text=True, timeout=300)
   assert out.returncode == 2
   assert "unrecognized flag '--bench-onyl'" in out.stderr and "--bench-only" in out.stderr
+
+
+def test_a_saved_figure_names_the_run_that_drew_it(tmp_path, monkeypatch):
+  import json
+
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  from PIL import Image
+
+  from dlom_jax.utils import save_figure
+  monkeypatch.setenv("DLOM_JAX_COMMIT", "abc1234")
+  fig, ax = plt.subplots()
+  ax.plot([0, 1])
+  save_figure(fig, tmp_path / "f.png")
+  meta = json.loads(Image.open(tmp_path / "f.png").text["Description"])
+  assert meta["commit"] == "abc1234" and meta["command"].startswith("python")
+  assert "backend" in meta["device"] and meta["date"]
