@@ -157,7 +157,9 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
 
   def finish(stage: str, note: str | None, wall: float) -> None:
     record.pop("failed", None)
-    record["done"][stage] = {"at": utc_now(), "wall_s": round(wall, 1),
+    # jobs: how many stages could run at once, so a report can say whose times were
+    # taken beside another stage's work.
+    record["done"][stage] = {"at": utc_now(), "wall_s": round(wall, 1), "jobs": jobs,
                              **({"note": note} if note else {})}
     atomic_write_text(record_path, json.dumps(record, indent=2) + "\n")
     print(f"[{stage}] {note}" if note else f"[{stage}] done in {wall:.0f} s", flush=True)

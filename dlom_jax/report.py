@@ -231,6 +231,20 @@ def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
   return lines
 
 
+def _beside_lines(workdir: Path) -> list[str]:
+  """Which stages ran while others could (``reproduce --jobs``): their timings, the
+  latency bench's included, were taken on shared cores."""
+  record = workdir / "stages.json"
+  done = json.loads(record.read_text()).get("done", {}) if record.exists() else {}
+  shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1}
+  if not shared:
+    return []
+  return [f"Stages run up to {max(shared.values())} at a time (`--jobs`): "
+          f"{', '.join(shared)}. Their timings in this report, the MPC latency's included, "
+          "were taken while another stage may have shared the cores; time a stage alone "
+          "(`--jobs 1`) to compare it.", ""]
+
+
 def report(cfg: config_lib.Config, workdir: Path) -> str:
   """REPORT.md: every result of the run beside the paper's, with provenance."""
   lines = [f"# Reproduction report: preset `{cfg.name}`", "",
@@ -239,7 +253,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
                if (workdir / "config.json").exists() else
                "The results come from separate runs; each section names its command, commit, "
                "device and date, and each run's config is in its JSON."), ""]
-  lines += _scope_lines(cfg, workdir)
+  lines += _scope_lines(cfg, workdir) + _beside_lines(workdir)
   col, _ = _load(workdir, ".", f"collect_{cfg.name}.json")
   if col:
     d, t = col["dataset"], col["timing_s"]

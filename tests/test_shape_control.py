@@ -167,7 +167,7 @@ def test_parallel_stages_run_in_processes_and_a_failure_stops_the_rest(tmp_path)
     pipeline.reproduce(cfg, tmp_path, ("equilibria", "prediction", "report"), jobs=2)
   record = json.loads((tmp_path / "stages.json").read_text())
   assert record["failed"]["stage"] == "prediction" and list(record["done"]) == ["equilibria"]
-  assert record["done"]["equilibria"]["wall_s"] > 0
+  assert record["done"]["equilibria"]["wall_s"] > 0 and record["done"]["equilibria"]["jobs"] == 2
   written = json.loads((tmp_path / "equilibria" / "equilibria_test.json").read_text())
   assert written["provenance"]["command"] == provenance()["command"]  # not the worker's
   assert not (tmp_path / "REPORT.md").exists()
@@ -344,3 +344,17 @@ def test_a_small_presets_report_says_what_it_shows_and_what_it_solved(tmp_path):
   (tmp_path / "control" / "shape_control.json").write_text(json.dumps(results))
   assert "No strategy solved a large task in this run." in report(cfg, tmp_path)
   assert "## What this preset shows" not in report(get_preset("paper"), tmp_path)
+
+
+def test_the_report_says_which_stages_ran_beside_others(tmp_path):
+  from dlom_jax.report import _beside_lines
+  assert _beside_lines(tmp_path) == []  # no stage record
+  done = {"collect": {"at": "t", "wall_s": 1.0, "jobs": 2},
+          "tasks": {"at": "t", "wall_s": 1.0, "jobs": 1},
+          "dynamics": {"at": "t", "wall_s": 1.0}}  # recorded before jobs was kept
+  (tmp_path / "stages.json").write_text(json.dumps({"config": {}, "done": done}))
+  text = "\n".join(_beside_lines(tmp_path))
+  assert "Stages run up to 2 at a time (`--jobs`): collect." in text
+  done["collect"]["jobs"] = 1
+  (tmp_path / "stages.json").write_text(json.dumps({"config": {}, "done": done}))
+  assert _beside_lines(tmp_path) == []
