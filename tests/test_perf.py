@@ -4,12 +4,15 @@ and the collection are stood in for)."""
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dlom_jax.control import perf
 from dlom_jax.control.tasks import TaskSuite
+
+PRETRAINED = Path(__file__).resolve().parent.parent / "pretrained" / "test" / "dynamics"
 
 COMPILE_S, DATASET = 7.0, {"total_s": 50.0, "compile_s": 30.0, "trajectories": 1, "steps": 1}
 
@@ -37,6 +40,8 @@ def runs(monkeypatch):
 
   monkeypatch.setattr(perf, "run_settings", run_settings)
   monkeypatch.setattr(perf, "paper_dataset_cold", lambda cfg: dict(DATASET))
+  monkeypatch.setattr(perf, "solve_flops", lambda models, suite, horizon, steps: {
+      "flops": 1e6 * horizon * steps})
   return calls
 
 
@@ -74,6 +79,12 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   # The span of each record: from the earliest start (10:00:00) to the last end.
   assert b["demo_cpu_s"] == pytest.approx(300.0) and a["demo_cpu_s"] == pytest.approx(30.0)
   assert not out["same_program"]["closed_loop_s_per_step_table1_hybrid"]
+  # The solve's FLOPs over each form's one-task step (on a CPU, no datasheet peak).
+  f = out["runs"]["solve_flops"]
+  expected = 1e6 * cfg.control.steps_per_waypoint * cfg.control.grad_steps
+  assert f["achieved_flop_per_s_before"] == pytest.approx(expected / 2e-3)
+  assert f["achieved_flop_per_s_after"] == pytest.approx(expected / 0.5e-3)
+  assert f["peak_flop_per_s"] is None
   saved = json.loads((tmp_path / "perf.json").read_text())
   assert set(saved["before"]) == set(saved["after"]) == set(perf.KEYS)
   table = (tmp_path / "perf.md").read_text()
@@ -98,3 +109,22 @@ def test_a_stage_record_without_wall_times_or_too_few_segments_is_refused(tmp_pa
     perf.demo_seconds(old)
   with pytest.raises(ValueError, match="ran 1 segment"):
     perf._segment_figures({"segment_s": [[3.0]]})
+
+
+def test_the_solves_flop_count_is_the_unrolled_rollouts(test_cfg):
+  """The count at a horizon, extrapolated from 1 and 2 steps, is XLA's count of the whole
+  unrolled rollout's gradient; it grows with the horizon and the gradient steps."""
+  from dlom_jax.control import Models
+  from dlom_jax.models import dynamics
+  model, params = dynamics.load_model(PRETRAINED / "ea_pe_gat")
+  models = Models(model, params, None, None, None, None)
+  k = test_cfg.sim.n_keypoints
+  suite = _suite("paper", 1)
+  suite = dataclasses.replace(suite, start_keypoints=np.stack(
+      [np.linspace(0, 0.3, k), np.zeros(k)], -1)[None].astype(np.float32),
+      target_keypoints=np.zeros((1, k, 2), np.float32))
+  got = perf.solve_flops(models, suite, 4, 2)
+  direct = perf.gradient_flops(models, suite, 4)
+  assert got["per_extra_step"] > 0
+  assert got["per_gradient"] == pytest.approx(direct, rel=0.02)
+  assert got["flops"] == pytest.approx(2 * direct, rel=0.02)

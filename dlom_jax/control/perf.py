@@ -20,6 +20,9 @@ import statistics
 import tempfile
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+
 from dlom_jax import config as config_lib
 from dlom_jax.control import tasks as tasks_lib
 from dlom_jax.control.benchmark import run_settings
@@ -39,13 +42,20 @@ DEFINITIONS = {
         "Table I's Hybrid program over every task of the suites at once: median wall s of "
         "one batched control step, over the segments after the first",
     "mjx_compile_s_max":
-        "the longest compile among this run's MJX programs (the closed-loop programs and the "
-        "collection's chunk program): its first call's wall time less a steady call's, with "
-        "no persistent compile cache",
+        "the longest compile among this run's MJX programs, with no persistent compile "
+        "cache: for a closed-loop program its first segment's wall time less a steady "
+        "segment's, for the collection's chunk program its own compile time",
     "paper_dataset_cold_s":
         "the preset's dataset (data.n_trajectories x data.n_steps) collected into an empty "
         "directory: wall s from the call to the last chunk on disk, compile included, with "
         "no persistent compile cache",
+    "solve_flops":
+        "one control step's solve at the hybrid strategy's horizon and gradient steps: XLA's "
+        "FLOP count of one gradient of the cost through the rollout, activations kept "
+        "(1 step, plus horizon - 1 times the count at 2 steps less that at 1), times the "
+        "gradient steps; achieved_flop_per_s_<form> divides it by that form's one-task "
+        "control step (solve plus simulator step, so a lower bound on the solve's rate), "
+        "fraction_of_peak_<form> by the card's datasheet peaks (PEAK_FLOP_PER_S)",
     "demo_cpu_s":
         "make demo on 2 CPU cores from a fresh clone (install excluded), from the span of its "
         "stage record (stages.json) named by --demo-before / --demo-after; null when none is "
@@ -78,6 +88,43 @@ def closed_loop_cost(env: DLOEnv, models: Models, suite: tasks_lib.TaskSuite,
   steady, compile_s = _segment_figures(timing)
   return {"s_per_control_step": steady / seg, "compile_s": compile_s, "tasks": len(suite),
           "remat": remat, "unroll": unroll, "segment_s": timing["segment_s"][0]}
+
+
+# Vendor datasheet peaks of the cards lent here (dense, no sparsity), FLOP/s: FP32 on the
+# CUDA cores and TF32 on the tensor cores, which XLA uses for float32 matmuls at JAX's
+# default precision.
+PEAK_FLOP_PER_S = {"NVIDIA H100 80GB HBM3": {"fp32": 67e12, "tf32_tensor": 494.7e12},
+                   "NVIDIA H200": {"fp32": 67e12, "tf32_tensor": 494.7e12}}
+
+
+def gradient_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int) -> float:
+  """XLA's count of the FLOPs of one gradient of the MPC's cost, |X̂_T - X^d|², through a
+  rollout of ``horizon`` steps with its activations kept, for the suite's first task.
+  The rollout is unrolled, as XLA's count of a loop is its body's once."""
+  from dlom_jax.control.benchmark import solve_inputs
+  from dlom_jax.control.mpc import shape_error
+  model = dataclasses.replace(models.dynamics, unroll=horizon)
+  history, past, pose, target = (x[0] for x in solve_inputs(suite, 1, model.history))
+
+  def cost(actions):
+    return shape_error(model, models.dynamics_params, history, past, pose, actions, target,
+                       jnp.asarray(horizon), remat=False)
+
+  compiled = jax.jit(jax.grad(cost)).lower(jnp.zeros((horizon, 3))).compile()
+  analysis = compiled.cost_analysis()
+  analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+  return float(analysis["flops"])
+
+
+def solve_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int,
+                grad_steps: int) -> dict:
+  """The FLOPs of one control step's solve: ``grad_steps`` gradients over ``horizon``
+  steps, each the count at 1 step plus ``horizon - 1`` times the cost of one more step
+  (the counts at 2 and 1 steps apart), so no long rollout is compiled unrolled."""
+  one, two = gradient_flops(models, suite, 1), gradient_flops(models, suite, 2)
+  per_gradient = one + (horizon - 1) * (two - one)
+  return {"flops": grad_steps * per_gradient, "per_gradient": per_gradient,
+          "per_extra_step": two - one, "horizon": horizon, "grad_steps": grad_steps}
 
 
 def paper_dataset_cold(cfg: config_lib.Config) -> dict:
@@ -120,6 +167,17 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
   runs["one_task_before"] = closed_loop_cost(env, models, one, cfg, *BEFORE)
   save()
   runs["one_task_after"] = closed_loop_cost(env, models, one, cfg, False, after[1])
+  setting = strategy_setting("hybrid", cfg.control)
+  flops = solve_flops(models, one, setting.steps_per_waypoint, setting.grad_steps)
+  kind = jax.devices()[0].device_kind
+  flops["peak_flop_per_s"] = PEAK_FLOP_PER_S.get(kind)
+  for form in ("before", "after"):
+    rate = flops["flops"] / runs[f"one_task_{form}"]["s_per_control_step"]
+    flops[f"achieved_flop_per_s_{form}"] = rate
+    if flops["peak_flop_per_s"]:
+      flops[f"fraction_of_peak_{form}"] = {k: rate / v
+                                           for k, v in flops["peak_flop_per_s"].items()}
+  runs["solve_flops"] = flops
   save()
   runs["table1_before"] = closed_loop_cost(env, models, joined, cfg, *BEFORE)
   save()
