@@ -314,9 +314,10 @@ class DLOEnv:
       data = mjx.forward(model, data)
     zero = jnp.zeros((), bool)
     wrench = jnp.stack([0.0, 0.0, -model.jnt_stiffness[0] * rod[0]])
-    return State(data=data, ee_pose=ee_pose, keypoints=self._interpolate_keypoints(ends),
-                 wrench=wrench, time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
-                 applied_u=jnp.zeros(3, float))
+    return _committed(State(data=data, ee_pose=ee_pose,
+                            keypoints=self._interpolate_keypoints(ends), wrench=wrench,
+                            time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
+                            applied_u=jnp.zeros(3, float)))
 
   # ------------------------------------------------------------------ step
   def project_pose(self, pose: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -482,6 +483,20 @@ class DLOEnv:
                  keypoints=jnp.asarray(keypoints, float), wrench=jnp.asarray(wrench, float),
                  time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
                  applied_u=jnp.zeros(3, float))
+
+
+def _committed(state: State) -> State:
+  """A state built eagerly, placed as a jitted step places its outputs: every leaf
+  committed to the model's device. Eager ops on constants leave some leaves uncommitted,
+  and jit keys its compile on its inputs' placement, so a jitted step fed such a state
+  and then its own output compiled twice. Inside a trace the state is returned as it is
+  (``jax.jit(env.reset)()`` also returns some leaves uncommitted: step from ``reset()``)."""
+  leaves = jax.tree_util.tree_leaves(state)
+  if any(isinstance(x, jax.core.Tracer) for x in leaves):
+    return state
+  placed = next((x.sharding for x in leaves if getattr(x, "committed", False)),
+                jax.devices()[0])
+  return jax.device_put(state, placed)
 
 
 def _integrate(model: mjx.Model, data: mjx.Data) -> mjx.Data:
