@@ -232,11 +232,12 @@ def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
 
 
 def _beside_lines(workdir: Path) -> list[str]:
-  """Which stages ran while others could (``reproduce --jobs``): their timings, the
-  latency bench's included, were taken on shared cores."""
+  """Which stages a run with ``reproduce --jobs`` > 1 ran (the report, redrawn on every
+  call, left out): their timings, the latency bench's included, may have been taken on
+  shared cores."""
   record = workdir / "stages.json"
   done = json.loads(record.read_text()).get("done", {}) if record.exists() else {}
-  shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1}
+  shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1 and s != "report"}
   if not shared:
     return []
   return [f"Stages run up to {max(shared.values())} at a time (`--jobs`): "

@@ -3,7 +3,7 @@ batch, the MPC programs' compile and the dataset's cold collection, before and a
 
     python -m experiments.bench_perf --preset paper --tasks results/tasks_paper.npz
         [--workdir results] [--demo-before STAGES_JSON] [--demo-after STAGES_JSON]
-        [--control.unroll=4] ...
+        [--control.unroll=10] ...
 
 Writes ``DIR/perf.json`` (``before``, ``after``, ``runs``, ``definitions``) and
 ``DIR/perf.md`` (:func:`dlom_jax.control.perf.perf`). Run it alone on the device: its
@@ -33,6 +33,10 @@ def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  import jax
+  if jax.config.jax_compilation_cache_dir:
+    raise SystemExit(f"a persistent compile cache is on ({jax.config.jax_compilation_cache_dir}"
+                     "): the bench times cold compiles; unset JAX_COMPILATION_CACHE_DIR")
   mjx_xla_flags()
   workdir = Path(args.workdir or f"runs/bench_perf_{cfg.name}")
   cli.write_config(cfg, workdir)

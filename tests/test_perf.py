@@ -14,7 +14,7 @@ from dlom_jax.control.tasks import TaskSuite
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "pretrained" / "test" / "dynamics"
 
-COMPILE_S, DATASET = 7.0, {"total_s": 50.0, "compile_s": 30.0, "trajectories": 1, "steps": 1}
+COMPILE_S, DATASET = 7.0, {"total_s": 50.0, "compile_s": 3.0, "trajectories": 1, "steps": 1}
 
 
 def _suite(name: str, n: int) -> TaskSuite:
@@ -40,7 +40,7 @@ def runs(monkeypatch):
 
   monkeypatch.setattr(perf, "run_settings", run_settings)
   monkeypatch.setattr(perf, "paper_dataset_cold", lambda cfg: dict(DATASET))
-  monkeypatch.setattr(perf, "solve_flops", lambda models, suite, horizon, steps: {
+  monkeypatch.setattr(perf, "solve_flops", lambda models, suite, horizon, steps, ws: {
       "flops": 1e6 * horizon * steps})
   return calls
 
@@ -56,7 +56,8 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   suites = {"paper": _suite("paper", 3), "extended": _suite("extended", 4)}
   before = _record(tmp_path / "before.json", {
       "a": {"at": "2026-12-15T10:00:10+00:00", "wall_s": 10.0},
-      "b": {"at": "2026-12-15T10:05:00+00:00", "wall_s": 200.0}})
+      "b": {"at": "2026-12-15T10:05:00+00:00", "wall_s": 200.0},
+      "report": {"at": "2026-12-15T18:00:00+00:00", "wall_s": 0.0}})  # a later redraw
   after = _record(tmp_path / "after.json", {
       "a": {"at": "2026-12-15T11:00:30+00:00", "wall_s": 30.0}})
   out = perf.perf(cfg, None, suites, tmp_path, str(before), str(after))
@@ -74,7 +75,7 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   assert b["closed_loop_s_per_step_table1_hybrid"] == pytest.approx(0.014)
   assert a["closed_loop_s_per_step_table1_hybrid"] == pytest.approx(0.007)
   assert out["runs"]["one_task_before"]["compile_s"] == pytest.approx(COMPILE_S)
-  assert b["mjx_compile_s_max"] == a["mjx_compile_s_max"] == DATASET["compile_s"]
+  assert b["mjx_compile_s_max"] == a["mjx_compile_s_max"] == pytest.approx(COMPILE_S)
   assert b["paper_dataset_cold_s"] == a["paper_dataset_cold_s"] == DATASET["total_s"]
   # The span of each record: from the earliest start (10:00:00) to the last end.
   assert b["demo_cpu_s"] == pytest.approx(300.0) and a["demo_cpu_s"] == pytest.approx(30.0)
@@ -105,7 +106,7 @@ def test_a_batch_form_unchanged_is_timed_once_and_said_so(runs, test_cfg, tmp_pa
 
 def test_a_stage_record_without_wall_times_or_too_few_segments_is_refused(tmp_path):
   old = _record(tmp_path / "old.json", {"a": {"at": "2026-12-15T10:00:10+00:00"}})
-  with pytest.raises(ValueError, match="old.json: a stage lacks its wall_s"):
+  with pytest.raises(ValueError, match="old.json: stage 'a' lacks its at or wall_s"):
     perf.demo_seconds(old)
   with pytest.raises(ValueError, match="ran 1 segment"):
     perf._segment_figures({"segment_s": [[3.0]]})
@@ -116,6 +117,7 @@ def test_the_solves_flop_count_is_the_unrolled_rollouts(test_cfg):
   unrolled rollout's gradient; it grows with the horizon and the gradient steps."""
   from dlom_jax.control import Models
   from dlom_jax.models import dynamics
+  from dlom_jax.sim.env import Workspace
   model, params = dynamics.load_model(PRETRAINED / "ea_pe_gat")
   models = Models(model, params, None, None, None, None)
   k = test_cfg.sim.n_keypoints
@@ -123,8 +125,16 @@ def test_the_solves_flop_count_is_the_unrolled_rollouts(test_cfg):
   suite = dataclasses.replace(suite, start_keypoints=np.stack(
       [np.linspace(0, 0.3, k), np.zeros(k)], -1)[None].astype(np.float32),
       target_keypoints=np.zeros((1, k, 2), np.float32))
-  got = perf.solve_flops(models, suite, 4, 2)
-  direct = perf.gradient_flops(models, suite, 4)
+  workspace = Workspace.of(test_cfg.sim)  # the closed loop's projection of commands
+  got = perf.solve_flops(models, suite, 4, 2, workspace)
+  direct = perf.gradient_flops(models, suite, 4, workspace)
+  assert direct != perf.gradient_flops(models, suite, 4)
   assert got["per_extra_step"] > 0
   assert got["per_gradient"] == pytest.approx(direct, rel=0.02)
   assert got["flops"] == pytest.approx(2 * direct, rel=0.02)
+
+
+def test_the_bench_refuses_a_persistent_compile_cache():
+  from experiments import bench_perf
+  with pytest.raises(SystemExit, match="persistent compile cache is on"):  # the tests' own
+    bench_perf.main(["--preset", "test", "--tasks", "tasks.npz"])

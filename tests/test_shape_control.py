@@ -351,7 +351,8 @@ def test_the_report_says_which_stages_ran_beside_others(tmp_path):
   assert _beside_lines(tmp_path) == []  # no stage record
   done = {"collect": {"at": "t", "wall_s": 1.0, "jobs": 2},
           "tasks": {"at": "t", "wall_s": 1.0, "jobs": 1},
-          "dynamics": {"at": "t", "wall_s": 1.0}}  # recorded before jobs was kept
+          "dynamics": {"at": "t", "wall_s": 1.0},  # recorded before jobs was kept
+          "report": {"at": "t", "wall_s": 0.0, "jobs": 2}}  # redrawn by every call
   (tmp_path / "stages.json").write_text(json.dumps({"config": {}, "done": done}))
   text = "\n".join(_beside_lines(tmp_path))
   assert "Stages run up to 2 at a time (`--jobs`): collect." in text

@@ -21,9 +21,9 @@ def _quick() -> Config:
   # 192 trajectories are one chunk: on 2 cores a batched step of 192 rods costs 1.3 times
   # one of 96 (1.34 s and 1.0 s), so two chunks of 96 took half as long again.
   # PPO trains for one iteration only (2,560 environment steps on 20-step episodes; each
-  # batched step of the simulator costs about half a second on 2 cores, whatever the
-  # batch): here it has only to show that the RL stage runs. The episodes last 40 steps,
-  # so the tasks are those whose gripper travel at u_max takes at most 30 of them
+  # batched step of the simulator costs about a second on 2 cores, 1.0 s for 96 rods):
+  # here it has only to show that the RL stage runs. The episodes last 40 steps, so the
+  # tasks are those whose gripper travel at u_max takes at most 30 of them
   # (tasks.max_travel_steps); a pool of 256 poses holds enough large ones among those.
   # The task pools' equilibria come from the static map's continuation
   # (tasks.source=exact, 2 s), not from settling the simulator, which took 115 s of the

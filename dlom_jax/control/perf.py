@@ -7,8 +7,10 @@ MPC's rollout rematerialised and not unrolled (``control.remat=true``,
 ``control.unroll=1``). ``after`` is the form the run's config names (``control.remat``,
 ``control.unroll``) for the batched program; one task's episode keeps its activations
 (``remat=False``), which fit at batch 1. Where both forms are the same program, the
-figure is measured once and ``same_program`` says so. Nothing here enables the persistent
-compile cache, so every compile is cold.
+figure is measured once and ``same_program`` says so. Its command line refuses to run
+with a persistent compile cache on, so no compile is read from disk; the programs run in one
+process in a fixed order (one task before and after, the batch before and after, the
+dataset), so the first also pays the process's one-time tracing of the simulator.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from dlom_jax.control import tasks as tasks_lib
 from dlom_jax.control.benchmark import run_settings
 from dlom_jax.control.strategies import Models, strategy_setting
 from dlom_jax.sim import DLOEnv
+from dlom_jax.sim.env import Workspace
 from dlom_jax.utils import atomic_write_text, provenance, write_json
 
 KEYS = ("closed_loop_ms_per_step_one_task", "closed_loop_s_per_step_table1_hybrid",
@@ -42,9 +45,10 @@ DEFINITIONS = {
         "Table I's Hybrid program over every task of the suites at once: median wall s of "
         "one batched control step, over the segments after the first",
     "mjx_compile_s_max":
-        "the longest compile among this run's MJX programs, with no persistent compile "
-        "cache: for a closed-loop program its first segment's wall time less a steady "
-        "segment's, for the collection's chunk program its own compile time",
+        "the longest compile among the form's MJX programs (its one-task and Table I "
+        "closed-loop programs, and the collection's chunk program, which both forms share), "
+        "with no persistent compile cache: for a closed-loop program its first segment's "
+        "wall time less a steady segment's, for the collection its own compile time",
     "paper_dataset_cold_s":
         "the preset's dataset (data.n_trajectories x data.n_steps) collected into an empty "
         "directory: wall s from the call to the last chunk on disk, compile included, with "
@@ -57,9 +61,12 @@ DEFINITIONS = {
         "control step (solve plus simulator step, so a lower bound on the solve's rate), "
         "fraction_of_peak_<form> by the card's datasheet peaks (PEAK_FLOP_PER_S)",
     "demo_cpu_s":
-        "make demo on 2 CPU cores from a fresh clone (install excluded), from the span of its "
-        "stage record (stages.json) named by --demo-before / --demo-after; null when none is "
-        "named (a GPU run cannot time it)",
+        "a make demo run's stage record (stages.json) named by --demo-before / "
+        "--demo-after: from its earliest stage's start to its last stage's end, the report "
+        "(redrawn on every call) left out; each stage's process start-up is not counted, "
+        "and a run resumed after a stop would count the gap. Where and how it ran (2 CPU "
+        "cores, a fresh clone) is the record's run's, not this bench's; null when no record "
+        "is named (a GPU run cannot time it)",
 }
 
 BEFORE = (True, 1)  # (remat, unroll) of the episodes when this bench was written
@@ -87,7 +94,8 @@ def closed_loop_cost(env: DLOEnv, models: Models, suite: tasks_lib.TaskSuite,
   _, timing = run_settings(env, models, [setting], suite, dataclasses.replace(cfg, control=cc))
   steady, compile_s = _segment_figures(timing)
   return {"s_per_control_step": steady / seg, "compile_s": compile_s, "tasks": len(suite),
-          "remat": remat, "unroll": unroll, "segment_s": timing["segment_s"][0]}
+          "remat": remat, "unroll": unroll, "segment_s": timing["segment_s"][0],
+          "devices": timing.get("devices")}
 
 
 # Vendor datasheet peaks of the cards lent here (dense, no sparsity), FLOP/s: FP32 on the
@@ -97,13 +105,16 @@ PEAK_FLOP_PER_S = {"NVIDIA H100 80GB HBM3": {"fp32": 67e12, "tf32_tensor": 494.7
                    "NVIDIA H200": {"fp32": 67e12, "tf32_tensor": 494.7e12}}
 
 
-def gradient_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int) -> float:
+def gradient_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int,
+                   workspace: Workspace | None = None) -> float:
   """XLA's count of the FLOPs of one gradient of the MPC's cost, |X̂_T - X^d|², through a
-  rollout of ``horizon`` steps with its activations kept, for the suite's first task.
-  The rollout is unrolled, as XLA's count of a loop is its body's once."""
+  rollout of ``horizon`` steps with its activations kept, for the suite's first task;
+  with ``workspace`` the rollout projects its commands as the closed loop's does. The
+  rollout is unrolled, as XLA's count of a loop is its body's once."""
   from dlom_jax.control.benchmark import solve_inputs
   from dlom_jax.control.mpc import shape_error
-  model = dataclasses.replace(models.dynamics, unroll=horizon)
+  dyn = models.dynamics if workspace is None else models.dynamics.for_plant(workspace)
+  model = dataclasses.replace(dyn, unroll=horizon)
   history, past, pose, target = (x[0] for x in solve_inputs(suite, 1, model.history))
 
   def cost(actions):
@@ -117,11 +128,11 @@ def gradient_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int) -> 
 
 
 def solve_flops(models: Models, suite: tasks_lib.TaskSuite, horizon: int,
-                grad_steps: int) -> dict:
+                grad_steps: int, workspace: Workspace | None = None) -> dict:
   """The FLOPs of one control step's solve: ``grad_steps`` gradients over ``horizon``
   steps, each the count at 1 step plus ``horizon - 1`` times the cost of one more step
   (the counts at 2 and 1 steps apart), so no long rollout is compiled unrolled."""
-  one, two = gradient_flops(models, suite, 1), gradient_flops(models, suite, 2)
+  one, two = (gradient_flops(models, suite, n, workspace) for n in (1, 2))
   per_gradient = one + (horizon - 1) * (two - one)
   return {"flops": grad_steps * per_gradient, "per_gradient": per_gradient,
           "per_extra_step": two - one, "horizon": horizon, "grad_steps": grad_steps}
@@ -139,10 +150,13 @@ def paper_dataset_cold(cfg: config_lib.Config) -> dict:
 def demo_seconds(record: str | Path) -> float:
   """The wall span of a run's stage record: its last stage's end less the earliest start."""
   done = json.loads(Path(record).read_text()).get("done")
+  done = {k: v for k, v in (done or {}).items() if k != "report"}  # redrawn on every call
   if not done:
     raise ValueError(f"{record}: not a stage record with finished stages (stages.json)")
-  if any("wall_s" not in v for v in done.values()):
-    raise ValueError(f"{record}: a stage lacks its wall_s (recorded before it was kept)")
+  for stage, v in done.items():
+    if "wall_s" not in v or "at" not in v:
+      raise ValueError(f"{record}: stage {stage!r} lacks its at or wall_s (recorded "
+                       "before the wall time was kept)")
   ends = {k: datetime.datetime.fromisoformat(v["at"]).timestamp() for k, v in done.items()}
   return max(ends.values()) - min(ends[k] - v["wall_s"] for k, v in done.items())
 
@@ -157,6 +171,8 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
   joined = tasks_lib.join_suites(suites)
   after = (cfg.control.remat, cfg.control.unroll)
   out = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
+         # None for cold compiles; experiments.bench_perf refuses to run with a cache.
+         "compilation_cache_dir": jax.config.jax_compilation_cache_dir,
          "forms": {"before": {"remat": BEFORE[0], "unroll": BEFORE[1]},
                    "after": {"remat": after[0], "unroll": after[1],
                              "one_task": {"remat": False, "unroll": after[1]}}},
@@ -168,7 +184,8 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
   save()
   runs["one_task_after"] = closed_loop_cost(env, models, one, cfg, False, after[1])
   setting = strategy_setting("hybrid", cfg.control)
-  flops = solve_flops(models, one, setting.steps_per_waypoint, setting.grad_steps)
+  flops = solve_flops(models, one, setting.steps_per_waypoint, setting.grad_steps,
+                      env.workspace)
   kind = jax.devices()[0].device_kind
   flops["peak_flop_per_s"] = PEAK_FLOP_PER_S.get(kind)
   for form in ("before", "after"):
@@ -202,7 +219,7 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
         "demo_cpu_s": demo_seconds(record) if record else None,
         "device": ", ".join(out["provenance"]["device"]["devices"])}
   out["same_program"] = {"closed_loop_s_per_step_table1_hybrid": after == BEFORE,
-                         "paper_dataset_cold_s": True}
+                         "paper_dataset_cold_s": "dataset" in runs}
   save()
   atomic_write_text(workdir / "perf.md", perf_table(out))
   return out

@@ -487,16 +487,17 @@ class DLOEnv:
 
 def _committed(state: State) -> State:
   """A state built eagerly, placed as a jitted step places its outputs: every leaf
-  committed to the model's device. Eager ops on constants leave some leaves uncommitted,
+  committed to one device, that of its committed leaves or else the one eager ops run on
+  (``jax.default_device`` applies). Eager ops on constants leave some leaves uncommitted,
   and jit keys its compile on its inputs' placement, so a jitted step fed such a state
-  and then its own output compiled twice. Inside a trace the state is returned as it is
-  (``jax.jit(env.reset)()`` also returns some leaves uncommitted: step from ``reset()``)."""
+  and then its own output compiled twice. A committed state stays on its device: to use
+  it on another, ``jax.device_put`` it there. Inside a trace the state is returned as it
+  is (``jax.jit(env.reset)()`` returns some leaves uncommitted: step from ``reset()``)."""
   leaves = jax.tree_util.tree_leaves(state)
   if any(isinstance(x, jax.core.Tracer) for x in leaves):
     return state
-  placed = next((x.sharding for x in leaves if getattr(x, "committed", False)),
-                jax.devices()[0])
-  return jax.device_put(state, placed)
+  placed = next((x.sharding for x in leaves if getattr(x, "committed", False)), None)
+  return jax.device_put(state, placed or next(iter(jnp.zeros(()).devices())))
 
 
 def _integrate(model: mjx.Model, data: mjx.Data) -> mjx.Data:
