@@ -125,15 +125,16 @@ def test_equilibrium_is_reproducible_and_batched(env, settled):
                                atol=1e-6)
 
 
-def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env):
+def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env, jit_step):
   """env.reset() places its state as the step places its outputs, so a step loop from
-  it compiles once (with some leaves uncommitted it compiled twice)."""
+  it compiles once (with some leaves uncommitted it compiled twice). The session's step
+  is reused: it may already hold the loop's one program, never a second for it."""
   u = jnp.array([0.01, 0.0, 0.0])
   state = env.reset()
   assert all(x.committed for x in jax.tree_util.tree_leaves(state))
-  step = jax.jit(env.step)
-  step(step(state, u), u)
-  assert step._cache_size() == 1
+  n = jit_step._cache_size()
+  jit_step(jit_step(state, u), u)
+  assert jit_step._cache_size() <= n + 1
 
 
 def test_vmapped_batch_equals_loop(env, jit_reset, jit_rollout, batched_rollout):
