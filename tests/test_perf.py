@@ -36,7 +36,10 @@ def runs(monkeypatch):
     step = 1e-3 * len(suite) * (2 if cc.remat else 1) / cc.unroll
     n_seg = cc.n_steps // cc.segment_steps
     seg = step * cc.segment_steps
-    return {}, {"segment_s": [[COMPILE_S + seg] + [seg] * (n_seg - 1)]}
+    # run_settings' own steady figure: the median segment after the first, per step.
+    return {}, {"segment_s": [[COMPILE_S + seg] + [seg] * (n_seg - 1)],
+                "segment_steps": cc.segment_steps,
+                "ms_per_control_step": 1e3 * step if n_seg > 1 else None}
 
   monkeypatch.setattr(perf, "run_settings", run_settings)
   monkeypatch.setattr(perf, "paper_dataset_cold", lambda cfg: dict(DATASET))
@@ -109,7 +112,8 @@ def test_a_stage_record_without_wall_times_or_too_few_segments_is_refused(tmp_pa
   with pytest.raises(ValueError, match="old.json: stage 'a' lacks its at or wall_s"):
     perf.demo_seconds(old)
   with pytest.raises(ValueError, match="ran 1 segment"):
-    perf._segment_figures({"segment_s": [[3.0]]})
+    perf._segment_figures({"segment_s": [[3.0]], "segment_steps": 3,
+                           "ms_per_control_step": None})
 
 
 def test_the_solves_flop_count_is_the_unrolled_rollouts(test_cfg):

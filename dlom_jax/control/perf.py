@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import statistics
 import tempfile
 from pathlib import Path
 
@@ -73,13 +72,14 @@ BEFORE = (True, 1)  # (remat, unroll) of the episodes when this bench was writte
 
 
 def _segment_figures(timing: dict) -> tuple[float, float]:
-  """(steady s per segment, compile s) from run_settings' timing of one fresh run."""
+  """(steady s per control step, compile s) from run_settings' timing of one fresh run:
+  its own steady ``ms_per_control_step``, and the first segment less a steady one."""
   (segments,) = timing["segment_s"]
-  if len(segments) < 2:
+  if timing["ms_per_control_step"] is None:
     raise ValueError(f"the closed loop ran {len(segments)} segment(s): need 2 or more to "
                      "tell the compile from a steady step (bench.perf_segments)")
-  steady = statistics.median(segments[1:])
-  return steady, segments[0] - steady
+  step = timing["ms_per_control_step"] / 1e3
+  return step, segments[0] - step * timing["segment_steps"]
 
 
 def closed_loop_cost(env: DLOEnv, models: Models, suite: tasks_lib.TaskSuite,
@@ -92,8 +92,8 @@ def closed_loop_cost(env: DLOEnv, models: Models, suite: tasks_lib.TaskSuite,
                            n_steps=seg * cfg.bench.perf_segments)
   setting = strategy_setting("hybrid", cc)
   _, timing = run_settings(env, models, [setting], suite, dataclasses.replace(cfg, control=cc))
-  steady, compile_s = _segment_figures(timing)
-  return {"s_per_control_step": steady / seg, "compile_s": compile_s, "tasks": len(suite),
+  step, compile_s = _segment_figures(timing)
+  return {"s_per_control_step": step, "compile_s": compile_s, "tasks": len(suite),
           "remat": remat, "unroll": unroll, "segment_s": timing["segment_s"][0],
           "devices": timing.get("devices")}
 
