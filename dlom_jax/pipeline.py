@@ -9,8 +9,9 @@ a message without the ``rl`` extra) and ``report``. :func:`reproduce` runs each 
 work directory and records it in ``stages.json`` once done, with its wall time. A stage
 that fails stops the run with its error, and the same call resumes: finished stages are
 skipped, and the unfinished one picks up from its own checkpoints (dataset chunks,
-training checkpoints, closed-loop segments). The report (:func:`dlom_jax.report.report`) sets every result
-beside the paper's. ``python -m experiments.reproduce`` is its command line.
+training checkpoints, closed-loop segments). The report (:func:`dlom_jax.report.report`)
+sets every result beside the paper's. ``python -m experiments.reproduce`` is its command
+line.
 
 With ``jobs`` > 1 the stages run in that many processes at once, each starting as soon as
 the stages it reads (:data:`DEPENDS`) are done. XLA compiles a program on one core, and
