@@ -221,6 +221,7 @@ class DLOEnv:
     self._ee_offset = np.array([cfg.length, 0.0, 0.0], np.float32)
     self._u_max = np.asarray(cfg.u_max, np.float32)
     self.workspace = Workspace.of(cfg)
+    self._reset_programs = {}  # (forward, own model) -> the jitted reset of eager calls
 
   # ----------------------------------------------------------------- parameters
   def with_params(self, stiffness: Optional[jax.Array] = None,
@@ -297,11 +298,29 @@ class DLOEnv:
     the trajectory is identical. This keeps a second copy of the forward dynamics out
     of programs that reset and then roll out, which shortens their compile (data
     collection does this).
+
+    Called outside a trace, the reset runs as one compiled program (compiled once per
+    ``forward`` and per default or given model): op by op, MJX's forward pass compiled
+    each op on its own, about 30 s on a CPU for the test preset against 7 s.
     """
-    model = self.model if model is None else model
+    bend = jnp.asarray(self.cfg.reset_bend if bend is None else bend, float)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, bend))):
+      return self._reset(self.model if model is None else model, bend, forward)
+    if model is None:  # the env's model stays a compile-time constant, as in a traced reset
+      return _committed(self._eager_reset(forward, True)(bend))
+    return _committed(self._eager_reset(forward, False)(model, bend))
+
+  def _eager_reset(self, forward: bool, own_model: bool):
+    key = (forward, own_model)
+    if key not in self._reset_programs:
+      self._reset_programs[key] = (
+          jax.jit(lambda bend: self._reset(self.model, bend, forward)) if own_model
+          else jax.jit(lambda model, bend: self._reset(model, bend, forward)))
+    return self._reset_programs[key]
+
+  def _reset(self, model: mjx.Model, bend: jax.Array, forward: bool) -> State:
     cfg = self.cfg
     n = cfg.n_capsules
-    bend = jnp.asarray(cfg.reset_bend if bend is None else bend, float)
     rod = arc_qpos(cfg, bend)
     angles = rod[0] * jnp.arange(1, n + 1)
     steps = cfg.segment_length * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)
@@ -314,10 +333,9 @@ class DLOEnv:
       data = mjx.forward(model, data)
     zero = jnp.zeros((), bool)
     wrench = jnp.stack([0.0, 0.0, -model.jnt_stiffness[0] * rod[0]])
-    return _committed(State(data=data, ee_pose=ee_pose,
-                            keypoints=self._interpolate_keypoints(ends), wrench=wrench,
-                            time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
-                            applied_u=jnp.zeros(3, float)))
+    return State(data=data, ee_pose=ee_pose, keypoints=self._interpolate_keypoints(ends),
+                 wrench=wrench, time=jnp.zeros((), float), unstable=zero, ee_clipped=zero,
+                 applied_u=jnp.zeros(3, float))
 
   # ------------------------------------------------------------------ step
   def project_pose(self, pose: jax.Array) -> tuple[jax.Array, jax.Array]:
