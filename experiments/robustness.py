@@ -10,25 +10,43 @@ Runs every strategy of ``control.robustness.strategies`` under every level of
 ``DIR/robustness.json`` (``curves``, ``soak``) and ``DIR/robustness.png``
 (:func:`dlom_jax.control.robustness.robustness_curves`). A run stopped by a time limit
 resumes where it stopped.
+
+    python -m experiments.robustness --replot DIR/robustness.json
+
+redraws ``DIR/robustness.png`` from a finished run's results, running nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from dlom_jax import cli
-from dlom_jax.control.robustness import robustness_curves
+from dlom_jax.control.robustness import plot_curves, robustness_curves
 from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
   cli.model_flags(parser)
   cli.tasks_flag(parser)
+  parser.add_argument("--replot", default=None, metavar="ROBUSTNESS_JSON",
+                      help="redraw the figure beside this results file and run nothing")
 
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.replot:
+    path = Path(args.replot)
+    try:
+      results = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+      raise SystemExit(f"--replot {path}: cannot read it as JSON ({e})") from None
+    if not isinstance(results, dict) or not results.get("curves"):
+      raise SystemExit(f"--replot {path}: holds no 'curves' (not a robustness.json)")
+    plot_curves(results, path.with_suffix(".png"))
+    print(f"wrote {path.with_suffix('.png')}")
+    return
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
   mjx_xla_flags()

@@ -627,3 +627,29 @@ def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
   np.testing.assert_array_equal(delayed[:, 0], 0.0)
   np.testing.assert_allclose(delayed[:, 1], plain["actions"][:, 0], atol=1e-6)
   assert not out["unstable"].any()
+
+
+def test_the_figures_legend_names_a_fill_drawn_only_beside_the_first_panel(tmp_path):
+  """The force fill's line is drawn only in the occlusion panel; the one legend still
+  names it. --replot redraws the figure from the JSON and refuses a file without curves."""
+  from dlom_jax.control.robustness import curves_figure
+  from experiments import robustness as cmd
+
+  def entry(perturbation, level, estimate="hold"):
+    return {"strategy": "p_mpc_short", "perturbation": perturbation, "level": level,
+            "estimate": estimate,
+            "extended": {"large": {"success_rate": 0.8, "held_success_rate": 0.7}}}
+  results = {"suites": {"extended": {}}, "curves": [
+      entry("none", 0.0), entry("keypoint_noise_mm", 5.0), entry("occluded_keypoints", 3.0),
+      entry("occluded_keypoints", 3.0, "force")]}
+  fig = curves_figure(results)
+  legend = fig.axes[0].get_legend()
+  assert [t.get_text() for t in legend.get_texts()] == ["p_mpc_short (hold)",
+                                                        "p_mpc_short (force)"]
+  path = tmp_path / "robustness.json"
+  path.write_text(json.dumps(results))
+  cmd.main(["--replot", str(path)])
+  assert (tmp_path / "robustness.png").stat().st_size > 0
+  path.write_text("{}")
+  with pytest.raises(SystemExit, match="no 'curves'"):
+    cmd.main(["--replot", str(path)])

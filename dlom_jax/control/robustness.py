@@ -242,9 +242,15 @@ def _suite_task(slices: dict[str, slice], b: int) -> dict:
 
 
 def plot_curves(results: dict, path: Path) -> None:
+  """Draws :func:`curves_figure` of ``results`` (robustness.json's contents) to ``path``."""
+  save_figure(curves_figure(results), path)
+
+
+def curves_figure(results: dict):
   """One panel per perturbation: large-task success against the level, one line per
   strategy and estimate (held success dotted); the unperturbed run is each curve's first
-  point where the perturbation's zero is its level."""
+  point where the perturbation's zero is its level. One legend names every line of every
+  panel (an estimate other than hold appears only in the panels of its perturbation)."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -275,6 +281,12 @@ def plot_curves(results: dict, path: Path) -> None:
                 color=colours[strategy], lw=0.8)
     ax.axhline(80, color="k", lw=0.5, ls=":")
     ax.set(xlabel=kind, ylabel=f"{suite} large-task success (%)", ylim=(0, 102))
-  axes[0][0].legend(fontsize=7)
+  lines = {}
+  for ax in axes[0]:
+    for line in ax.get_lines():
+      if not line.get_label().startswith("_"):
+        lines.setdefault(line.get_label(), line)
+  axes[0][0].legend(list(lines.values()), list(lines), fontsize=7,
+                    title="dotted: held success", title_fontsize=7)
   fig.tight_layout()
-  save_figure(fig, path)
+  return fig
