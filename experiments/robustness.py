@@ -40,10 +40,11 @@ def main(argv=None) -> None:
     path = Path(args.replot)
     try:
       results = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
       raise SystemExit(f"--replot {path}: cannot read it as JSON ({e})") from None
-    if not isinstance(results, dict) or not results.get("curves"):
-      raise SystemExit(f"--replot {path}: holds no 'curves' (not a robustness.json)")
+    if not isinstance(results, dict) or not results.get("curves") or not results.get("suites"):
+      raise SystemExit(f"--replot {path}: holds no 'curves' and 'suites' (not a "
+                       "robustness.json)")
     plot_curves(results, path.with_suffix(".png"))
     print(f"wrote {path.with_suffix('.png')}")
     return

@@ -642,14 +642,15 @@ def test_the_figures_legend_names_a_fill_drawn_only_beside_the_first_panel(tmp_p
   results = {"suites": {"extended": {}}, "curves": [
       entry("none", 0.0), entry("keypoint_noise_mm", 5.0), entry("occluded_keypoints", 3.0),
       entry("occluded_keypoints", 3.0, "force")]}
+  import matplotlib.pyplot as plt
   fig = curves_figure(results)
-  legend = fig.axes[0].get_legend()
-  assert [t.get_text() for t in legend.get_texts()] == ["p_mpc_short (hold)",
-                                                        "p_mpc_short (force)"]
+  legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+  plt.close(fig)
+  assert legend == ["p_mpc_short (hold)", "p_mpc_short (force)"]
   path = tmp_path / "robustness.json"
   path.write_text(json.dumps(results))
   cmd.main(["--replot", str(path)])
   assert (tmp_path / "robustness.png").stat().st_size > 0
   path.write_text("{}")
-  with pytest.raises(SystemExit, match="no 'curves'"):
+  with pytest.raises(SystemExit, match="no 'curves' and 'suites'"):
     cmd.main(["--replot", str(path)])

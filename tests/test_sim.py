@@ -137,6 +137,22 @@ def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env
   assert jit_step._cache_size() <= n + 1
 
 
+def test_an_eager_reset_is_the_jitted_one_and_one_program_serves_every_model(env, jit_reset):
+  """An eager reset runs as one compiled program: the same state as ``jax.jit(env.reset)``
+  (op by op, MJX's forward pass rounded differently and took minutes to compile per op),
+  one program for every given model, and an env that still pickles."""
+  import pickle
+  for x, y in zip(jax.tree_util.tree_leaves(env.reset()), jax.tree_util.tree_leaves(jit_reset())):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  soft, stiff = (env.reset(env.with_params(stiffness=k), bend=1.0) for k in (0.01, 0.02))
+  given = [k for k in env._reset_programs if not k[1]]  # the programs of a given model
+  assert len(given) == 1 and env._reset_programs[given[0]]._cache_size() == 1
+  # At rest the arc's wrench is the pure moment -k * bend / n of each model's stiffness.
+  np.testing.assert_allclose(np.asarray([soft.wrench[2], stiff.wrench[2]]),
+                             -np.array([0.01, 0.02]) / env.cfg.n_capsules, rtol=1e-5)
+  assert pickle.loads(pickle.dumps(env))._reset_programs == {}
+
+
 def test_vmapped_batch_equals_loop(env, jit_reset, jit_rollout, batched_rollout):
   b, t = 3, 4
   actions = random_actions(env.cfg, jax.random.PRNGKey(2), (b, t))

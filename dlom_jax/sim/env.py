@@ -204,7 +204,9 @@ def _check_action(u: Any) -> jax.Array:
 
 
 class DLOEnv:
-  """The rod scene with pure ``reset`` and ``step``. Holds no mutable state."""
+  """The rod scene with pure ``reset`` and ``step``. Its only state is a cache of the
+  compiled programs that eager ``reset`` calls run (dropped when the env is pickled or
+  copied)."""
 
   def __init__(self, cfg: SimConfig):
     cfg.validate()
@@ -299,9 +301,12 @@ class DLOEnv:
     of programs that reset and then roll out, which shortens their compile (data
     collection does this).
 
-    Called outside a trace, the reset runs as one compiled program (compiled once per
-    ``forward`` and per default or given model): op by op, MJX's forward pass compiled
-    each op on its own, about 30 s on a CPU for the test preset against 7 s.
+    Called outside a trace, the reset runs as one compiled program per ``forward``, with
+    the env's own model as a compile-time constant and a given ``model`` as an argument
+    (one program serves every model of the same shapes): run op by op, MJX's forward pass
+    compiled each op on its own, about 30 s on a CPU for the test preset's first reset
+    against 9 s. The eager result equals ``jax.jit(env.reset)()``'s, with every leaf
+    committed to the device that eager ops run on (``jax.default_device`` applies).
     """
     bend = jnp.asarray(self.cfg.reset_bend if bend is None else bend, float)
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, bend))):
@@ -311,12 +316,22 @@ class DLOEnv:
     return _committed(self._eager_reset(forward, False)(model, bend))
 
   def _eager_reset(self, forward: bool, own_model: bool):
-    key = (forward, own_model)
+    # Keyed on the model object too: an env whose model was replaced compiles afresh.
+    key = (bool(forward), own_model, id(self.model) if own_model else None)
     if key not in self._reset_programs:
+      model = self.model
       self._reset_programs[key] = (
-          jax.jit(lambda bend: self._reset(self.model, bend, forward)) if own_model
+          jax.jit(lambda bend: self._reset(model, bend, forward)) if own_model
           else jax.jit(lambda model, bend: self._reset(model, bend, forward)))
     return self._reset_programs[key]
+
+  def __getstate__(self) -> dict:
+    return {**self.__dict__, "_reset_programs": {}}  # compiled programs do not pickle
+
+  def __copy__(self) -> "DLOEnv":
+    new = object.__new__(DLOEnv)
+    new.__dict__.update(self.__getstate__())
+    return new
 
   def _reset(self, model: mjx.Model, bend: jax.Array, forward: bool) -> State:
     cfg = self.cfg
