@@ -194,6 +194,10 @@ def test_missing_keypoints_are_filled_from_the_visible_ones_and_from_the_force()
                                                           wrench_bias=(0.0, 5e-4, 0.0)), 5),
                       jax.random.PRNGKey(0), obs, stale, static)[0].keypoints
   assert np.abs(np.asarray(biased[3:] - true[3:])).max() > 1e-3
+  # A shape map of another keypoint count (an F2PT of another rod) is refused by name.
+  with pytest.raises(ValueError, match=r"shape \(7, 2\) for a rod measured as \(5, 2\)"):
+    pt.measure(pt.perturbation(dataclasses.replace(tail, estimate="f2pt"), 5),
+               jax.random.PRNGKey(0), obs, stale, static, lambda w: jnp.zeros((7, 2)))
   # The learned model as the plant senses no wrench: no shape from force there.
   plant = ModelPlant(None, None, (0.05, 0.05, 0.2))
   with pytest.raises(ValueError, match="estimate='force': this plant senses no wrench"):

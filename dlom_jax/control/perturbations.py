@@ -191,8 +191,16 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
     n = true.shape[-2]
     missing = occluded(levels, n) | (jax.random.uniform(k_drop, (n,)) < levels.dropout)
     held = jnp.where(missing[:, None], seen, noisy)
-    from_map = lambda shape: (held if shape is None else fill_missing(
-        noisy, missing, shape(wrench).astype(noisy.dtype)))
+
+    def from_map(shape):
+      if shape is None:
+        return held
+      estimate = shape(wrench)
+      if estimate.shape != noisy.shape:  # e.g. an F2PT trained on another keypoint count
+        raise ValueError(f"a shape map gave keypoints of shape {tuple(estimate.shape)} for "
+                         f"a rod measured as {tuple(noisy.shape)}: its model was trained "
+                         "on another keypoint count")
+      return fill_missing(noisy, missing, estimate.astype(noisy.dtype))
     # Every estimate is computed and one is selected: the choice is traced, so one program
     # sweeps it with the levels. The order is ESTIMATES'.
     keypoints = jnp.stack([held, fill_missing(noisy, missing), from_map(static_shape),
