@@ -139,7 +139,7 @@ def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env
 
 def test_an_eager_reset_is_the_jitted_one_and_one_program_serves_every_model(env, jit_reset):
   """An eager reset runs as one compiled program: the same state as ``jax.jit(env.reset)``
-  (op by op, MJX's forward pass rounded differently and took minutes to compile per op),
+  (op by op, MJX's forward pass rounded differently and compiled each op on its own),
   one program for every given model, and an env that still pickles."""
   import pickle
   for x, y in zip(jax.tree_util.tree_leaves(env.reset()), jax.tree_util.tree_leaves(jit_reset())):

@@ -223,7 +223,7 @@ class DLOEnv:
     self._ee_offset = np.array([cfg.length, 0.0, 0.0], np.float32)
     self._u_max = np.asarray(cfg.u_max, np.float32)
     self.workspace = Workspace.of(cfg)
-    self._reset_programs = {}  # (forward, own model) -> the jitted reset of eager calls
+    self._reset_programs = {}  # (forward, own model, its id) -> the jitted reset of eager calls
 
   # ----------------------------------------------------------------- parameters
   def with_params(self, stiffness: Optional[jax.Array] = None,
