@@ -309,7 +309,7 @@ class DLOEnv:
     committed to the device that eager ops run on (``jax.default_device`` applies).
     """
     bend = jnp.asarray(self.cfg.reset_bend if bend is None else bend, float)
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, bend))):
+    if _traced((model, bend)):
       return self._reset(self.model if model is None else model, bend, forward)
     if model is None:  # the env's model stays a compile-time constant, as in a traced reset
       return _committed(self._eager_reset(forward, True)(bend))
@@ -518,6 +518,11 @@ class DLOEnv:
                  applied_u=jnp.zeros(3, float))
 
 
+def _traced(tree: Any) -> bool:
+  """Whether any leaf of ``tree`` is a tracer (the call is inside jit, vmap, scan, ...)."""
+  return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
 def _committed(state: State) -> State:
   """A state built eagerly, placed as a jitted step places its outputs: every leaf
   committed to one device, that of its committed leaves or else the one eager ops run on
@@ -526,9 +531,9 @@ def _committed(state: State) -> State:
   and then its own output compiled twice. A committed state stays on its device: to use
   it on another, ``jax.device_put`` it there. Inside a trace the state is returned as it
   is (``jax.jit(env.reset)()`` returns some leaves uncommitted: step from ``reset()``)."""
-  leaves = jax.tree_util.tree_leaves(state)
-  if any(isinstance(x, jax.core.Tracer) for x in leaves):
+  if _traced(state):
     return state
+  leaves = jax.tree_util.tree_leaves(state)
   placed = next((x.sharding for x in leaves if getattr(x, "committed", False)), None)
   return jax.device_put(state, placed or next(iter(jnp.zeros(()).devices())))
 
