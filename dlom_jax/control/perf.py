@@ -200,10 +200,10 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
   save()
   if after != BEFORE:
     runs["table1_after"] = closed_loop_cost(env, models, joined, cfg, *after)
-  save()
+    save()
   if cfg.bench.perf_dataset:
     runs["dataset"] = paper_dataset_cold(cfg)
-  save()
+    save()
   table_after = runs.get("table1_after", runs["table1_before"])
   for form, one_run, table in (("before", runs["one_task_before"], runs["table1_before"]),
                                ("after", runs["one_task_after"], table_after)):
