@@ -231,13 +231,18 @@ def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
   return lines
 
 
+def timed_stages(record: dict) -> dict:
+  """The finished stages of a stage record (``stages.json``'s contents), stage -> entry,
+  the report left out: it is redrawn on every call, so its time is not the run's."""
+  return {k: v for k, v in (record.get("done") or {}).items() if k != "report"}
+
+
 def _beside_lines(workdir: Path) -> list[str]:
-  """Which stages a run with ``reproduce --jobs`` > 1 ran (the report, redrawn on every
-  call, left out): their timings, the latency bench's included, may have been taken on
-  shared cores."""
+  """Which stages a run with ``reproduce --jobs`` > 1 ran (the report left out): their
+  timings, the latency bench's included, may have been taken on shared cores."""
   record = workdir / "stages.json"
-  done = json.loads(record.read_text()).get("done", {}) if record.exists() else {}
-  shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1 and s != "report"}
+  done = timed_stages(json.loads(record.read_text())) if record.exists() else {}
+  shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1}
   if not shared:
     return []
   return [f"Stages run up to {max(shared.values())} at a time (`--jobs`): "

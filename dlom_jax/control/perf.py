@@ -28,6 +28,7 @@ from dlom_jax import config as config_lib
 from dlom_jax.control import tasks as tasks_lib
 from dlom_jax.control.benchmark import run_settings
 from dlom_jax.control.strategies import Models, strategy_setting
+from dlom_jax.report import timed_stages
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import Workspace
 from dlom_jax.utils import atomic_write_text, provenance, write_json
@@ -149,8 +150,7 @@ def paper_dataset_cold(cfg: config_lib.Config) -> dict:
 
 def demo_seconds(record: str | Path) -> float:
   """The wall span of a run's stage record: its last stage's end less the earliest start."""
-  done = json.loads(Path(record).read_text()).get("done")
-  done = {k: v for k, v in (done or {}).items() if k != "report"}  # redrawn on every call
+  done = timed_stages(json.loads(Path(record).read_text()))
   if not done:
     raise ValueError(f"{record}: not a stage record with finished stages (stages.json)")
   for stage, v in done.items():
