@@ -296,14 +296,21 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   with pytest.raises(KeyboardInterrupt):
     run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a", log=crash)
   assert resume.exists()
+  with np.load(resume) as z:  # of the simulator's data, the integration state alone
+    kept = {k for k in z.files if k.startswith("carry/plant.data.")}
+  assert {"carry/plant.data.qpos", "carry/plant.data.qvel",
+          "carry/plant.data.qacc_warmstart"} <= kept
+  assert not {"carry/plant.data.xpos", "carry/plant.data.sensordata"} & kept
+  assert not any("_impl" in k for k in kept)
   with pytest.raises(ValueError, match="saved by a different run"):
     run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="b")
   lines = []
   out, seconds = run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="a",
                               log=lines.append)
   assert lines[0].startswith("resuming at control step 3")
-  for key in ("rmse", "keypoints", "actions", "waypoint"):
-    np.testing.assert_allclose(out[key], ref[key], atol=1e-6, err_msg=key)
+  # The fields left out are recomputed before they are read: the same run, bit for bit.
+  for key in ("rmse", "keypoints", "actions", "waypoint", "wrench", "predicted"):
+    np.testing.assert_array_equal(out[key], ref[key], err_msg=key)
   assert whole.segment.cache_size() == 1  # the resumed carry did not compile it again
   segments = cc.n_steps // 3
   assert [len(s) for s in seconds] == [1, segments - 1]  # the cut-off run's, then this one's

@@ -48,7 +48,7 @@ from dlom_jax.control.perturbations import Perturbation, stack_perturbations
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
-from dlom_jax.sim import DLOEnv, SimulationError
+from dlom_jax.sim import DLOEnv, SimulationError, derived_data_mask
 from dlom_jax.sim.env import State
 from dlom_jax.sim.statics import ExactRepresentation
 from dlom_jax.utils import atomic_file
@@ -403,7 +403,10 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   with the same ``fingerprint`` continues from the last saved segment instead of starting
   again; once all segments are saved it runs none and returns what the file holds. A
   file with another fingerprint is refused. The caller deletes the file once it has
-  kept the results.
+  kept the results. Of the simulator's ``mjx.Data`` the file keeps the integration state
+  alone (:func:`dlom_jax.sim.derived_data_mask`; the rest, nine tenths of a paper-scale
+  carry, is recomputed by the next step before it is read), so a resumed run is the
+  same bit for bit.
   """
   from dlom_jax.control.mpc import check_horizon
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
@@ -416,8 +419,9 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   # placement: otherwise the segment's signature would differ on resuming, compiling it
   # again (and missing the persistent cache).
   shardings = [x.sharding for x in leaves]
-  carry = jax.tree_util.tree_unflatten(
-      treedef, [jax.device_put(x, s) for x, s in zip(leaves, shardings)])
+  leaves = [jax.device_put(x, s) for x, s in zip(leaves, shardings)]
+  carry = jax.tree_util.tree_unflatten(treedef, leaves)
+  derived = jax.tree_util.tree_leaves(derived_data_mask(carry))
   outs: list[dict] = []
   invocations: list[list[float]] = []
   ran_on: list[str] = []
@@ -431,12 +435,15 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
         raise ValueError(f"{resume}: saved by a different run (fingerprint {saved[:12]} != "
                          f"{fingerprint[:12]}); delete it to start again")
       done = int(z["done"])
-      missing = [n for n in names if n not in z.files]
+      missing = [n for n, d in zip(names, derived) if not d and n not in z.files]
       if missing:
         raise ValueError(f"{resume}: its carry lacks {missing[:3]} (written by another version "
                          "of the closed loop); delete it to start again")
+      # A field the file leaves out is one the next step recomputes: the fresh carry's
+      # value only fills its place (files that kept every field still read as before).
       carry = jax.tree_util.tree_unflatten(
-          treedef, [jax.device_put(z[n], s) for n, s in zip(names, shardings)])
+          treedef, [jax.device_put(z[n], s) if n in z.files else x
+                    for n, s, x in zip(names, shardings, leaves)])
       keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
       invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
@@ -454,7 +461,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     if resume is not None:
       joined = {k: np.concatenate([o[k] for o in outs], axis=2) for k in outs[0]}
       outs = [joined]
-      arrays = {n: np.asarray(x) for n, x in zip(names, jax.tree_util.tree_leaves(carry))}
+      arrays = {n: np.asarray(x) for n, x, d in zip(names, jax.tree_util.tree_leaves(carry),
+                                                    derived) if not d}
       arrays.update({f"out/{k}": v for k, v in joined.items()})
       with atomic_file(resume, "wb") as f:
         np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done),

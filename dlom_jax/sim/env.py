@@ -68,6 +68,26 @@ class State:
   applied_u: jax.Array
 
 
+# MuJoCo's integration state (mjSTATE_INTEGRATION): the fields of mjx.Data that a step
+# reads. Every other field is recomputed by the step's forward pass before it is read.
+INTEGRATION_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart",
+                      "plugin_state", "ctrl", "qfrc_applied", "xfrc_applied", "eq_active",
+                      "mocap_pos", "mocap_quat", "userdata")
+
+
+def derived_data_mask(tree: Any) -> Any:
+  """``tree`` with each leaf replaced by True where it lies in an ``mjx.Data`` outside
+  the integration state (:data:`INTEGRATION_FIELDS`), False elsewhere: the leaves that a
+  saved state may leave out, since the next step recomputes them before reading them."""
+  def mark(x):
+    if not isinstance(x, mjx.Data):
+      return False
+    derived = jax.tree_util.tree_map(lambda _: True, x)
+    return derived.replace(**{f: jax.tree_util.tree_map(lambda _: False, getattr(x, f))
+                              for f in INTEGRATION_FIELDS})
+  return jax.tree_util.tree_map(mark, tree, is_leaf=lambda x: isinstance(x, mjx.Data))
+
+
 def arc_qpos(cfg: SimConfig, bend: jax.Array) -> jax.Array:
   """Hinge angles (n_capsules,) of a circular arc that turns by ``bend`` radians.
 
