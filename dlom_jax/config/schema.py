@@ -502,8 +502,9 @@ class RobustnessConfig:
   # "NAME=VALUE[/ESTIMATE]" (NAME of PERTURBATION_NAMES; ESTIMATE of ESTIMATES, how missing
   # keypoints are filled, default hold) or "none", the unperturbed reference. The occlusion
   # runs with the fill from the visible keypoints alone (interpolate) beside the two from
-  # the wrench, which is the comparison that says what the force adds.
-  levels: tuple[str, ...] = ("none", "keypoint_noise_mm=2", "keypoint_noise_mm=5",
+  # the wrench, which is the comparison that says what the force adds. With the two
+  # strategies on the 80 extended large tasks: 1,120 episodes in one program, the soak.
+  levels: tuple[str, ...] = ("none", "keypoint_noise_mm=5",
                              "occluded_keypoints=3/interpolate", "occluded_keypoints=3/force",
                              "occluded_keypoints=3/f2pt", "stiffness_scale=0.5",
                              "stiffness_scale=2")
