@@ -8,22 +8,31 @@ batch, the MPC programs' compile and the dataset's cold collection, before and a
 Writes ``DIR/perf.json`` (``before``, ``after``, ``runs``, ``definitions``) and
 ``DIR/perf.md`` (:func:`dlom_jax.control.perf.perf`). Run it alone on the device: its
 figures are wall times. It enables no persistent compile cache, so compiles are cold.
+
+    python -m experiments.bench_perf --summarise DIR/perf.json [--demo-before ...] [--demo-after ...]
+
+fills in the figures of a run that a time limit cut off, from the measurements its
+perf.json kept (:func:`dlom_jax.control.perf.summarise`; the missing ones are None), and
+rewrites it and ``perf.md`` beside it, running nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from dlom_jax import cli
 from dlom_jax.control.benchmark import load_study_inputs
-from dlom_jax.control.perf import perf
-from dlom_jax.utils import mjx_xla_flags
+from dlom_jax.control.perf import perf, perf_table, summarise
+from dlom_jax.utils import atomic_write_text, mjx_xla_flags, provenance, write_json
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
   cli.model_flags(parser, static=False)
   cli.tasks_flag(parser)
+  parser.add_argument("--summarise", default=None, metavar="PERF_JSON",
+                      help="fill in the figures of this cut-off run's perf.json, run nothing")
   for when in ("before", "after"):
     parser.add_argument(f"--demo-{when}", default=None,
                         help=f"stage record (stages.json) of a make demo run {when} the change")
@@ -31,6 +40,9 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  if args.summarise:
+    _summarise(Path(args.summarise), args.demo_before, args.demo_after)
+    return
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
   import jax
@@ -47,6 +59,25 @@ def main(argv=None) -> None:
   for form in ("before", "after"):
     print(form, {k: v for k, v in out[form].items() if k != "device"})
   print(f"wrote {workdir / 'perf.json'} and {workdir / 'perf.md'}")
+
+
+def _summarise(path: Path, demo_before: str | None, demo_after: str | None) -> None:
+  try:
+    out = json.loads(path.read_text())
+  except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
+    raise SystemExit(f"--summarise {path}: cannot read it as JSON ({e})") from None
+  if not isinstance(out, dict) or not isinstance(out.get("runs"), dict) or "forms" not in out:
+    raise SystemExit(f"--summarise {path}: holds no 'runs' and 'forms' (not a perf.json)")
+  summarise(out, demo_before, demo_after)
+  # The figures stay the run's (its provenance); this step only adds them up.
+  out["summarised"] = {k: v for k, v in provenance().items() if k in ("command", "commit",
+                                                                       "date")}
+  write_json(path, out)
+  atomic_write_text(path.with_name("perf.md"), perf_table(out))
+  for form in ("before", "after"):
+    print(form, {k: v for k, v in out[form].items() if k != "device"})
+  print(f"not measured: {out['not_measured']}")
+  print(f"wrote {path} and {path.with_name('perf.md')}")
 
 
 if __name__ == "__main__":

@@ -91,9 +91,35 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   assert f["peak_flop_per_s"] is None
   saved = json.loads((tmp_path / "perf.json").read_text())
   assert set(saved["before"]) == set(saved["after"]) == set(perf.KEYS)
+  assert saved["not_measured"] == []
   table = (tmp_path / "perf.md").read_text()
   assert "| `closed_loop_ms_per_step_one_task` | 2 | 0.5 | 0.25 |" in table
   assert "| `demo_cpu_s` | 300 | 30 | 0.10 |" in table
+  assert "Not measured" not in table
+
+  # A run cut off before its batch's after form and the dataset: the command fills in what
+  # was measured from its perf.json, and leaves the rest None.
+  from experiments import bench_perf
+  cut = tmp_path / "cut" / "perf.json"
+  cut.parent.mkdir()
+  for r in ("table1_after", "dataset"):
+    del saved["runs"][r]
+  cut.write_text(json.dumps({**saved, "before": {}, "after": {}, "not_measured": []}))
+  bench_perf.main(["--summarise", str(cut), "--demo-after", str(after)])
+  got = json.loads(cut.read_text())
+  assert got["not_measured"] == ["table1_after", "dataset"]
+  assert got["before"]["closed_loop_s_per_step_table1_hybrid"] == pytest.approx(0.014)
+  assert got["after"]["closed_loop_s_per_step_table1_hybrid"] is None
+  assert got["after"]["closed_loop_ms_per_step_one_task"] == pytest.approx(0.5)
+  assert got["before"]["paper_dataset_cold_s"] is None
+  assert got["before"]["demo_cpu_s"] is None and got["after"]["demo_cpu_s"] == pytest.approx(30)
+  assert got["provenance"] == saved["provenance"]  # the figures stay the run's
+  assert set(got["summarised"]) == {"command", "commit", "date"}
+  table = (cut.parent / "perf.md").read_text()
+  assert "| `closed_loop_s_per_step_table1_hybrid` | 0.014 | – | – |" in table
+  assert "Not measured in this run" in table and "`dataset`" in table
+  with pytest.raises(SystemExit, match="not a perf.json"):
+    bench_perf.main(["--summarise", str(before)])
 
 
 def test_a_batch_form_unchanged_is_timed_once_and_said_so(runs, test_cfg, tmp_path):

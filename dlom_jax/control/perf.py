@@ -204,24 +204,45 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
   if cfg.bench.perf_dataset:
     runs["dataset"] = paper_dataset_cold(cfg)
     save()
-  table_after = runs.get("table1_after", runs["table1_before"])
-  for form, one_run, table in (("before", runs["one_task_before"], runs["table1_before"]),
-                               ("after", runs["one_task_after"], table_after)):
-    compiles = [one_run["compile_s"], table["compile_s"]]
-    if "dataset" in runs:
-      compiles.append(runs["dataset"]["compile_s"])
-    record = demo_before if form == "before" else demo_after
+  summarise(out, demo_before, demo_after)
+  save()
+  atomic_write_text(workdir / "perf.md", perf_table(out))
+  return out
+
+
+# The measurements of a run, in the order perf() makes them.
+RUNS = ("one_task_before", "one_task_after", "solve_flops", "table1_before", "table1_after",
+        "dataset")
+
+
+def summarise(out: dict, demo_before: str | None = None,
+              demo_after: str | None = None) -> dict:
+  """Fills ``out``'s ``before`` and ``after`` figures, ``same_program`` and
+  ``not_measured`` from the measurements in ``out["runs"]``, in place; returns ``out``.
+
+  :func:`perf`'s last step, and what makes a run cut off by a time limit usable: its
+  perf.json keeps every measurement that finished, and a figure whose measurement is
+  missing is None (listed in ``not_measured``; the compile maximum then spans the programs
+  that were timed)."""
+  runs = out["runs"]
+  after = out["forms"]["after"]
+  same = (after["remat"], after["unroll"]) == BEFORE
+  forms = (("before", runs.get("one_task_before"), runs.get("table1_before"), demo_before),
+           ("after", runs.get("one_task_after"),
+            runs.get("table1_before" if same else "table1_after"), demo_after))
+  for form, one_run, table, record in forms:
+    compiles = [r["compile_s"] for r in (one_run, table, runs.get("dataset")) if r]
     out[form] = {
-        "closed_loop_ms_per_step_one_task": 1e3 * one_run["s_per_control_step"],
-        "closed_loop_s_per_step_table1_hybrid": table["s_per_control_step"],
-        "mjx_compile_s_max": max(compiles),
+        "closed_loop_ms_per_step_one_task":
+            1e3 * one_run["s_per_control_step"] if one_run else None,
+        "closed_loop_s_per_step_table1_hybrid": table["s_per_control_step"] if table else None,
+        "mjx_compile_s_max": max(compiles) if compiles else None,
         "paper_dataset_cold_s": runs["dataset"]["total_s"] if "dataset" in runs else None,
         "demo_cpu_s": demo_seconds(record) if record else None,
         "device": ", ".join(out["provenance"]["device"]["devices"])}
-  out["same_program"] = {"closed_loop_s_per_step_table1_hybrid": after == BEFORE,
+  out["same_program"] = {"closed_loop_s_per_step_table1_hybrid": same,
                          "paper_dataset_cold_s": "dataset" in runs}
-  save()
-  atomic_write_text(workdir / "perf.md", perf_table(out))
+  out["not_measured"] = [r for r in RUNS if r not in runs and not (same and r == "table1_after")]
   return out
 
 
@@ -237,5 +258,17 @@ def perf_table(out: dict) -> str:
     same = " (one program)" if out.get("same_program", {}).get(key) else ""
     fmt = lambda v: "–" if v is None else f"{v:.3g}"
     lines.append(f"| `{key}`{same} | {fmt(b)} | {fmt(a)} | {ratio} |")
+  flops = out.get("runs", {}).get("solve_flops")
+  if flops:
+    lines.append("")
+    for form in ("before", "after"):
+      rate, peak = flops.get(f"achieved_flop_per_s_{form}"), flops.get(f"fraction_of_peak_{form}")
+      if rate is not None:
+        share = "" if not peak else " (" + ", ".join(
+            f"{v:.2%} of the {k} peak" for k, v in peak.items()) + ")"
+        lines.append(f"- The solve, {form}: {rate:.3g} FLOP/s{share}.")
+  if out.get("not_measured"):
+    lines += ["", "Not measured in this run (it stopped first, or the measurement was off): "
+              + ", ".join(f"`{r}`" for r in out["not_measured"]) + "."]
   lines += ["", "Definitions:", ""] + [f"- `{k}`: {v}" for k, v in out["definitions"].items()]
   return "\n".join(lines) + "\n"
