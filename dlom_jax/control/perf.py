@@ -248,9 +248,11 @@ def summarise(out: dict, demo_before: str | None = None,
 
 def perf_table(out: dict) -> str:
   """``perf.md``: one row per figure, before, after and their ratio."""
+  device = out["provenance"]["device"]
   lines = [f"# Where users wait (`{out['preset']}` preset)", "",
            f"`{out['provenance']['command']}` · commit `{out['provenance']['commit'][:7]}` · "
-           f"{out['provenance']['device'].get('backend', '')} · {out['provenance']['date']}", "",
+           f"{', '.join(device.get('devices', [])) or device.get('backend', '')} · "
+           f"{out['provenance']['date']}", "",
            "| figure | before | after | after / before |", "| --- | --- | --- | --- |"]
   for key in KEYS[:-1]:
     b, a = out["before"].get(key), out["after"].get(key)
