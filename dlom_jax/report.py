@@ -349,6 +349,11 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   rb, d = _load(workdir, "control", "robustness.json")
   if rb:
     lines += _robustness_lines(rb, d)
+  pf, d = _load(workdir, "control", "perf.json")
+  if pf:
+    from dlom_jax.control.perf import perf_rows  # here: perf imports this module
+    lines += ["## Where users wait (speed bench)", "", _prov(pf), ""] + perf_rows(pf) + [
+        "", f"Each figure's definition is in [`{d}perf.md`]({d}perf.md).", ""]
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:
     lines += ["## MPC sweep", "", _prov(sw), "",

@@ -120,6 +120,11 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   assert "Not measured in this run" in table and "`dataset`" in table
   with pytest.raises(SystemExit, match="not a perf.json"):
     bench_perf.main(["--summarise", str(before)])
+  # The reproduction report repeats the figures beside the other results.
+  from dlom_jax.report import report
+  text = report(test_cfg, cut.parent)
+  assert "## Where users wait (speed bench)" in text
+  assert "| `closed_loop_s_per_step_table1_hybrid` | 0.014 | – | – |" in text
 
 
 def test_a_batch_form_unchanged_is_timed_once_and_said_so(runs, test_cfg, tmp_path):

@@ -252,8 +252,15 @@ def perf_table(out: dict) -> str:
   lines = [f"# Where users wait (`{out['preset']}` preset)", "",
            f"`{out['provenance']['command']}` · commit `{out['provenance']['commit'][:7]}` · "
            f"{', '.join(device.get('devices', [])) or device.get('backend', '')} · "
-           f"{out['provenance']['date']}", "",
-           "| figure | before | after | after / before |", "| --- | --- | --- | --- |"]
+           f"{out['provenance']['date']}", ""] + perf_rows(out)
+  lines += ["", "Definitions:", ""] + [f"- `{k}`: {v}" for k, v in out["definitions"].items()]
+  return "\n".join(lines) + "\n"
+
+
+def perf_rows(out: dict) -> list[str]:
+  """The figures' table, the solve's FLOP/s and what was not measured (perf.md's body,
+  which the reproduction report repeats)."""
+  lines = ["| figure | before | after | after / before |", "| --- | --- | --- | --- |"]
   for key in KEYS[:-1]:
     b, a = out["before"].get(key), out["after"].get(key)
     ratio = f"{a / b:.2f}" if a is not None and b else "–"
@@ -272,5 +279,4 @@ def perf_table(out: dict) -> str:
   if out.get("not_measured"):
     lines += ["", "Not measured in this run (it stopped first, or the measurement was off): "
               + ", ".join(f"`{r}`" for r in out["not_measured"]) + "."]
-  lines += ["", "Definitions:", ""] + [f"- `{k}`: {v}" for k, v in out["definitions"].items()]
-  return "\n".join(lines) + "\n"
+  return lines
