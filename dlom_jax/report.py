@@ -352,7 +352,11 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   pf, d = _load(workdir, "control", "perf.json")
   if pf:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module
-    lines += ["## Where users wait (speed bench)", "", _prov(pf), ""] + perf_rows(pf) + [
+    added = pf.get("summarised")
+    lines += ["## Where users wait (speed bench)", "", _prov(pf), ""] + ([
+        f"A time limit cut the run off; its figures were added up from the measurements it "
+        f"kept by `{added['command']}` · commit `{added['commit'][:7]}` · {added['date']}.",
+        ""] if added else []) + perf_rows(pf) + [
         "", f"Each figure's definition is in [`{d}perf.md`]({d}perf.md).", ""]
   sw, d = _load(workdir, "control", "sweep_mpc.json")
   if sw:

@@ -104,7 +104,8 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   cut.parent.mkdir()
   for r in ("table1_after", "dataset"):
     del saved["runs"][r]
-  cut.write_text(json.dumps({**saved, "before": {}, "after": {}, "not_measured": []}))
+  cut.write_text(json.dumps({**saved, "before": {}, "after": {}, "not_measured": [],
+                             "demo_records": {}}))
   bench_perf.main(["--summarise", str(cut), "--demo-after", str(after)])
   got = json.loads(cut.read_text())
   assert got["not_measured"] == ["table1_after", "dataset"]
@@ -118,12 +119,15 @@ def test_each_form_is_timed_by_its_own_run_and_the_compile_is_told_apart(
   table = (cut.parent / "perf.md").read_text()
   assert "| `closed_loop_s_per_step_table1_hybrid` | 0.014 | – | – |" in table
   assert "Not measured in this run" in table and "`dataset`" in table
+  # Called again without the records, it reads the ones named before.
+  bench_perf.main(["--summarise", str(cut)])
+  assert json.loads(cut.read_text())["after"]["demo_cpu_s"] == pytest.approx(30)
   with pytest.raises(SystemExit, match="not a perf.json"):
     bench_perf.main(["--summarise", str(before)])
   # The reproduction report repeats the figures beside the other results.
   from dlom_jax.report import report
   text = report(test_cfg, cut.parent)
-  assert "## Where users wait (speed bench)" in text
+  assert "## Where users wait (speed bench)" in text and "were added up from" in text
   assert "| `closed_loop_s_per_step_table1_hybrid` | 0.014 | – | – |" in text
 
 
@@ -134,6 +138,7 @@ def test_a_batch_form_unchanged_is_timed_once_and_said_so(runs, test_cfg, tmp_pa
   assert (out["before"]["closed_loop_s_per_step_table1_hybrid"]
           == out["after"]["closed_loop_s_per_step_table1_hybrid"])
   assert out["before"]["demo_cpu_s"] is None
+  assert out["not_measured"] == []  # the batch's after form is the before form's program
   assert "| `closed_loop_s_per_step_table1_hybrid` (one program) |" in (
       tmp_path / "perf.md").read_text()
 

@@ -645,12 +645,18 @@ def test_the_figures_legend_names_a_fill_drawn_only_beside_the_first_panel(tmp_p
             "extended": {"large": {"success_rate": 0.8, "held_success_rate": 0.7}}}
   results = {"suites": {"extended": {}}, "curves": [
       entry("none", 0.0), entry("keypoint_noise_mm", 5.0), entry("occluded_keypoints", 3.0),
-      entry("occluded_keypoints", 3.0, "force")]}
+      entry("occluded_keypoints", 3.0, "force"), entry("occluded_keypoints", 3.0, "f2pt"),
+      entry("occluded_keypoints", 3.0, "interpolate")]}
   import matplotlib.pyplot as plt
   fig = curves_figure(results)
   legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+  # Within one strategy's colour, each fill has its own line style and marker.
+  styles = {line.get_label(): (line.get_linestyle(), line.get_marker())
+            for line in fig.axes[1].get_lines() if not line.get_label().startswith("_")}
   plt.close(fig)
-  assert legend == ["p_mpc_short (hold)", "p_mpc_short (force)"]
+  assert legend == ["p_mpc_short (hold)", "p_mpc_short (force)", "p_mpc_short (f2pt)",
+                    "p_mpc_short (interpolate)"]
+  assert len(set(styles.values())) == 4, styles
   path = tmp_path / "robustness.json"
   path.write_text(json.dumps(results))
   cmd.main(["--replot", str(path)])

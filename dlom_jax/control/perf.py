@@ -31,7 +31,7 @@ from dlom_jax.control.strategies import Models, strategy_setting
 from dlom_jax.report import timed_stages
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import Workspace
-from dlom_jax.utils import atomic_write_text, provenance, write_json
+from dlom_jax.utils import atomic_write_text, display_path, provenance, write_json
 
 KEYS = ("closed_loop_ms_per_step_one_task", "closed_loop_s_per_step_table1_hybrid",
         "mjx_compile_s_max", "paper_dataset_cold_s", "demo_cpu_s", "device")
@@ -223,13 +223,19 @@ def summarise(out: dict, demo_before: str | None = None,
   :func:`perf`'s last step, and what makes a run cut off by a time limit usable: its
   perf.json keeps every measurement that finished, and a figure whose measurement is
   missing is None (listed in ``not_measured``; the compile maximum then spans the programs
-  that were timed)."""
+  that were timed). The stage records named (``demo_*``) are kept in ``demo_records``,
+  so a later call that names none reads the same ones."""
   runs = out["runs"]
   after = out["forms"]["after"]
   same = (after["remat"], after["unroll"]) == BEFORE
-  forms = (("before", runs.get("one_task_before"), runs.get("table1_before"), demo_before),
+  records = out.setdefault("demo_records", {})
+  for form, record in (("before", demo_before), ("after", demo_after)):
+    if record:
+      records[form] = display_path(record)
+  forms = (("before", runs.get("one_task_before"), runs.get("table1_before"),
+            records.get("before")),
            ("after", runs.get("one_task_after"),
-            runs.get("table1_before" if same else "table1_after"), demo_after))
+            runs.get("table1_before" if same else "table1_after"), records.get("after")))
   for form, one_run, table, record in forms:
     compiles = [r["compile_s"] for r in (one_run, table, runs.get("dataset")) if r]
     out[form] = {

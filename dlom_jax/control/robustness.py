@@ -241,6 +241,12 @@ def _suite_task(slices: dict[str, slice], b: int) -> dict:
   raise IndexError(f"task {b} lies in no suite of {list(slices)}")
 
 
+# Line style and marker of each fill of missing keypoints, so that the occlusion panel
+# tells the fills apart within one strategy's colour.
+ESTIMATE_STYLES = {"hold": ("-", "o"), "interpolate": ("-.", "s"), "force": ("--", "^"),
+                   "f2pt": (":", "D")}
+
+
 def plot_curves(results: dict, path: Path) -> None:
   """Draws :func:`curves_figure` of ``results`` (robustness.json's contents) to ``path``."""
   save_figure(curves_figure(results), path)
@@ -248,7 +254,8 @@ def plot_curves(results: dict, path: Path) -> None:
 
 def curves_figure(results: dict):
   """One panel per perturbation: large-task success against the level, one line per
-  strategy and estimate (held success dotted); the unperturbed run is each curve's first
+  strategy (colour) and estimate (style, :data:`ESTIMATE_STYLES`), held success thin with
+  hollow markers; the unperturbed run is each curve's first
   point where the perturbation's zero is its level. One legend names every line of every
   panel (an estimate other than hold appears only in the panels of its perturbation)."""
   import matplotlib
@@ -274,11 +281,11 @@ def curves_figure(results: dict):
         if not pts:
           continue
         x = [p[0] for p in pts]
-        ls = "-" if estimate == "hold" else "--"
-        ax.plot(x, [100 * p[1]["success_rate"] for p in pts], ls, marker="o",
+        ls, marker = ESTIMATE_STYLES.get(estimate, ("-", "o"))
+        ax.plot(x, [100 * p[1]["success_rate"] for p in pts], ls=ls, marker=marker,
                 color=colours[strategy], label=f"{strategy} ({estimate})")
-        ax.plot(x, [100 * p[1].get("held_success_rate", np.nan) for p in pts], ":",
-                color=colours[strategy], lw=0.8)
+        ax.plot(x, [100 * p[1].get("held_success_rate", np.nan) for p in pts], ls=ls,
+                marker=marker, mfc="none", color=colours[strategy], lw=0.6, alpha=0.6)
     ax.axhline(80, color="k", lw=0.5, ls=":")
     ax.set(xlabel=kind, ylabel=f"{suite} large-task success (%)", ylim=(0, 102))
   lines = {}
@@ -287,6 +294,6 @@ def curves_figure(results: dict):
       if not line.get_label().startswith("_"):
         lines.setdefault(line.get_label(), line)
   axes[0][0].legend(list(lines.values()), list(lines), fontsize=7,
-                    title="dotted: held success", title_fontsize=7)
+                    title="thin, hollow: held success", title_fontsize=7)
   fig.tight_layout()
   return fig

@@ -69,7 +69,9 @@ class State:
 
 
 # MuJoCo's integration state (mjSTATE_INTEGRATION): the fields of mjx.Data that a step
-# reads. Every other field is recomputed by the step's forward pass before it is read.
+# reads. In this scene every other field is recomputed by the step's forward pass before
+# it is read (its sensors are all enabled; a disabled sensor's sensordata would persist),
+# which the resume test in tests/test_control.py checks bit for bit.
 INTEGRATION_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart",
                       "plugin_state", "ctrl", "qfrc_applied", "xfrc_applied", "eq_active",
                       "mocap_pos", "mocap_quat", "userdata")
