@@ -328,6 +328,19 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
   assert seconds_again == seconds
   for key in ("rmse", "keypoints", "actions", "waypoint", "unstable", "waypoints"):
     np.testing.assert_array_equal(again[key], out[key], err_msg=key)
+  # Keeping only some outputs keeps them alone, in memory and in the resume file.
+  few = tmp_path / "few.resume.npz"
+  kept, _ = run_episodes(whole, starts, targets, hyper, resume=few, fingerprint="a",
+                         outputs=("rmse",))
+  assert set(kept) == {"rmse", "unstable", "waypoints"}
+  np.testing.assert_array_equal(kept["rmse"], ref["rmse"])
+  with np.load(few) as z:
+    assert [k for k in z.files if k.startswith("out/")] == ["out/rmse"]
+  with pytest.raises(ValueError, match=r"saved without the outputs \['keypoints'\]"):
+    run_episodes(whole, starts, targets, hyper, resume=few, fingerprint="a",
+                 outputs=("rmse", "keypoints"))
+  with pytest.raises(ValueError, match=r"outputs \['torque'\]: the loop returns only"):
+    run_episodes(whole, starts, targets, hyper, outputs=("torque",))
   # Sharded over the two CPU devices, task by task, it is the same computation.
   sharded, _ = run_episodes(whole, starts, targets, hyper, devices=jax.devices())
   np.testing.assert_allclose(sharded["rmse"], ref["rmse"], atol=1e-6)

@@ -157,10 +157,12 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                       sort_keys=True).encode())
   resume = workdir / "episodes.resume.npz"
   t0 = time.perf_counter()
+  # Only what the curves read: the measured keypoints, kept too, would double the resume file.
   out, invocations = run_episodes(program, joined.start_states(env),
                                   jnp.asarray(joined.target_keypoints), stack_settings(settings),
                                   resume=resume, fingerprint=h.hexdigest(), log=log,
-                                  perturb=perturb)
+                                  perturb=perturb, outputs=("rmse", "keypoints", "actions",
+                                                            "wrench", "predicted"))
   wall = time.perf_counter() - t0
   keys = ("rmse", "keypoints", "actions", "wrench", "unstable")
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],

@@ -388,14 +388,17 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
                  resume: str | Path | None = None, fingerprint: str = "",
                  log: Callable[[str], None] | None = None,
                  devices: list | None = None,
-                 perturb: Perturbation | None = None) -> tuple[dict, list[list[float]]]:
+                 perturb: Perturbation | None = None,
+                 outputs: tuple[str, ...] | None = None) -> tuple[dict, list[list[float]]]:
   """Runs whole episodes segment by segment.
 
   Returns (numpy outputs (S, B, T, ...), the wall seconds of the segments, one list per
   invocation that ran any: each list's first includes that invocation's compile).
   ``devices`` (e.g. ``jax.local_devices()``) shards the tasks over them (:func:`shard_tasks`).
   ``perturb``: one row of perturbation levels per setting (see :class:`EpisodesProgram`);
-  the fingerprint of a resumed run must cover it.
+  the fingerprint of a resumed run must cover it. ``outputs``: the per-step arrays to keep
+  (e.g. ``("rmse", "keypoints")``; None: every one the loop returns), in memory and in the
+  resume file, which a large perturbed run's measured keypoints would otherwise double.
 
   With ``resume`` (a file path) the carry, the outputs so far, the segment times and the
   devices each invocation ran on (:func:`resume_devices`) are saved there (atomically)
@@ -444,7 +447,11 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       carry = jax.tree_util.tree_unflatten(
           treedef, [jax.device_put(z[n], s) if n in z.files else x
                     for n, s, x in zip(names, shardings, leaves)])
-      keys = sorted({k.split("/", 1)[1] for k in z.files if k.startswith("out/")})
+      saved_out = {k.split("/", 1)[1] for k in z.files if k.startswith("out/")}
+      keys = sorted(saved_out & set(outputs) if outputs else saved_out)
+      if done and outputs and set(outputs) - set(keys):
+        raise ValueError(f"{resume}: saved without the outputs {sorted(set(outputs) - set(keys))}"
+                         "; delete it to start again")
       outs = [{k: z[f"out/{k}"] for k in keys}] if done else []
       invocations = json.loads(str(z["segment_s"])) if "segment_s" in z.files else []
       ran_on = _saved_devices(z)
@@ -455,6 +462,11 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     t0 = time.perf_counter()
     carry, out = program.segment(carry, way, hyper)
     out = to_numpy(jax.block_until_ready(out))
+    if outputs is not None:
+      missing = set(outputs) - set(out)
+      if missing:
+        raise ValueError(f"outputs {sorted(missing)}: the loop returns only {sorted(out)}")
+      out = {k: out[k] for k in outputs}
     outs.append(out)
     done += program.segment_steps
     seconds.append(time.perf_counter() - t0)
