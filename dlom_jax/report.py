@@ -354,8 +354,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module
     added = pf.get("summarised")
     lines += ["## Where users wait (speed bench)", "", _prov(pf), ""] + ([
-        f"A time limit cut the run off; its figures were added up from the measurements it "
-        f"kept by `{added['command']}` · commit `{added['commit'][:7]}` · {added['date']}.",
+        f"Its figures were added up from the measurements it kept, after the run, by "
+        f"`{added['command']}` · commit `{added['commit'][:7]}` · {added['date']}.",
         ""] if added else []) + perf_rows(pf) + [
         "", f"Each figure's definition is in [`{d}perf.md`]({d}perf.md).", ""]
   sw, d = _load(workdir, "control", "sweep_mpc.json")
