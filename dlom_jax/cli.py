@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import typing
 from typing import Callable
@@ -45,6 +46,19 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   except config_lib.ConfigError as e:
     parser.error(str(e))
   return cfg, args
+
+
+def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],
+                 kind: str) -> dict:
+  """A results file named by a command's ``flag``, or an exit that names the flag, the
+  file and what is wrong: unreadable, not JSON, or not ``kind`` (``is_kind`` is False)."""
+  try:
+    results = json.loads(Path(path).read_text())
+  except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
+    raise SystemExit(f"{flag} {path}: cannot read it as JSON ({e})") from None
+  if not is_kind(results):
+    raise SystemExit(f"{flag} {path}: not {kind}")
+  return results
 
 
 def write_config(cfg: config_lib.Config, workdir: str | Path) -> Path:

@@ -19,13 +19,12 @@ rewrites it and ``perf.md`` beside it, running nothing.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dlom_jax import cli
 from dlom_jax.control.benchmark import load_study_inputs
-from dlom_jax.control.perf import perf, perf_table, summarise
-from dlom_jax.utils import atomic_write_text, mjx_xla_flags, provenance, write_json
+from dlom_jax.control.perf import perf, summarise_file
+from dlom_jax.utils import mjx_xla_flags
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
@@ -62,18 +61,10 @@ def main(argv=None) -> None:
 
 
 def _summarise(path: Path, demo_before: str | None, demo_after: str | None) -> None:
-  try:
-    out = json.loads(path.read_text())
-  except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
-    raise SystemExit(f"--summarise {path}: cannot read it as JSON ({e})") from None
-  if not isinstance(out, dict) or not isinstance(out.get("runs"), dict) or "forms" not in out:
-    raise SystemExit(f"--summarise {path}: holds no 'runs' and 'forms' (not a perf.json)")
-  summarise(out, demo_before, demo_after)
-  # The figures stay the run's (its provenance); this step only adds them up.
-  out["summarised"] = {k: v for k, v in provenance().items() if k in ("command", "commit",
-                                                                       "date")}
-  write_json(path, out)
-  atomic_write_text(path.with_name("perf.md"), perf_table(out))
+  out = cli.read_results(
+      "--summarise", path, lambda r: isinstance(r, dict) and isinstance(r.get("runs"), dict)
+      and "forms" in r, "a perf.json: it holds no 'runs' and 'forms'")
+  summarise_file(out, path, demo_before, demo_after)
   for form in ("before", "after"):
     print(form, {k: v for k, v in out[form].items() if k != "device"})
   print(f"not measured: {out['not_measured']}")

@@ -19,7 +19,6 @@ redraws ``DIR/robustness.png`` from a finished run's results, running nothing.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dlom_jax import cli
@@ -38,13 +37,9 @@ def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
   if args.replot:
     path = Path(args.replot)
-    try:
-      results = json.loads(path.read_text())
-    except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
-      raise SystemExit(f"--replot {path}: cannot read it as JSON ({e})") from None
-    if not isinstance(results, dict) or not results.get("curves") or not results.get("suites"):
-      raise SystemExit(f"--replot {path}: holds no 'curves' and 'suites' (not a "
-                       "robustness.json)")
+    results = cli.read_results(
+        "--replot", path, lambda r: isinstance(r, dict) and bool(r.get("curves"))
+        and bool(r.get("suites")), "a robustness.json: it holds no 'curves' and 'suites'")
     plot_curves(results, path.with_suffix(".png"))
     print(f"wrote {path.with_suffix('.png')}")
     return

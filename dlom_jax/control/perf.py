@@ -177,7 +177,7 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
                    "after": {"remat": after[0], "unroll": after[1],
                              "one_task": {"remat": False, "unroll": after[1]}}},
          "runs": {}, "before": {}, "after": {}}
-  save = lambda: write_json(workdir / "perf.json", out)
+  save = lambda: write_json(workdir / "perf.json", out)  # perf.md once all have run
   runs = out["runs"]
   one = joined.take([0])
   runs["one_task_before"] = closed_loop_cost(env, models, one, cfg, *BEFORE)
@@ -205,8 +205,25 @@ def perf(cfg: config_lib.Config, models: Models, suites: dict[str, tasks_lib.Tas
     runs["dataset"] = paper_dataset_cold(cfg)
     save()
   summarise(out, demo_before, demo_after)
-  save()
-  atomic_write_text(workdir / "perf.md", perf_table(out))
+  _write(out, workdir / "perf.json")
+  return out
+
+
+def _write(out: dict, path: Path) -> None:
+  """perf.json at ``path`` and perf.md beside it."""
+  write_json(path, out)
+  atomic_write_text(path.with_name("perf.md"), perf_table(out))
+
+
+def summarise_file(out: dict, path: str | Path, demo_before: str | None = None,
+                   demo_after: str | None = None) -> dict:
+  """:func:`summarise` of a perf.json's contents ``out``, read from ``path`` and written
+  back there with perf.md beside it; the figures keep the run's provenance, and the step
+  that added them up is recorded under ``summarised``. Returns ``out``."""
+  summarise(out, demo_before, demo_after)
+  out["summarised"] = {k: v for k, v in provenance().items()
+                       if k in ("command", "commit", "date")}
+  _write(out, Path(path))
   return out
 
 
