@@ -205,6 +205,32 @@ def test_missing_keypoints_are_filled_from_the_visible_ones_and_from_the_force()
                  perturb=pt.perturbation(dataclasses.replace(tail, estimate="force"), 5))
 
 
+def test_only_the_estimates_a_row_can_use_are_computed():
+  """A shape map no row uses is never called (it would cost every step for nothing), and a
+  row naming an estimate its levels do not compute is refused, not shown the held values."""
+  sim = config.get_preset("test").sim
+  wrench = jnp.array([0.0, 1e-3, 2e-4])
+  true = statics.keypoints_from_wrench(sim, wrench)
+  obs = Observation(true, jnp.zeros(3), wrench, jnp.zeros(3))
+
+  def never(_):
+    raise AssertionError("a shape map no row uses was computed")
+
+  tail = PerturbConfig(occlusion_start=3, occlusion_length=2)
+  rows = [PerturbConfig(keypoint_sigma_mm=1.0, estimate="f2pt"),  # nothing goes missing
+          dataclasses.replace(tail, estimate="interpolate")]
+  levels = pt.stack_perturbations(rows, 5)
+  assert levels.estimates == ("interpolate",)
+  assert pt.stack_perturbations(rows[:1], 5).estimates == ()
+  row = jax.tree_util.tree_map(lambda x: x[1], levels)
+  got = pt.measure(row, jax.random.PRNGKey(0), obs, jnp.zeros_like(true), never, never)[0]
+  np.testing.assert_array_equal(got.keypoints[3:], jnp.stack([true[2]] * 2))
+  with pytest.raises(ValueError, match=r"estimate='force' is not among the estimates these "
+                                       r"levels compute \(Perturbation.estimates=\('interp"):
+    pt.check_computed(row.replace(estimate=jnp.asarray(config.schema.ESTIMATES.index("force"))))
+  pt.check_computed(jax.tree_util.tree_map(lambda x: x[0], levels))  # its f2pt misses nothing
+
+
 def test_the_fill_errors_measure_each_estimate_against_the_truth():
   """On a rod at rest the static map is the truth: the force estimate's error is nil and
   vision alone's is not; a learned map that knows the shape is scored as exact too."""

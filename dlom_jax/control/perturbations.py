@@ -68,6 +68,10 @@ class Perturbation:
   damping_scale: jax.Array  # () its joint damping / the training rod's
   seed: jax.Array  # () int32, of the random draws
   estimate: jax.Array | int = 0  # () int32, index into ESTIMATES: how missing keypoints are filled
+  # The estimates :func:`measure` computes (static): those of the rows that can miss a
+  # keypoint. Every estimate is computed and the traced ``estimate`` picks one, so a fill no
+  # row uses (a shape map's solve, the F2PT's forward pass) would cost every step for nothing.
+  estimates: tuple[str, ...] = struct.field(pytree_node=False, default=ESTIMATES)
 
 
 @struct.dataclass
@@ -114,7 +118,10 @@ def _stack(rows: list, n_keypoints: int, wheres: list[str]) -> Perturbation:
       stiffness_scale=col("stiffness_scale", jnp.float32),
       damping_scale=col("damping_scale", jnp.float32),
       seed=col("seed", jnp.int32),
-      estimate=jnp.asarray([ESTIMATES.index(r.estimate) for r in rows], jnp.int32))
+      estimate=jnp.asarray([ESTIMATES.index(r.estimate) for r in rows], jnp.int32),
+      estimates=tuple(e for e in ESTIMATES
+                      if any(r.estimate == e and (r.occlusion_length > 0 or r.dropout > 0)
+                             for r in rows)))
 
 
 def episode_key(seed: jax.Array | int, task: jax.Array | int = 0) -> jax.Array:
@@ -201,11 +208,35 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
                          f"a rod measured as {tuple(noisy.shape)}: its model was trained "
                          "on another keypoint count")
       return fill_missing(noisy, missing, estimate.astype(noisy.dtype))
-    # Every estimate is computed and one is selected: the choice is traced, so one program
-    # sweeps it with the levels. The order is ESTIMATES'.
-    keypoints = jnp.stack([held, fill_missing(noisy, missing), from_map(static_shape),
-                           from_map(learned_shape)])[levels.estimate]
+    # Every estimate in use is computed and one is selected: the choice is traced, so one
+    # program sweeps it with the levels. The order is ESTIMATES'; one no row uses (see
+    # Perturbation.estimates, and check_estimate) stands as the held values, never computed.
+    fills = {"interpolate": lambda: fill_missing(noisy, missing),
+             "force": lambda: from_map(static_shape),
+             "f2pt": lambda: from_map(learned_shape)}
+    used = [e for e in ESTIMATES[1:] if e in levels.estimates]
+    keypoints = (held if not used else jnp.stack(
+        [held] + [fills[e]() if e in used else held for e in ESTIMATES[1:]])[levels.estimate])
   return obs.replace(keypoints=keypoints, wrench=wrench), keypoints
+
+
+def check_computed(levels: Perturbation) -> None:
+  """Refuses, where concrete, a row that can miss a keypoint and names an estimate its
+  levels do not compute (:attr:`Perturbation.estimates`): :func:`measure` would show the
+  held values in its place."""
+  values, length, dropout = (concrete(x) for x in (levels.estimate, levels.occlusion_length,
+                                                   levels.dropout))
+  if values is None:
+    return
+  values = np.ravel(values)
+  can_miss = np.ones(values.shape, bool)
+  if length is not None and dropout is not None:
+    can_miss = np.ravel((np.asarray(length) > 0) | (np.asarray(dropout) > 0))
+  named = {ESTIMATES[v] for v in values[can_miss]} - {"hold", *levels.estimates}
+  if named:
+    raise ValueError(f"estimate={sorted(named)[0]!r} is not among the estimates these levels "
+                     f"compute (Perturbation.estimates={levels.estimates}); build the levels "
+                     "with stack_perturbations")
 
 
 def check_estimate(levels: Perturbation, has_static_map: bool,
@@ -213,6 +244,7 @@ def check_estimate(levels: Perturbation, has_static_map: bool,
   """Refuses, where concrete, the ``force`` estimate for a plant that has no static map
   (the learned model as the plant senses no wrench) and the ``f2pt`` estimate for one
   given no learned F2PT."""
+  check_computed(levels)
   values = concrete(levels.estimate)
   if values is None:
     return

@@ -44,7 +44,7 @@ from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_in
                                           episode_segment, perturbed_start, perturbed_step,
                                           shape_rmse)
 from dlom_jax.control.mpc import solver_names
-from dlom_jax.control.perturbations import Perturbation, stack_perturbations
+from dlom_jax.control.perturbations import Perturbation, check_computed, stack_perturbations
 from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
@@ -334,6 +334,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
       if rows != (n_settings,):
         raise ValueError(f"perturbations with leading shape {rows}: the program runs "
                          f"{n_settings} settings, one row of levels each (stack_perturbations)")
+      check_computed(perturb)
       carry = start_perturbed(starts, perturb)
       # The planner starts from the wrench and shape the controller measured.
       seen = [starts.replace(keypoints=carry.obs.keypoints[i], wrench=carry.obs.wrench[i])
