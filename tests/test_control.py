@@ -555,6 +555,16 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   stricter = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, success_tol=0.001))
   with pytest.raises(pytest.fail.Exception, match="reran"):
     solver_study.run_study(stricter, tmp_path, controllers, {"paper": suite})
+  # A solver's new revision runs its own points again, and only its own.
+  from dlom_jax.control import mpc
+  assert "momentum" not in [p.split(":")[0] for p in grid]
+  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "momentum", 2)
+  kept = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
+  assert kept["runs"] == again["runs"]
+  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "sgd", 2)
+  with pytest.raises(pytest.fail.Exception, match="reran"):
+    solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
+  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "sgd", 1)
   (tmp_path / "points" / "sgd_0.5_b1.json").write_text("{")
   with pytest.raises(ValueError, match="sgd_0.5_b1.json: unreadable"):
     solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})

@@ -55,6 +55,10 @@ from dlom_jax.utils import concrete
 
 OPTIMIZERS = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
               "levenberg_marquardt", "mppi")
+# Each solver's revision: a change to what a solver does bumps its entry, so that a saved
+# result of the old code is not taken for the new one (the solver study runs such a point
+# again: solver_study.point_fingerprint). 2 for Levenberg-Marquardt: λ's floor (_LM_RANGE).
+SOLVER_REVISIONS = {**{name: 1 for name in OPTIMIZERS}, "levenberg_marquardt": 2}
 _OPTAX = {"sgd": optax.sgd, "adam": optax.adam, "momentum": lambda lr: optax.sgd(lr, 0.9)}
 MPPI_SAMPLES = 64  # sequences per MPPI iteration, the unperturbed one included
 MPPI_TEMPERATURE = 0.1  # of the samples' mean cost above the best one's

@@ -38,7 +38,7 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import (episodes_fingerprint, load_study_inputs,
                                         solve_inputs)
-from dlom_jax.control.mpc import solve_actions
+from dlom_jax.control.mpc import SOLVER_REVISIONS, solve_actions
 from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
                                          strategy_setting)
 from dlom_jax.sim import DLOEnv
@@ -196,11 +196,17 @@ def point_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
                       cfg: config_lib.Config, models: Models, program) -> str:
   """What a point's saved episodes and summaries must match: the episodes' fingerprint,
   the program's solver tuple and step bound (the carried solver state's layout), the
-  planners' parameters and the success definitions its summaries used."""
+  planners' parameters, the success definitions its summaries used and its solvers'
+  revisions (:data:`dlom_jax.control.mpc.SOLVER_REVISIONS`)."""
   h = hashlib.sha256(episodes_fingerprint(settings, suite, cfg, models).encode())
   h.update(json.dumps([list(program.optimizers), program.max_grad_steps,
                        cfg.control.success_tol, cfg.control.success_hold_steps,
                        cfg.control.abrupt_factor]).encode())
+  # A revision joins only past the first, so the points saved before revisions still match.
+  revised = sorted({(s.optimizer, SOLVER_REVISIONS[s.optimizer]) for s in settings
+                    if SOLVER_REVISIONS[s.optimizer] > 1})
+  if revised:
+    h.update(json.dumps(revised).encode())
   planners = [models.p2ft_params, models.f2pt_params]
   if models.static is not None:
     planners += [models.static.p2ft_params, models.static.f2pt_params]
