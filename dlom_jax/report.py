@@ -187,21 +187,28 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
   return lines
 
 
-def _robustness_lines(rb: dict, d: str) -> list[str]:
-  """The report's section for robustness.json (experiments.robustness)."""
+def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
+                      figure: str | None = "robustness.png") -> list[str]:
+  """The report's section for robustness.json (experiments.robustness), or for another
+  run of it under ``title``, with its ``figure`` (None: none kept)."""
   suite = next(iter(rb["suites"]))
   soak = rb["soak"]
-  lines = ["## Robustness (ours)", "", _prov(rb), "",
+  guard = rb.get("max_tension") or 0
+  lines = [title, "", _prov(rb), ""] + ([
+      f"With the tension guard on (control.max_tension = {guard:g} N).", ""] if guard else []) + [
+
            f"| strategy | perturbation | {suite} large | held | peak clamp force, median "
-           "(N) |", "| --- | --- | --- | --- | --- |"]
+           "/ largest (N) |", "| --- | --- | --- | --- | --- |"]
   for c in rb["curves"]:
     large = c[suite].get("large", {})
     lines.append(f"| {c['strategy']} | {c['label']} | {_fmt(large.get('success_rate'), '.1%')} "
                  f"| {_fmt(large.get('held_success_rate'), '.1%')} | "
-                 f"{_fmt(large.get('peak_clamp_force_n_median'), '.3g')} |")
+                 f"{_fmt(large.get('peak_clamp_force_n_median'), '.3g')} / "
+                 f"{_fmt(large.get('peak_clamp_force_n_max'), '.3g')} |")
   lines += ["", f"Soak: {soak['unstable']} unstable and {soak['non_finite']} non-finite of "
-            f"{soak['episodes']} episodes in one program (each counted as a failure).", "",
-            f"![robustness]({d}robustness.png)", ""]
+            f"{soak['episodes']} episodes in one program (each counted as a failure).", ""]
+  if figure:
+    lines += [f"![robustness]({d}{figure})", ""]
   return lines
 
 
@@ -349,6 +356,11 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   rb, d = _load(workdir, "control", "robustness.json")
   if rb:
     lines += _robustness_lines(rb, d)
+  for path in sorted(workdir.glob("robustness_*.json")):  # other runs, in results/
+    figure = path.with_suffix(".png")
+    lines += _robustness_lines(json.loads(path.read_text()), "",
+                               f"### Robustness, another run: `{path.name}`",
+                               figure.name if figure.exists() else None)
   pf, d = _load(workdir, "control", "perf.json")
   if pf:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module

@@ -630,6 +630,16 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   text = "\n".join(_robustness_lines(json.loads((tmp_path / "robustness.json").read_text()), ""))
   assert "| p_mpc_short | occluded_keypoints=2/force |" in text and "of 12 episodes" in text
   assert "| rl | none |" in text
+  # In results/, another run beside robustness.json has a section of its own, which says
+  # when its tension guard was on.
+  guarded = {**json.loads((tmp_path / "robustness.json").read_text()), "max_tension": 1.0}
+  (tmp_path / "robustness_guard.json").write_text(json.dumps(guarded))
+  from dlom_jax.report import report
+  text = report(test_cfg, tmp_path)
+  assert "![robustness](robustness.png)" in text
+  other = text.split("### Robustness, another run: `robustness_guard.json`")[1]
+  assert "With the tension guard on (control.max_tension = 1 N)." in other
+  assert "| p_mpc_short | occluded_keypoints=2/force |" in other and "![" not in other
 
 
 def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
