@@ -582,7 +582,8 @@ class ControlConfig:
   solvers: tuple[str, ...] = ()
   # Tension guard (N; 0: off): while the clamp's force exceeds it, the closed loop drops the
   # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
-  # pulls the rod taut cannot tear its weld. Off by default: the committed runs predate it.
+  # pulls the rod taut cannot tear its weld. Off by default, from the paper-scale data
+  # (results/robustness_tension_guard.json, docs/control.md): no unguarded episode tore there.
   max_tension: float = 0.0
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);
