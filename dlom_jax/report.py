@@ -196,7 +196,6 @@ def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
   guard = rb.get("max_tension") or 0
   lines = [title, "", _prov(rb), ""] + ([
       f"With the tension guard on (control.max_tension = {guard:g} N).", ""] if guard else []) + [
-
            f"| strategy | perturbation | {suite} large | held | peak clamp force, median "
            "/ largest (N) |", "| --- | --- | --- | --- | --- |"]
   for c in rb["curves"]:
@@ -357,10 +356,14 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   if rb:
     lines += _robustness_lines(rb, d)
   for path in sorted(workdir.glob("robustness_*.json")):  # other runs, in results/
+    other = json.loads(path.read_text())
+    title = f"### Robustness, another run: `{path.name}`"
+    if not {"curves", "soak", "suites"} <= set(other):
+      lines += [title, "", "Not a robustness run's file (no `curves`, `soak` or `suites`): "
+                "left out.", ""]
+      continue
     figure = path.with_suffix(".png")
-    lines += _robustness_lines(json.loads(path.read_text()), "",
-                               f"### Robustness, another run: `{path.name}`",
-                               figure.name if figure.exists() else None)
+    lines += _robustness_lines(other, "", title, figure.name if figure.exists() else None)
   pf, d = _load(workdir, "control", "perf.json")
   if pf:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module

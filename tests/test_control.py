@@ -561,10 +561,13 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   monkeypatch.setitem(mpc.SOLVER_REVISIONS, "momentum", 2)
   kept = solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
   assert kept["runs"] == again["runs"]
-  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "sgd", 2)
-  with pytest.raises(pytest.fail.Exception, match="reran"):
+
+  def rerun(*args, resume=None, **kwargs):  # names the point that runs again
+    raise RuntimeError(f"reran {resume.name}")
+  monkeypatch.setattr(solver_study, "run_episodes", rerun)
+  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "sgd", 2)  # Adam's point, first, is read back
+  with pytest.raises(RuntimeError, match=r"^reran sgd_0\.5_b1\.resume\.npz$"):
     solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})
-  monkeypatch.setitem(mpc.SOLVER_REVISIONS, "sgd", 1)
   (tmp_path / "points" / "sgd_0.5_b1.json").write_text("{")
   with pytest.raises(ValueError, match="sgd_0.5_b1.json: unreadable"):
     solver_study.run_study(cfg, tmp_path, controllers, {"paper": suite})

@@ -222,13 +222,22 @@ def test_only_the_estimates_a_row_can_use_are_computed():
   levels = pt.stack_perturbations(rows, 5)
   assert levels.estimates == ("interpolate",)
   assert pt.stack_perturbations(rows[:1], 5).estimates == ()
+  assert pt.stack_perturbations([PerturbConfig(dropout=0.2, estimate="force")], 5).estimates == (
+      "force",)
   row = jax.tree_util.tree_map(lambda x: x[1], levels)
   got = pt.measure(row, jax.random.PRNGKey(0), obs, jnp.zeros_like(true), never, never)[0]
   np.testing.assert_array_equal(got.keypoints[3:], jnp.stack([true[2]] * 2))
+  force = row.replace(estimate=jnp.asarray(config.schema.ESTIMATES.index("force")))
   with pytest.raises(ValueError, match=r"estimate='force' is not among the estimates these "
                                        r"levels compute \(Perturbation.estimates=\('interp"):
-    pt.check_computed(row.replace(estimate=jnp.asarray(config.schema.ESTIMATES.index("force"))))
+    pt.check_computed(force)
   pt.check_computed(jax.tree_util.tree_map(lambda x: x[0], levels))  # its f2pt misses nothing
+  # Under a trace no check can read the levels: the fill not computed shows NaN where
+  # keypoints are missing (a non-finite episode), never another fill's values.
+  traced = jax.jit(lambda lv: pt.measure(lv, jax.random.PRNGKey(0), obs, jnp.zeros_like(true),
+                                         never, never)[1])(force)
+  assert np.isnan(np.asarray(traced[3:])).all()
+  np.testing.assert_array_equal(traced[:3], true[:3])
 
 
 def test_the_fill_errors_measure_each_estimate_against_the_truth():
@@ -415,11 +424,17 @@ def test_the_loop_executes_each_command_delay_steps_later(episodes):
   np.testing.assert_allclose(off["actions"], off["commands"], atol=1e-6)
 
 
-def test_a_wrong_number_of_rows_is_refused(episodes, tasks):
+def test_a_wrong_number_of_rows_or_a_fill_not_computed_is_refused(episodes, tasks):
   _, starts, targets = tasks
   with pytest.raises(ValueError, match=rf"leading shape \(2,\): the program runs {len(ROWS)} sett"):
     episodes["program"].init(starts, targets, episodes["hyper"],
                              pt.stack_perturbations([PerturbConfig()] * 2, 5))
+  levels = episodes["levels"]
+  assert levels.estimates == ("hold", "force", "f2pt")
+  edited = levels.replace(estimate=jnp.full_like(
+      levels.estimate, config.schema.ESTIMATES.index("interpolate")))
+  with pytest.raises(ValueError, match="estimate='interpolate' is not among the estimates"):
+    episodes["program"].init(starts, targets, episodes["hyper"], edited)
 
 
 # ------------------------------------------------------------------ the test rod
@@ -634,8 +649,10 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   # when its tension guard was on.
   guarded = {**json.loads((tmp_path / "robustness.json").read_text()), "max_tension": 1.0}
   (tmp_path / "robustness_guard.json").write_text(json.dumps(guarded))
+  (tmp_path / "robustness_notes.json").write_text("{}")  # not a run's: named, not read
   from dlom_jax.report import report
   text = report(test_cfg, tmp_path)
+  assert "`robustness_notes.json`\n\nNot a robustness run's file" in text
   assert "![robustness](robustness.png)" in text
   other = text.split("### Robustness, another run: `robustness_guard.json`")[1]
   assert "With the tension guard on (control.max_tension = 1 N)." in other

@@ -583,7 +583,9 @@ class ControlConfig:
   # Tension guard (N; 0: off): while the clamp's force exceeds it, the closed loop drops the
   # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
   # pulls the rod taut cannot tear its weld. Off by default, from the paper-scale data
-  # (results/robustness_tension_guard.json, docs/control.md): no unguarded episode tore there.
+  # (docs/control.md): it changed nothing measurable on the unperturbed tasks
+  # (results/robustness_tension_guard.json), and no unguarded robustness episode tore
+  # (results/robustness.json, results/robustness_fills.json).
   max_tension: float = 0.0
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);

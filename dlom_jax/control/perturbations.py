@@ -176,7 +176,8 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
   estimate where missing, which the ``hold`` estimate shows again next time).
 
   ``seen`` (K, 2) holds what a missing keypoint shows under the ``hold`` estimate; without
-  it the rod is seen whole (the episode's first view), with noise only.
+  it the rod is seen whole (the episode's first view), with noise only. Only the
+  estimates of ``levels.estimates`` are computed.
   ``static_shape(wrench (3,)) -> (K, 2)``, the rod's static map, serves the ``force``
   estimate (:func:`fill_missing`) and ``learned_shape``, the same from a learned F2PT, the
   ``f2pt`` estimate; a plant without them holds instead (see :func:`check_estimate`). A
@@ -209,14 +210,16 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
                          "on another keypoint count")
       return fill_missing(noisy, missing, estimate.astype(noisy.dtype))
     # Every estimate in use is computed and one is selected: the choice is traced, so one
-    # program sweeps it with the levels. The order is ESTIMATES'; one no row uses (see
-    # Perturbation.estimates, and check_estimate) stands as the held values, never computed.
+    # program sweeps it with the levels. The order is ESTIMATES'. One that is not computed
+    # (Perturbation.estimates; check_computed refuses it where the levels are concrete)
+    # shows NaN at the missing keypoints, so a row that picks it under a trace fails as a
+    # non-finite episode instead of seeing another fill.
     fills = {"interpolate": lambda: fill_missing(noisy, missing),
              "force": lambda: from_map(static_shape),
              "f2pt": lambda: from_map(learned_shape)}
-    used = [e for e in ESTIMATES[1:] if e in levels.estimates]
-    keypoints = (held if not used else jnp.stack(
-        [held] + [fills[e]() if e in used else held for e in ESTIMATES[1:]])[levels.estimate])
+    absent = jnp.where(missing[:, None], jnp.nan, noisy)
+    keypoints = jnp.stack([held] + [fills[e]() if e in levels.estimates else absent
+                                    for e in ESTIMATES[1:]])[levels.estimate]
   return obs.replace(keypoints=keypoints, wrench=wrench), keypoints
 
 
@@ -228,10 +231,10 @@ def check_computed(levels: Perturbation) -> None:
                                                    levels.dropout))
   if values is None:
     return
-  values = np.ravel(values)
-  can_miss = np.ones(values.shape, bool)
+  can_miss = np.ones(np.shape(values), bool)
   if length is not None and dropout is not None:
-    can_miss = np.ravel((np.asarray(length) > 0) | (np.asarray(dropout) > 0))
+    can_miss = (np.asarray(length) > 0) | (np.asarray(dropout) > 0)
+  values, can_miss = (np.ravel(x) for x in np.broadcast_arrays(values, can_miss))
   named = {ESTIMATES[v] for v in values[can_miss]} - {"hold", *levels.estimates}
   if named:
     raise ValueError(f"estimate={sorted(named)[0]!r} is not among the estimates these levels "
