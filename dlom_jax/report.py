@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 from dlom_jax import config as config_lib
+from dlom_jax.control import robustness
 from dlom_jax.control.benchmark import PAPER_TABLE
 from dlom_jax.utils import utc_now
 
@@ -358,7 +359,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   for path in sorted(workdir.glob("robustness_*.json")):  # other runs, in results/
     other = json.loads(path.read_text())
     title = f"### Robustness, another run: `{path.name}`"
-    if not {"curves", "soak", "suites"} <= set(other):
+    if not (robustness.is_results(other) and "soak" in other):
       lines += [title, "", "Not a robustness run's file (no `curves`, `soak` or `suites`): "
                 "left out.", ""]
       continue

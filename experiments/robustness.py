@@ -22,7 +22,7 @@ import argparse
 from pathlib import Path
 
 from dlom_jax import cli
-from dlom_jax.control.robustness import plot_curves, robustness_curves
+from dlom_jax.control.robustness import is_results, plot_curves, robustness_curves
 from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags
 
 
@@ -37,9 +37,8 @@ def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
   if args.replot:
     path = Path(args.replot)
-    results = cli.read_results(
-        "--replot", path, lambda r: isinstance(r, dict) and bool(r.get("curves"))
-        and bool(r.get("suites")), "a robustness.json: it holds no 'curves' and 'suites'")
+    results = cli.read_results("--replot", path, is_results,
+                               "a robustness.json: it holds no 'curves' and 'suites'")
     plot_curves(results, path.with_suffix(".png"))
     print(f"wrote {path.with_suffix('.png')}")
     return

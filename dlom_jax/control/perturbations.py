@@ -225,8 +225,8 @@ def measure(levels: Perturbation, key: jax.Array, obs: Any,
 
 def check_computed(levels: Perturbation) -> None:
   """Refuses, where concrete, a row that can miss a keypoint and names an estimate its
-  levels do not compute (:attr:`Perturbation.estimates`): :func:`measure` would show the
-  held values in its place."""
+  levels do not compute (:attr:`Perturbation.estimates`): :func:`measure` would show NaN
+  in its place."""
   values, length, dropout = (concrete(x) for x in (levels.estimate, levels.occlusion_length,
                                                    levels.dropout))
   if values is None:

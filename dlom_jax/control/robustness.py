@@ -249,6 +249,12 @@ ESTIMATE_STYLES = {"hold": ("-", "o"), "interpolate": ("-.", "s"), "force": ("--
                    "f2pt": (":", "D")}
 
 
+def is_results(results) -> bool:
+  """Whether ``results`` (a parsed JSON file) is a robustness.json: a dict with its
+  ``curves`` and ``suites``."""
+  return isinstance(results, dict) and bool(results.get("curves")) and bool(results.get("suites"))
+
+
 def plot_curves(results: dict, path: Path) -> None:
   """Draws :func:`curves_figure` of ``results`` (robustness.json's contents) to ``path``."""
   save_figure(curves_figure(results), path)
