@@ -688,7 +688,8 @@ def test_a_policy_runs_under_the_same_perturbations(env, tasks, test_cfg):
 
 def test_the_figures_legend_names_a_fill_drawn_only_beside_the_first_panel(tmp_path):
   """The force fill's line is drawn only in the occlusion panel; the one legend still
-  names it. --replot redraws the figure from the JSON and refuses a file without curves."""
+  names it, and hides no panel. --replot redraws the figure from the JSON and refuses a
+  file without curves."""
   from dlom_jax.control.robustness import curves_figure
   from experiments import robustness as cmd
 
@@ -702,11 +703,21 @@ def test_the_figures_legend_names_a_fill_drawn_only_beside_the_first_panel(tmp_p
       entry("occluded_keypoints", 3.0, "interpolate")]}
   import matplotlib.pyplot as plt
   fig = curves_figure(results)
-  legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+  fig.canvas.draw()
+  (box,) = fig.legends
+  legend = [t.get_text() for t in box.get_texts()]
+  renderer = fig.canvas.get_renderer()
+  assert not any(box.get_window_extent(renderer).overlaps(ax.get_window_extent(renderer))
+                 for ax in fig.axes)
+  assert not any(ax.get_title() for ax in fig.axes)  # the unperturbed run is in the file
+  assert list(fig.axes[1].get_xticks()) == [0.0, 3.0]  # a count: ticks at its levels
   # Within one strategy's colour, each fill has its own line style and marker.
   styles = {line.get_label(): (line.get_linestyle(), line.get_marker())
             for line in fig.axes[1].get_lines() if not line.get_label().startswith("_")}
   plt.close(fig)
+  unanchored = curves_figure({**results, "curves": results["curves"][1:]})
+  assert all(ax.get_title() == "no unperturbed run in this file" for ax in unanchored.axes)
+  plt.close(unanchored)
   assert legend == ["p_mpc_short (hold)", "p_mpc_short (force)", "p_mpc_short (f2pt)",
                     "p_mpc_short (interpolate)"]
   assert len(set(styles.values())) == 4, styles

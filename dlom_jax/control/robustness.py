@@ -264,8 +264,10 @@ def curves_figure(results: dict):
   """One panel per perturbation: large-task success against the level, one line per
   strategy (colour) and estimate (style, :data:`ESTIMATE_STYLES`), held success thin with
   hollow markers; the unperturbed run is each curve's first
-  point where the perturbation's zero is its level. One legend names every line of every
-  panel (an estimate other than hold appears only in the panels of its perturbation)."""
+  point where the perturbation's zero is its level. One legend, below the panels where it
+  hides no point, names every line of every panel (an estimate other than hold appears
+  only in the panels of its perturbation). A file without the unperturbed run says so in
+  each panel's title, since its curves then have no anchor."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -294,14 +296,21 @@ def curves_figure(results: dict):
                 color=colours[strategy], label=f"{strategy} ({estimate})")
         ax.plot(x, [100 * p[1].get("held_success_rate", np.nan) for p in pts], ls=ls,
                 marker=marker, mfc="none", color=colours[strategy], lw=0.6, alpha=0.6)
+    if kind in INTEGER_LEVELS:  # a count: ticks at the levels run, not between them
+      ax.set_xticks(sorted({float(x) for line in ax.get_lines() for x in line.get_xdata()}))
     ax.axhline(80, color="k", lw=0.5, ls=":")
     ax.set(xlabel=kind, ylabel=f"{suite} large-task success (%)", ylim=(0, 102))
+    if not any(c["perturbation"] == "none" for c in curves):
+      ax.set_title("no unperturbed run in this file", fontsize=8)
   lines = {}
   for ax in axes[0]:
     for line in ax.get_lines():
       if not line.get_label().startswith("_"):
         lines.setdefault(line.get_label(), line)
-  axes[0][0].legend(list(lines.values()), list(lines), fontsize=7,
-                    title="thin, hollow: held success", title_fontsize=7)
-  fig.tight_layout()
+  ncol = min(len(lines), 2 * max(1, len(kinds))) or 1
+  below = 0.3 + 0.17 * -(-len(lines) // ncol)  # inches: the legend's title and rows
+  fig.set_figheight(3.6 + below)
+  fig.legend(list(lines.values()), list(lines), loc="lower center", ncol=ncol, fontsize=7,
+             title="thin, hollow: held success", title_fontsize=7, frameon=False)
+  fig.tight_layout(rect=(0, below / (3.6 + below), 1, 1))
   return fig
