@@ -156,19 +156,22 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
   """The report's section for mpc_solvers.json (experiments.mpc_solvers)."""
   suites = list(ms["suites"])
   lines = ["## MPC solvers at equal compute (ours)", "", _prov(ms), ""]
-  if ms.get("finished_only"):
-    lat = ms["latency_ms"].get("provenance", {})
-    devices = sorted({r["device"] for r in ms["runs"] if r.get("device")})
-    lines += [f"Written from a stopped run's finished points (`--finished-only`): their "
-              f"episodes ran on {', '.join(devices) or 'no device'}, the latency at commit "
-              f"`{str(lat.get('commit', '?'))[:7]}` on {ms['latency_ms'].get('device', '?')}.",
-              ""]
+  lat = ms["latency_ms"].get("provenance", {})
+  # Points read back from earlier calls may have run on other cards: the batched times
+  # compare only within one, so each row names its own.
+  lines += [("Written from a stopped run's finished points (`--finished-only`). "
+             if ms.get("finished_only") else "")
+            + f"One task's solve was measured at commit `{str(lat.get('commit', '?'))[:7]}` "
+            f"on {ms['latency_ms'].get('device', '?')}; each point's episodes, and its "
+            "batched closed loop's time, on the card its row names.", ""]
   lines += ["| solver | budget | strategy | one task's solve (ms) | batched closed loop (ms "
-            "per step) | " + " | ".join(f"{s} large (held)" for s in suites) + " |",
-            "| --- | --- | --- | --- | --- |" + " --- |" * len(suites)]
+            "per step) | " + " | ".join(f"{s} large (held)" for s in suites)
+            + " | episodes on |",
+            "| --- | --- | --- | --- | --- |" + " --- |" * (len(suites) + 1)]
   def not_run(r: dict, why: str) -> str:
     return (f"| {r['solver']} | {r['budget']} | {why} | "
-            f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |" + " – |" * len(suites))
+            f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | – |"
+            + " – |" * (len(suites) + 1))
 
   for r in ms["runs"]:
     if not r.get("strategy"):  # a skipped point, in files from before the skipped list
@@ -180,7 +183,7 @@ def _solver_lines(ms: dict, d: str) -> list[str]:
     lines.append(f"| {r['solver']} | {r['budget']} | {r['strategy']} | "
                  f"{_fmt(r['ms_per_control_step_one_task'], '.1f')} | "
                  f"{_fmt(r.get('ms_per_control_step_batched'), '.0f')} | "
-                 + " | ".join(cells) + " |")
+                 + " | ".join(cells) + f" | {r.get('device') or '–'} |")
   lines += [not_run(r, r["why"]) for r in ms.get("skipped", [])]
   n = ", ".join(f"{s}: {v['n_large']} large of {v['n_tasks']}" for s, v in ms["suites"].items())
   lines += ["", f"Tasks: {n}. Budget: iterations per control step.", "",

@@ -574,6 +574,7 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   from dlom_jax.report import _solver_lines
   rows = [line for line in _solver_lines(again, "") if line.startswith("| mppi:0.3 | 1 |")]
   assert len(rows) == 1 and "p_mpc_short" in rows[0]
+  assert rows[0].endswith(f" | {again['runs'][0]['device']} |")  # the card its episodes ran on
   text = "\n".join(_solver_lines(part, ""))
   assert "Written from a stopped run's finished points" in text
   assert "| sgd:0.5 | 1 | not run: the run stopped before this point |" in text

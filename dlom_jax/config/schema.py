@@ -585,7 +585,7 @@ class ControlConfig:
   # pulls the rod taut cannot tear its weld. Off by default, from the paper-scale data
   # (docs/control.md): it changed nothing measurable on the unperturbed tasks
   # (results/robustness_tension_guard.json), and no unguarded robustness episode tore
-  # (results/robustness.json, results/robustness_fills.json).
+  # (results/robustness*.json: 1,840 episodes, perturbed ones included).
   max_tension: float = 0.0
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);
