@@ -309,3 +309,30 @@ def test_actions_that_are_not_arrays_are_refused(env, jit_reset):
   s0 = jit_reset()
   with pytest.raises(TypeError, match=r"action u=\[0.01, 0.0, 0.0\] is a list"):
     env.step(s0, [0.01, 0.0, 0.0])
+
+
+def test_the_saved_integration_state_is_mujocos_for_every_field_mjx_keeps():
+  """INTEGRATION_FIELDS, the fields a resume file keeps, are MuJoCo's own definition of
+  the integration state (each elementary flag of mjSTATE_INTEGRATION), mapped to mjx.Data
+  fields: a field left out (the warm start, say, which a bit-for-bit resume on the test
+  preset does not notice) or a state MJX gains later fails here."""
+  import mujoco
+  from mujoco import mjx
+
+  from dlom_jax.sim import INTEGRATION_FIELDS
+  integration = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+  data_fields = {f.name for f in dataclasses.fields(mjx.Data)}
+  expected, absent = set(), set()
+  for name in dir(mujoco.mjtState):
+    bit = int(getattr(mujoco.mjtState, name)) if name.startswith("mjSTATE_") else 0
+    if not bit or bit & (bit - 1) or not bit & integration:
+      continue  # not one elementary flag of the integration state
+    state = name.removeprefix("mjSTATE_").lower()
+    field = next((f for f in (state, f"{state}_state", f"qacc_{state}") if f in data_fields),
+                 None)
+    if field:
+      expected.add(field)
+    else:
+      absent.add(state)
+  assert "qacc_warmstart" in expected and absent <= {"plastic"}, absent  # MJX has no plastic state
+  assert set(INTEGRATION_FIELDS) == expected

@@ -68,8 +68,8 @@ class State:
   applied_u: jax.Array
 
 
-# MuJoCo's integration state (mjSTATE_INTEGRATION): the fields of mjx.Data that a step
-# reads. In this scene every other field is recomputed by the step's forward pass before
+# MuJoCo's integration state (mjSTATE_INTEGRATION, except its plastic state, which
+# mjx.Data lacks): the fields of mjx.Data that a step reads. In this scene every other field is recomputed by the step's forward pass before
 # it is read (its sensors are all enabled; a disabled sensor's sensordata would persist),
 # which the resume test in tests/test_control.py checks bit for bit.
 INTEGRATION_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart",
