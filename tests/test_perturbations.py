@@ -609,6 +609,16 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
                                      "suite": "paper", "task": 1}]
   torn = out["curves"][len(rc.levels) - 1]["paper"]["all"]
   assert torn["unstable_episodes"] == 1 and torn["success_rate"] <= 0.5  # a failure
+  # Each curve keeps every task's own outcome, the torn one's error and force as null.
+  for c in out["curves"]:
+    each = c["episodes"]["paper"]
+    assert np.mean(each["success"]) == pytest.approx(c["paper"]["all"]["success_rate"])
+    assert np.mean(each["held_success"]) == pytest.approx(
+        c["paper"]["all"]["held_success_rate"])
+    assert max(x for x in each["peak_clamp_force_n"] if x is not None) == pytest.approx(
+        c["paper"]["all"]["peak_clamp_force_n_max"], rel=1e-4)
+  torn_each = out["curves"][len(rc.levels) - 1]["episodes"]["paper"]
+  assert torn_each["success"][1] is False and torn_each["final_rmse_mm"][1] is None
   assert [(c["strategy"], c["label"]) for c in out["curves"]] == (
       [("p_mpc_short", lv) for lv in rc.levels] + [("rl", lv) for lv in rc.levels])
   # The policy's unperturbed row is its plain episode; its noisy row differs.

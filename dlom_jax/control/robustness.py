@@ -195,6 +195,11 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
     for suite, sl in slices.items():
       entry[suite] = metrics.summarise({key: v[sl] for key, v in row_metrics[s].items()},
                                        suites[suite].large)
+    # Each task's own outcome, in the suite's task order: what a summary cannot say (which
+    # tasks a perturbation costs, whether two strategies ran one episode).
+    entry["episodes"] = {suite: {key: [_value(x) for x in row_metrics[s][key][sl]]
+                                 for key in EPISODE_KEYS if key in row_metrics[s]}
+                         for suite, sl in slices.items()}
     curves.append(entry)
   finite = np.isfinite(out["rmse"]).all(axis=-1)
   bad = out["unstable"] | ~finite
@@ -227,12 +232,27 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
           "peak_clamp_force_n": "per episode, the largest |[Fx, Fy]| of the true clamp wrench "
                                 "over its control steps (N); median and max over the tasks "
                                 "(stable episodes)",
+          "episodes": "per suite, each task's own success, held success, final RMSE (mm) "
+                      "and peak clamp force (N), in the suite's task order; null where "
+                      "the episode became unstable",
           "soak": "every episode whose simulator became unstable or whose RMSE became "
                   "non-finite, named; none is dropped from the rates (they count as failures)"}}
   write_json(workdir / "robustness.json", results)
   plot_curves(results, workdir / "robustness.png")
   resume.unlink(missing_ok=True)
   return results
+
+
+# The per-episode outcomes each curve keeps (metrics.episode_metrics' names).
+EPISODE_KEYS = ("success", "held_success", "final_rmse_mm", "peak_clamp_force_n")
+
+
+def _value(x) -> bool | float | None:
+  """One episode's metric for JSON: a bool, a float rounded to 5 significant digits, or
+  None for NaN (an unstable episode's error and force)."""
+  if isinstance(x, (bool, np.bool_)):
+    return bool(x)
+  return None if not np.isfinite(x) else float(f"{float(x):.5g}")
 
 
 def _suite_task(slices: dict[str, slice], b: int) -> dict:
