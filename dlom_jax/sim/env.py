@@ -69,9 +69,11 @@ class State:
 
 
 # MuJoCo's integration state (mjSTATE_INTEGRATION, except its plastic state, which
-# mjx.Data lacks): the fields of mjx.Data that a step reads. In this scene every other field is recomputed by the step's forward pass before
-# it is read (its sensors are all enabled; a disabled sensor's sensordata would persist),
-# which the resume test in tests/test_control.py checks bit for bit.
+# mjx.Data lacks): the fields of mjx.Data that a step reads. In this scene every other
+# field is recomputed by the step's forward pass before it is read (its sensors are all
+# enabled; a disabled sensor's sensordata would persist), which the resume test in
+# tests/test_control.py checks bit for bit; tests/test_sim.py checks the list against
+# MuJoCo's flags.
 INTEGRATION_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart",
                       "plugin_state", "ctrl", "qfrc_applied", "xfrc_applied", "eq_active",
                       "mocap_pos", "mocap_quat", "userdata")
