@@ -120,8 +120,14 @@ def _stack(rows: list, n_keypoints: int, wheres: list[str]) -> Perturbation:
       seed=col("seed", jnp.int32),
       estimate=jnp.asarray([ESTIMATES.index(r.estimate) for r in rows], jnp.int32),
       estimates=tuple(e for e in ESTIMATES
-                      if any(r.estimate == e and (r.occlusion_length > 0 or r.dropout > 0)
+                      if any(r.estimate == e and _can_miss(r.occlusion_length, r.dropout)
                              for r in rows)))
+
+
+def _can_miss(occlusion_length, dropout) -> np.ndarray:
+  """Whether levels with this occlusion and dropout (scalars or arrays) can miss a
+  keypoint, which is when their estimate is used."""
+  return (np.asarray(occlusion_length) > 0) | (np.asarray(dropout) > 0)
 
 
 def episode_key(seed: jax.Array | int, task: jax.Array | int = 0) -> jax.Array:
@@ -231,11 +237,10 @@ def check_computed(levels: Perturbation) -> None:
                                                    levels.dropout))
   if values is None:
     return
-  can_miss = np.ones(np.shape(values), bool)
-  if length is not None and dropout is not None:
-    can_miss = (np.asarray(length) > 0) | (np.asarray(dropout) > 0)
-  values, can_miss = (np.ravel(x) for x in np.broadcast_arrays(values, can_miss))
-  named = {ESTIMATES[v] for v in values[can_miss]} - {"hold", *levels.estimates}
+  missing = (np.ones(np.shape(values), bool) if length is None or dropout is None
+             else _can_miss(length, dropout))
+  values, missing = (np.ravel(x) for x in np.broadcast_arrays(values, missing))
+  named = {ESTIMATES[v] for v in values[missing]} - {"hold", *levels.estimates}
   if named:
     raise ValueError(f"estimate={sorted(named)[0]!r} is not among the estimates these levels "
                      f"compute (Perturbation.estimates={levels.estimates}); build the levels "

@@ -296,7 +296,8 @@ def curves_figure(results: dict):
   suite = next(iter(results["suites"]))
   kinds = [p for p in dict.fromkeys(c["perturbation"] for c in curves) if p != "none"]
   zero = {"stiffness_scale": 1.0, "damping_scale": 1.0}
-  fig, axes = plt.subplots(1, max(1, len(kinds)), figsize=(4.0 * max(1, len(kinds)), 3.6),
+  panel_h = 3.6  # inches, the panels' height; the legend's rows go below them
+  fig, axes = plt.subplots(1, max(1, len(kinds)), figsize=(4.0 * max(1, len(kinds)), panel_h),
                            squeeze=False)
   strategies = list(dict.fromkeys(c["strategy"] for c in curves))
   colours = dict(zip(strategies, plt.cm.tab10.colors))
@@ -329,8 +330,8 @@ def curves_figure(results: dict):
         lines.setdefault(line.get_label(), line)
   ncol = min(len(lines), 2 * max(1, len(kinds))) or 1
   below = 0.3 + 0.17 * -(-len(lines) // ncol)  # inches: the legend's title and rows
-  fig.set_figheight(3.6 + below)
+  fig.set_figheight(panel_h + below)
   fig.legend(list(lines.values()), list(lines), loc="lower center", ncol=ncol, fontsize=7,
              title="thin, hollow: held success", title_fontsize=7, frameon=False)
-  fig.tight_layout(rect=(0, below / (3.6 + below), 1, 1))
+  fig.tight_layout(rect=(0, below / (panel_h + below), 1, 1))
   return fig
