@@ -630,6 +630,18 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
       1e3 * float(plain_rl["rmse"][:, -1].mean()), abs=1e-4)
   assert rl[1]["paper"]["all"]["final_rmse_mm_mean"] != pytest.approx(
       rl[0]["paper"]["all"]["final_rmse_mm_mean"], abs=1e-4)
+  # With no MPC strategy named, the policy's curves alone: the same episodes, same draws.
+  alone_cfg = dataclasses.replace(test_cfg, control=dataclasses.replace(
+      test_cfg.control, robustness=dataclasses.replace(rc, strategies=(), ppo="a run")))
+  alone_cfg.validate()
+  alone = robustness.run_curves(alone_cfg, tmp_path / "rl", models, {"paper": suite},
+                                policy=policy)
+  assert [c["episodes"] for c in alone["curves"]] == [c["episodes"] for c in rl]
+  assert alone["soak"]["episodes"] == len(rc.levels) * n
+  with pytest.raises(config.ConfigError, match="none only with control.robustness.ppo"):
+    dataclasses.replace(rc, strategies=()).validate()
+  with pytest.raises(ValueError, match="no MPC strategy and no policy"):
+    robustness.run_curves(alone_cfg, tmp_path / "none", models, {"paper": suite})
   out["curves"] = out["curves"][:len(rc.levels)]  # the MPC's rows, checked below
   occl = out["curves"][2]
   assert (occl["perturbation"], occl["level"], occl["estimate"]) == ("occluded_keypoints", 2,

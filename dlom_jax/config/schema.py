@@ -536,8 +536,11 @@ class RobustnessConfig:
     for s in self.strategies:
       _check(s in STRATEGY_NAMES, "control.robustness.strategies", self.strategies,
              f"{s!r} is not one of {STRATEGY_NAMES}")
-    _check(len(self.strategies) >= 1 and len(set(self.strategies)) == len(self.strategies),
-           "control.robustness.strategies", self.strategies, "need at least one, each once")
+    # With a PPO run named, the MPC strategies may be left out: the policy's curves alone.
+    _check((len(self.strategies) >= 1 or self.ppo)
+           and len(set(self.strategies)) == len(self.strategies),
+           "control.robustness.strategies", self.strategies,
+           "need at least one, each once (none only with control.robustness.ppo)")
     name, _, value = self.solver.partition(":")
     try:
       ok = name in OPTIMIZER_NAMES and float(value) > 0

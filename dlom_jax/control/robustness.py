@@ -145,31 +145,38 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   k = cfg.sim.n_keypoints
   levels = [parse_level(t) for t in rc.levels]
   rows = [(name, lv) for name in rc.strategies for lv in levels]
-  settings = [dataclasses.replace(strategy_setting(name, cc, rc.solver),
-                                  label=f"{name}|{lv.label}") for name, lv in rows]
-  perturb = stack_perturbations([lv.config(k, rc.seed) for _, lv in rows], k)
+  if not rows and policy is None:
+    raise ValueError("control.robustness.strategies=(): no MPC strategy and no policy to run; "
+                     "name strategies or control.robustness.ppo")
   joined = tasks_lib.join_suites(suites)
-  program = episodes_program(env, models, settings, n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, max_tension=cc.max_tension,
-                             remat=cc.remat, unroll=cc.unroll)
-  h = hashlib.sha256(episodes_fingerprint(settings, joined, cfg, models).encode())
-  h.update(json.dumps([config_lib.to_dict(lv.config(k, rc.seed)) for _, lv in rows],
-                      sort_keys=True).encode())
   resume = workdir / "episodes.resume.npz"
-  t0 = time.perf_counter()
-  # Only what the curves read: the measured keypoints, kept too, would double the resume file.
-  out, invocations = run_episodes(program, joined.start_states(env),
-                                  jnp.asarray(joined.target_keypoints), stack_settings(settings),
-                                  resume=resume, fingerprint=h.hexdigest(), log=log,
-                                  perturb=perturb, outputs=("rmse", "keypoints", "actions",
-                                                            "wrench", "predicted"))
-  wall = time.perf_counter() - t0
   keys = ("rmse", "keypoints", "actions", "wrench", "unstable")
-  m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
-                              joined.start_keypoints[None], cfg.sim, cc, out["unstable"],
-                              out["predicted"], out["wrench"])
-  row_metrics = [{key: v[s] for key, v in m.items()} for s in range(len(rows))]
-  out = {key: out[key] for key in keys}
+  out, row_metrics, invocations, wall = {}, [], [], 0.0
+  if rows:
+    settings = [dataclasses.replace(strategy_setting(name, cc, rc.solver),
+                                    label=f"{name}|{lv.label}") for name, lv in rows]
+    perturb = stack_perturbations([lv.config(k, rc.seed) for _, lv in rows], k)
+    program = episodes_program(env, models, settings, n_steps=cc.n_steps,
+                               segment_steps=cc.segment_steps, max_tension=cc.max_tension,
+                               remat=cc.remat, unroll=cc.unroll)
+    h = hashlib.sha256(episodes_fingerprint(settings, joined, cfg, models).encode())
+    h.update(json.dumps([config_lib.to_dict(lv.config(k, rc.seed)) for _, lv in rows],
+                        sort_keys=True).encode())
+    t0 = time.perf_counter()
+    # Only what the curves read: the measured keypoints, kept too, would double the resume
+    # file.
+    out, invocations = run_episodes(program, joined.start_states(env),
+                                    jnp.asarray(joined.target_keypoints),
+                                    stack_settings(settings), resume=resume,
+                                    fingerprint=h.hexdigest(), log=log, perturb=perturb,
+                                    outputs=("rmse", "keypoints", "actions", "wrench",
+                                             "predicted"))
+    wall = time.perf_counter() - t0
+    m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
+                                joined.start_keypoints[None], cfg.sim, cc, out["unstable"],
+                                out["predicted"], out["wrench"])
+    row_metrics = [{key: v[s] for key, v in m.items()} for s in range(len(rows))]
+    out = {key: out[key] for key in keys}
   if policy is not None:  # one vmapped program: every level, every task
     levels_only = stack_perturbations([lv.config(k, rc.seed) for lv in levels], k)
     episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, cc.n_steps,
@@ -185,7 +192,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                                 wrench=rl["wrench"])
     row_metrics += [{key: v[s] for key, v in m.items()} for s in range(len(levels))]
     rows = rows + [("rl", lv) for lv in levels]
-    out = {key: np.concatenate([out[key], rl[key]]) for key in keys}
+    out = {key: np.concatenate([out[key], rl[key]]) if out else rl[key] for key in keys}
   slices = tasks_lib.suite_slices(suites)
   curves = []
   for s, (name, lv) in enumerate(rows):
@@ -219,6 +226,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                                          if steady else None),
                  "episodes": int(bad.size)},
       "definitions": {
+          "max_tension": "the MPC strategies' tension guard (N; 0: off); the learned "
+                         "policy's episodes (strategy rl) have none",
           "level": "the perturbation's level: keypoint_noise_mm, the noise's standard "
                    "deviation per coordinate (mm); occluded_keypoints, a contiguous run of "
                    "that many keypoints missing in the middle of the rod; stiffness_scale and "
