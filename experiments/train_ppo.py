@@ -1,7 +1,9 @@
 """The RL baseline: trains PPO (brax) on the MJX task and evaluates it on the task suites.
 
     python -m experiments.train_ppo --preset paper|quick|test [--workdir DIR] [--tasks FILE]
-        [--eval-only] [--ppo.num_timesteps=...]
+        [--eval-only | --policy RUN] [--ppo.num_timesteps=...]
+
+``--policy pretrained/ppo`` evaluates the committed paper-preset policy without training.
 
 Writes ``DIR/ppo/`` (checkpoints), ``DIR/ppo.json`` and ``DIR/ppo_curve.png``, and adds
 the RL row to ``DIR/shape_control.json`` if it exists
@@ -22,6 +24,9 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   cli.tasks_flag(parser)
   parser.add_argument("--eval-only", action="store_true",
                       help="evaluate the newest checkpoint without training")
+  parser.add_argument("--policy", default=None, metavar="RUN",
+                      help="evaluate this PPO run's newest checkpoint (RUN/checkpoints/, e.g. "
+                           "pretrained/ppo) without training; RUN is only read")
 
 
 def main(argv=None) -> None:
@@ -32,7 +37,7 @@ def main(argv=None) -> None:
 
   workdir = Path(args.workdir or f"runs/shape_control_{cfg.name}")
   results = train_and_evaluate(cfg, workdir, args.tasks,
-                               train=not args.eval_only)
+                               train=not (args.eval_only or args.policy), policy_dir=args.policy)
   print(f"RL: ours {results['table']['rl']['ours']}, paper {results['table']['rl']['paper']}")
   sps = results["training"].get("env_steps_per_s")
   if sps:

@@ -59,6 +59,18 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   assert 2 * steps <= resumed["env_steps"] < 3 * steps
   assert int(ppo.latest_checkpoint(tmp_path).name) == resumed["env_steps"]
 
+  # A policy of another kind is refused by name, not rebuilt with the config's networks.
+  wide = dataclasses.replace(test_cfg, ppo=dataclasses.replace(test_cfg.ppo, hidden=(8, 8)))
+  with pytest.raises(ValueError, match=r"another kind: ppo.hidden \(actor\) \(16, 16, 16\) "
+                                       r"\(the config's: \(8, 8\)\)"):
+    ppo.load_policy(tmp_path, wide)
+  no_wrench = dataclasses.replace(test_cfg, ppo=dataclasses.replace(test_cfg.ppo,
+                                                                    include_wrench=False))
+  with pytest.raises(ValueError, match="observation size"):
+    ppo.load_policy(tmp_path, no_wrench)
+  from dlom_jax.rl.evaluate import train_and_evaluate
+  with pytest.raises(ValueError, match="evaluated, not trained on"):
+    train_and_evaluate(test_cfg, tmp_path / "eval", policy_dir=tmp_path)
   policy = ppo.load_policy(tmp_path, test_cfg)
   act = jax.jit(policy)
   actions = np.stack([np.asarray(act(state.obs)), np.asarray(act(stepped.obs + 0.1))])

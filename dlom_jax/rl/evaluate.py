@@ -71,21 +71,29 @@ def plot_curve(curve: list[dict], path: Path) -> None:
 
 
 def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=None,
-                       train: bool = True) -> dict:
+                       train: bool = True, policy_dir: str | Path | None = None) -> dict:
+  """Trains PPO under ``workdir/ppo`` (going on from a cut-off run's newest checkpoint),
+  or with ``train`` false only evaluates it, on the task suites; writes
+  ``workdir/ppo.json`` (and the RL row into ``workdir/shape_control.json`` if there).
+  ``policy_dir``: evaluate that PPO run instead (its ``checkpoints/``, e.g.
+  ``pretrained/ppo``), without training; it is read, never written."""
   from dlom_jax.rl import ppo
 
   workdir = Path(workdir)
+  if policy_dir is not None and train:
+    raise ValueError(f"policy_dir={policy_dir!s}: a committed policy is evaluated, not trained "
+                     "on; pass train=False")
+  run = Path(policy_dir) if policy_dir is not None else workdir / "ppo"
   cli.write_config(cfg, workdir)
   sim = DLOEnv(cfg.sim)
   if train:  # goes on from an earlier, cut-off run's newest checkpoint
-    summary = ppo.train(cfg, workdir / "ppo", ppo.make_env(cfg, sim),
-                        log=lambda m: print(m, flush=True))
+    summary = ppo.train(cfg, run, ppo.make_env(cfg, sim), log=lambda m: print(m, flush=True))
   else:  # evaluating only: the training an earlier run reported
-    summary = ppo.training_summary(workdir / "ppo")
+    summary = ppo.training_summary(run)
   if summary.get("curve"):
     plot_curve(summary["curve"], workdir / "ppo_curve.png")
   suites = tasks_lib.open_or_make_suites(sim, cfg, tasks_path or workdir / "tasks.npz")
-  policy = ppo.load_policy(workdir / "ppo", cfg)
+  policy = ppo.load_policy(run, cfg)
   evaluation = evaluate_policy(cfg, sim, policy, suites)
   paper = evaluation.get("paper", {})
   row = {"ours": {"large": paper.get("large", {}).get("success_rate"),
@@ -93,7 +101,7 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
                   "rmse_mm": paper.get("all", {}).get("final_rmse_mm_mean")},
          "paper": PAPER_TABLE["rl"]}
   results = {"provenance": provenance(), "preset": cfg.name, "training": summary,
-             "checkpoint": display_path(ppo.latest_checkpoint(workdir / "ppo")),
+             "checkpoint": display_path(ppo.latest_checkpoint(run)),
              "table": {"rl": row},
              "suites": evaluation}
   write_json(workdir / "ppo.json", results)

@@ -170,6 +170,30 @@ def network_factory(cfg: Config):
                            value_hidden_layer_sizes=cfg.ppo.hidden)
 
 
+def check_checkpoint(path: Path, hidden: tuple[int, ...], obs_size: int) -> None:
+  """Refuses a checkpoint whose networks the config would not rebuild: its network card
+  (``ppo_network_config.json``, which brax's PPO checkpointing writes beside the
+  parameters) names other hidden layers or another observation size, e.g. a paper-preset
+  policy loaded with the quick preset."""
+  card = path / "ppo_network_config.json"
+  if not card.exists():
+    raise FileNotFoundError(f"{path}: no {card.name}, not a brax PPO checkpoint")
+  try:
+    saved = json.loads(card.read_text())
+    kwargs = saved["network_factory_kwargs"]
+    found = {"ppo.hidden (actor)": tuple(kwargs["policy_hidden_layer_sizes"]),
+             "ppo.hidden (critic)": tuple(kwargs["value_hidden_layer_sizes"]),
+             "observation size": saved["observation_size"]}
+  except (ValueError, KeyError, TypeError) as e:
+    raise ValueError(f"{card}: unreadable network card ({e!r})") from None
+  want = {"ppo.hidden (actor)": tuple(hidden), "ppo.hidden (critic)": tuple(hidden),
+          "observation size": obs_size}
+  wrong = [f"{k} {found[k]} (the config's: {want[k]})" for k in want if found[k] != want[k]]
+  if wrong:
+    raise ValueError(f"{path}: a policy of another kind: {'; '.join(wrong)}; load it with "
+                     "the preset it was trained with")
+
+
 def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.Array]:
   """The newest checkpoint's deterministic policy, ``observation -> u`` in physical units.
 
@@ -183,9 +207,10 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
   path = latest_checkpoint(workdir)
   if path is None:
     raise FileNotFoundError(f"{workdir}: no PPO checkpoint under checkpoints/")
+  obs_size = observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench)
+  check_checkpoint(path, cfg.ppo.hidden, obs_size)
   params = checkpoint.load(path.absolute())
-  nets = network_factory(cfg)(observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench), 3,
-                              preprocess_observations_fn=running_statistics.normalize)
+  nets = network_factory(cfg)(obs_size, 3, preprocess_observations_fn=running_statistics.normalize)
   make_policy = ppo_networks.make_inference_fn(nets)
   inference = make_policy((params[0], params[1]), deterministic=True)
   u_max = jnp.asarray(cfg.sim.u_max, jnp.float32)
