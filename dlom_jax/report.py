@@ -91,8 +91,8 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
     lines += ["", "Held success: below the threshold at each of the last "
               f"{sc.get('success_hold_steps', hold)} control steps; peak clamp force: each "
               "episode's largest |[Fx, Fy]| of the true wrench, what the tension guard "
-              f"(control.max_tension = {sc.get('max_tension', 0):g} N, 0: off) bounds (– where "
-              "the run predates them)."]
+              f"(control.max_tension = {sc.get('max_tension', 0):g} N, 0: off; a setting "
+              "labelled @max_tension=N ran under N) bounds (– where the run predates them)."]
   failed = {name: s["all"] for name, s in ext.items()
             if "failed_plan_rmse_mm_median" in s.get("all", {})}
   if failed:

@@ -56,6 +56,10 @@ def test_derived_physics():
     (["--bench.scaling_sweep_segments=-1"], "bench.scaling_sweep_segments=-1: must be non-neg"),
     (["--ppo.max_grad_norm=-1"], "ppo.max_grad_norm=-1.0: must be >= 0"),
     (["--control.max_tension=-1"], "control.max_tension=-1.0: must be >= 0"),
+    (["--control.max_tension_sweep=1,1"], r"control.max_tension_sweep=\(1.0, 1.0\): each >= 0, "
+                                          "once"),
+    (["--control.max_tension=1", "--control.max_tension_sweep=1"],
+     r"not control.max_tension \(1\)"),
     (["--control.unroll=0"], "control.unroll=0: must be positive"),
 ])
 def test_impossible_settings_are_refused(args, needle):

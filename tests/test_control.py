@@ -437,6 +437,15 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
       "hybrid_exact", "hybrid_exact_linear", "p_mpc_short", "hybrid_exact@adam:0.01",
       "hybrid_exact_linear@adam:0.01", "p_mpc_short@adam:0.01"]
   assert [s.optimizer for s in settings] == ["sgd"] * 3 + ["adam"] * 3
+  # A swept tension guard runs every setting again under it, labelled so.
+  swept = strategy_settings(dataclasses.replace(cc, max_tension_sweep=(1.0, 2.5)))
+  assert [s.label for s in swept[6:8]] == ["hybrid_exact@max_tension=1",
+                                           "hybrid_exact_linear@max_tension=1"]
+  assert swept[-1].label == "p_mpc_short@adam:0.01@max_tension=2.5"
+  assert [s.max_tension for s in swept] == [0.0] * 6 + [1.0] * 6 + [2.5] * 6
+  assert [dataclasses.replace(s, label="", max_tension=0.0) for s in swept[6:12]] == [
+      dataclasses.replace(s, label="") for s in settings]
+  np.testing.assert_array_equal(stack_settings(swept).max_tension, [0] * 6 + [1] * 6 + [2.5] * 6)
   start, starts, targets = _tasks(env, 2)
   program = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)
   out, _ = run_episodes(program, starts, targets, stack_settings(settings))

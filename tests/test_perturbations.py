@@ -31,6 +31,7 @@ ROWS = {
     "delay1": PerturbConfig(delay=1),
     "delay2": PerturbConfig(delay=2),
     "rod": PerturbConfig(stiffness_scale=2.0, damping_scale=0.5),
+    "bias_unguarded": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # its setting's guard off
 }
 NAMES = list(ROWS)
 
@@ -296,9 +297,12 @@ def episodes(env, tasks, test_cfg):
     nets += [m, m.init(jax.random.PRNGKey(1))]
   models = Models(model, params, *nets)
   _, starts, targets = tasks
-  settings = [strategy_setting("p_mpc_short", test_cfg.control)] * len(ROWS)
+  # The guard is each setting's own: one row runs with it off, in the same program.
+  settings = [dataclasses.replace(strategy_setting("p_mpc_short", test_cfg.control),
+                                  max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION)
+              for name in ROWS]
   hyper = stack_settings(settings)
-  build = lambda: episodes_program(env, models, settings, n_steps=6, max_tension=MAX_TENSION)
+  build = lambda: episodes_program(env, models, settings, n_steps=6)
   plain, _ = run_episodes(build(), starts, targets, hyper)
   program = build()
   levels = pt.stack_perturbations(list(ROWS.values()), k)
@@ -412,6 +416,21 @@ def test_the_loop_and_its_tension_guard_read_the_biased_wrench(episodes, tasks, 
     return np.sum(r["commands"][..., :2] * radial, axis=-1)
   assert outward(bias).max() < 1e-6
   assert outward(row(episodes["out"], "off"))[1].max() > 1e-3  # unbiased, it pulls
+  # The same bias in the same program, its setting unguarded: the pull goes through.
+  unguarded = row(episodes["out"], "bias_unguarded")
+  np.testing.assert_array_equal(unguarded["measured_wrench"], unguarded["wrench"]
+                                + np.float32(ROWS["bias_unguarded"].wrench_bias))
+  assert outward(unguarded)[1].max() > 1e-3
+
+
+def test_a_program_without_a_guarded_setting_refuses_a_guard(env, episodes, test_cfg):
+  from dlom_jax.control import episodes_program, stack_settings, strategy_setting
+  plain = [strategy_setting("p_mpc_short", test_cfg.control)]
+  program = episodes_program(env, episodes["models"], plain, n_steps=6)
+  guarded = stack_settings([dataclasses.replace(plain[0], max_tension=1.0)])
+  with pytest.raises(ValueError, match=r"max_tension=\[1.0\]: this program was built with no "
+                                       "guarded setting"):
+    program.segment(None, None, guarded)
 
 
 def test_the_loop_executes_each_command_delay_steps_later(episodes):

@@ -590,6 +590,11 @@ class ControlConfig:
   # (results/robustness_tension_guard.json), and no unguarded robustness episode tore
   # (results/robustness*.json: 1,840 episodes, perturbed ones included).
   max_tension: float = 0.0
+  # More tension guards (N) to run every setting under, in the same program: each setting
+  # runs again as <label>@max_tension=<N> (e.g. (1.0,): Table I with and without the
+  # guard, on one compiled loop, one card and the same tasks). The guard is a traced
+  # setting (closed_loop.Hyper.max_tension), so these cost no compile.
+  max_tension_sweep: tuple[float, ...] = ()
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);
   # off keeps them, the faster form for one task or a few. unroll unrolls the rollout's
@@ -643,6 +648,11 @@ class ControlConfig:
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
            "must be >= 0 (0 turns the tension guard off)")
+    _check(all(t >= 0 for t in self.max_tension_sweep)
+           and len(set(self.max_tension_sweep)) == len(self.max_tension_sweep)
+           and self.max_tension not in self.max_tension_sweep, "control.max_tension_sweep",
+           self.max_tension_sweep, f"each >= 0, once, and not control.max_tension "
+           f"({self.max_tension:g}), which every setting already runs under")
     _check(self.optimizer in OPTIMIZER_NAMES, "control.optimizer", self.optimizer,
            f"choose one of {OPTIMIZER_NAMES}")
     for solver in self.solvers:

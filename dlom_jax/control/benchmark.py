@@ -57,7 +57,9 @@ DEFINITIONS = {
                     "control.success_hold_steps control steps (ours; see dlom_jax.control.metrics)",
     "max_tension": "the closed loop's tension guard (N; 0: off): above it the clamp's force "
                    "stops the command's translation away from the clamp "
-                   "(dlom_jax.control.closed_loop.tension_guard)",
+                   "(dlom_jax.control.closed_loop.tension_guard); every setting's, but a "
+                   "setting labelled @max_tension=N (control.max_tension_sweep) runs under N, "
+                   "as its entry under settings says",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
     "steps_to_success": "for a successful episode, the first control step after which the "
@@ -151,7 +153,7 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps,
-                             max_tension=cc.max_tension, remat=cc.remat, unroll=cc.unroll)
+                             remat=cc.remat, unroll=cc.unroll)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
@@ -235,7 +237,9 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   """What a resume file of these episodes must match: the settings, the simulator, the
   loop's options, the tasks and the dynamics model's parameters."""
   h = hashlib.sha256()
-  h.update(json.dumps([vars(s) for s in settings], sort_keys=True).encode())
+  # A setting's own guard joins only when on, so files from before it still resume.
+  h.update(json.dumps([{k: v for k, v in vars(s).items() if k != "max_tension" or v}
+                       for s in settings], sort_keys=True).encode())
   # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
   cc = cfg.control
   h.update(config_lib.to_json(cfg.sim).encode())

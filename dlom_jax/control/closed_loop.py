@@ -60,6 +60,10 @@ class Hyper:
   # () int32: which of the program's optimizers (its static ``optimizer`` tuple) this
   # setting uses; 0 when the program has one.
   optimizer: jax.Array | int = 0
+  # () N: the closed loop's tension guard (:func:`tension_guard`; 0: off). Traced, so one
+  # program runs guarded and unguarded settings side by side; a concrete 0 (the default)
+  # leaves the guard out of the program.
+  max_tension: jax.Array | float = 0.0
 
 
 @struct.dataclass
@@ -188,6 +192,11 @@ def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
   return jnp.sqrt(jnp.mean(jnp.sum(jnp.square(keypoints - target), axis=-1)))
 
 
+def _off(value: jax.Array | float) -> bool:
+  """Whether ``value`` is a concrete zero (a setting left at its default)."""
+  return isinstance(value, (int, float)) and not value
+
+
 def tension_guard(u: jax.Array, ee_pose: jax.Array, wrench: jax.Array,
                   max_tension: float) -> jax.Array:
   """The command ``u`` (3,) without its translation away from the clamp while the rod is taut.
@@ -274,7 +283,7 @@ def episode_init(plant: SimPlant | ModelPlant, start: Any, history_length: int,
 def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: Any,
                     carry: LoopCarry, waypoints: jax.Array, hyper: Hyper, *, n_steps: int,
                     max_grad_steps: int, optimizer: str | tuple[str, ...] = "sgd",
-                    max_tension: float = 0.0, remat: bool = True) -> tuple[LoopCarry, dict]:
+                    remat: bool = True) -> tuple[LoopCarry, dict]:
   """``n_steps`` more control steps from ``carry``; returns (carry, per-step arrays).
 
   ``waypoints`` (W, K, 2): waypoint ``hyper.n_waypoints - 1`` is the target (and so are
@@ -282,7 +291,7 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   (T, K, 2), ``actions`` (T, 3) as applied, ``waypoint`` (T,) in use during the step and
   ``predicted`` (T,) the model's final shape error (m²) for the optimised plan.
   Splitting an episode into segments changes nothing in it; it lets a long run report
-  progress and save its carry between segments. ``max_tension`` > 0 turns on
+  progress and save its carry between segments. ``hyper.max_tension`` > 0 turns on
   :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
   carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
 
@@ -314,8 +323,10 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
         model, params, c.history, c.past_actions, c.obs.ee_pose, c.actions, goal, horizon,
         hyper.learning_rate, hyper.grad_steps, u_max, max_grad_steps, optimizer, remat=remat,
         optimizer_index=hyper.optimizer, state=c.solver)
-    u = (actions[0] if not max_tension
-         else tension_guard(actions[0], c.obs.ee_pose, c.obs.wrench, max_tension))
+    u = actions[0]
+    if not _off(hyper.max_tension):
+      u = jnp.where(hyper.max_tension > 0,
+                    tension_guard(u, c.obs.ee_pose, c.obs.wrench, hyper.max_tension), u)
     state, obs, measured, p = perturbed_step(plant, c.plant, u, c.perturb)
     history = jnp.concatenate([c.history[1:], measured.keypoints[None]])
     past = jnp.concatenate([c.past_actions[1:], measured.applied_u[None]])
@@ -343,7 +354,7 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
 def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
                 waypoints: jax.Array, hyper: Hyper, *, n_steps: int, max_horizon: int,
                 max_grad_steps: int, optimizer: str | tuple[str, ...] = "sgd",
-                max_tension: float = 0.0, perturb: Perturbation | None = None) -> dict:
+                perturb: Perturbation | None = None) -> dict:
   """``n_steps`` control steps in the simulator from ``start`` through ``waypoints``
   (W, K, 2); the per-step arrays of :func:`episode_segment` and ``unstable``, the
   simulator's flag at the end. The model plans with the simulator's command limits.
@@ -353,8 +364,7 @@ def run_episode(env: DLOEnv, model: DynamicsModel, params: Any, start: State,
   carry = episode_init(plant, start, model.history, max_horizon, optimizer=optimizer,
                        perturb=perturb)
   carry, out = episode_segment(plant, model, params, carry, waypoints, hyper, n_steps=n_steps,
-                               max_grad_steps=max_grad_steps, optimizer=optimizer,
-                               max_tension=max_tension)
+                               max_grad_steps=max_grad_steps, optimizer=optimizer)
   out["unstable"] = plant.unstable(carry.plant)
   return out
 

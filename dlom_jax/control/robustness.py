@@ -157,7 +157,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                                     label=f"{name}|{lv.label}") for name, lv in rows]
     perturb = stack_perturbations([lv.config(k, rc.seed) for _, lv in rows], k)
     program = episodes_program(env, models, settings, n_steps=cc.n_steps,
-                               segment_steps=cc.segment_steps, max_tension=cc.max_tension,
+                               segment_steps=cc.segment_steps,
                                remat=cc.remat, unroll=cc.unroll)
     h = hashlib.sha256(episodes_fingerprint(settings, joined, cfg, models).encode())
     h.update(json.dumps([config_lib.to_dict(lv.config(k, rc.seed)) for _, lv in rows],

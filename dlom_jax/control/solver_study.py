@@ -289,7 +289,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   if not episodes:
     return {"latency_ms": latency}
   program = episodes_program(env, models, base, n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, max_tension=cc.max_tension,
+                             segment_steps=cc.segment_steps,
                              remat=cc.remat, unroll=cc.unroll,
                              optimizers=tuple(p.optimizer for p in points),
                              max_grad_steps=max(p.budget for p in points))

@@ -73,6 +73,7 @@ class Setting:
   anchor: float = 0.0  # the planner's end-point correction (0: the paper's planner)
   planner: str = "moving"
   repair: bool = False
+  max_tension: float = 0.0  # the closed loop's tension guard (N; 0: off)
 
   def __post_init__(self):
     for name in ("grad_steps", "n_waypoints", "steps_per_waypoint"):
@@ -80,6 +81,9 @@ class Setting:
         raise ValueError(f"setting {self.label!r}: {name}={getattr(self, name)} must be >= 1")
     if not self.learning_rate > 0:
       raise ValueError(f"setting {self.label!r}: learning_rate={self.learning_rate} must be > 0")
+    if not self.max_tension >= 0:
+      raise ValueError(f"setting {self.label!r}: max_tension={self.max_tension} must be >= 0 "
+                       "(0: the tension guard off)")
     if self.planner not in PLANNERS:
       raise ValueError(f"setting {self.label!r}: planner {self.planner!r}, choose one of "
                        f"{PLANNERS}")
@@ -113,25 +117,32 @@ def strategy_setting(name: str, cc: ControlConfig, solver: str | None = None) ->
   if name in _HYBRIDS:
     planner, repair, anchor = _HYBRIDS[name]
     return Setting(name, lr, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
-                   cc.switch_tol, opt, anchor=anchor, planner=planner, repair=repair)
+                   cc.switch_tol, opt, anchor=anchor, planner=planner, repair=repair,
+                   max_tension=cc.max_tension)
   if name == "p_mpc":
-    return Setting(name, lr, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0, opt)
+    return Setting(name, lr, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0, opt,
+                   max_tension=cc.max_tension)
   if name == "p_mpc_short":
-    return Setting(name, lr, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0, opt)
+    return Setting(name, lr, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0, opt,
+                   max_tension=cc.max_tension)
   raise ValueError(f"strategy {name!r}: choose one of {STRATEGY_NAMES}; "
                    "learned policies run through run_policy_episode")
 
 
 def strategy_settings(cc: ControlConfig) -> list[Setting]:
-  """``cc.strategies`` under each of ``cc.solvers`` (or ``cc.optimizer`` alone).
+  """``cc.strategies`` under each of ``cc.solvers`` (or ``cc.optimizer`` alone), then all
+  of them again under each guard of ``cc.max_tension_sweep``.
 
   With several solvers the first keeps the strategy's name and the others are labelled
-  ``<strategy>@<solver>``, e.g. ``hybrid@adam:0.01``.
+  ``<strategy>@<solver>``, e.g. ``hybrid@adam:0.01``; a swept guard appends
+  ``@max_tension=<N>``, e.g. ``hybrid@max_tension=1``.
   """
   solvers = cc.solvers or (None,)
-  return [dataclasses.replace(strategy_setting(name, cc, solver),
+  base = [dataclasses.replace(strategy_setting(name, cc, solver),
                               label=name if i == 0 else f"{name}@{solver}")
           for i, solver in enumerate(solvers) for name in cc.strategies]
+  return base + [dataclasses.replace(s, label=f"{s.label}@max_tension={t:g}", max_tension=t)
+                 for t in cc.max_tension_sweep for s in base]
 
 
 def optimizer_names(settings: list[Setting]) -> tuple[str, ...]:
@@ -169,7 +180,8 @@ def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None =
       switch_tol=jnp.asarray([s.switch_tol for s in settings], jnp.float32),
       n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32),
       anchor=jnp.asarray([s.anchor for s in settings], jnp.float32),
-      optimizer=jnp.asarray(shape(index), jnp.int32))
+      optimizer=jnp.asarray(shape(index), jnp.int32),
+      max_tension=jnp.asarray([s.max_tension for s in settings], jnp.float32))
 
 
 def hyper_row(hyper: Hyper, i: int) -> Hyper:
@@ -275,16 +287,17 @@ class EpisodesProgram:
 
 
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
-                     segment_steps: int | None = None,
-                     max_tension: float = 0.0, remat: bool = True,
+                     segment_steps: int | None = None, remat: bool = True,
                      unroll: int = 1, optimizers: tuple[str, ...] | None = None,
                      max_grad_steps: int | None = None) -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
   waypoints, the optimizers) come from ``settings``, or from ``optimizers`` and
   ``max_grad_steps`` where given (a program that later calls will run with other solvers
   and budgets, :meth:`EpisodesProgram.hyper`). ``segment_steps`` must divide
-  ``n_steps``; ``max_tension`` > 0 turns on the closed loop's tension guard; ``remat`` and
-  ``unroll``: the MPC rollout's form (``control.remat``, ``control.unroll``)."""
+  ``n_steps``; ``remat`` and ``unroll``: the MPC rollout's form (``control.remat``,
+  ``control.unroll``). The tension guard is each setting's own (``Setting.max_tension``);
+  a program none of whose settings is guarded leaves the guard out, and refuses a later
+  call that asks for it."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
@@ -309,6 +322,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return jax.jit(jax.vmap(plan, in_axes=(0, 0, None)))
 
   n_settings = len(settings)
+  guarded = any(s.max_tension > 0 for s in settings)
 
   @jax.jit
   def start_carry(starts: State) -> LoopCarry:
@@ -344,13 +358,19 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return carry, jnp.stack(ways)
 
   def segment(carry, way: jax.Array, hyper: Hyper):
+    if not guarded:  # a concrete 0: the guard's arithmetic stays out of the program
+      hyper = hyper.replace(max_tension=0.0)
     return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
                            n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
-                           max_tension=max_tension, remat=remat)
+                           remat=remat)
 
   compiled: dict = {}
 
   def segments(carry, way: jax.Array, hyper: Hyper):
+    if not guarded and np.any(np.asarray(hyper.max_tension) > 0):
+      raise ValueError(f"max_tension={np.asarray(hyper.max_tension).tolist()}: this program "
+                       "was built with no guarded setting, so it has no tension guard; "
+                       "build it with the guarded settings")
     # One compiled segment per form of hyper: per-setting solvers, or one shared by all.
     axes = _hyper_axes(hyper)
     key = tuple(jnp.ndim(x) for x in jax.tree_util.tree_leaves(hyper))
@@ -542,7 +562,7 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
     maps.f2pt.check_input(np.asarray(start.wrench))
     maps.p2ft.check_input(np.asarray(target).reshape(-1))
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
-                             max_tension=cc.max_tension, remat=cc.remat, unroll=cc.unroll)
+                             remat=cc.remat, unroll=cc.unroll)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   perturb = (stack_perturbations([cc.perturb], env.cfg.n_keypoints) if cc.perturb.active
              else None)
