@@ -65,7 +65,10 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
            "",
            "| strategy | success large | success small | RMSE (mm) | paper large | "
            "paper small | paper RMSE (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
-  for name, row in sc["table"].items():
+  table = dict(sc["table"])
+  if pp:  # ppo.json is the RL row's source; a row merged in earlier may be another run's
+    table["rl"] = pp["table"]["rl"]
+  for name, row in table.items():
     ours, paper = row.get("ours") or {}, row.get("paper") or {}
     lines.append(f"| {name} | {_fmt(ours.get('large'), '.1%')} | "
                  f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
@@ -208,8 +211,10 @@ def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
                  f"| {_fmt(large.get('held_success_rate'), '.1%')} | "
                  f"{_fmt(large.get('peak_clamp_force_n_median'), '.3g')} / "
                  f"{_fmt(large.get('peak_clamp_force_n_max'), '.3g')} |")
+  programs = soak.get("programs", 1)  # a merged file's parts ran one program each
   lines += ["", f"Soak: {soak['unstable']} unstable and {soak['non_finite']} non-finite of "
-            f"{soak['episodes']} episodes in one program (each counted as a failure).", ""]
+            f"{soak['episodes']} episodes in {'one program' if programs == 1 else f'{programs} programs'} "
+            "(each counted as a failure).", ""]
   if figure:
     lines += [f"![robustness]({d}{figure})", ""]
   return lines

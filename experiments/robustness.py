@@ -14,6 +14,13 @@ resumes where it stopped.
     python -m experiments.robustness --replot DIR/robustness.json
 
 redraws ``DIR/robustness.png`` from a finished run's results, running nothing.
+
+    python -m experiments.robustness --merge RUN_A/robustness.json RUN_B/robustness.json \
+        --workdir DIR
+
+writes ``DIR/robustness.json`` and ``.png`` from runs of the same levels and tasks with
+other strategies, e.g. the MPC strategies and, in another call, the PPO policy
+(:func:`dlom_jax.control.robustness.merge_runs`).
 """
 
 from __future__ import annotations
@@ -22,8 +29,8 @@ import argparse
 from pathlib import Path
 
 from dlom_jax import cli
-from dlom_jax.control.robustness import is_results, plot_curves, robustness_curves
-from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags
+from dlom_jax.control.robustness import is_results, merge_runs, plot_curves, robustness_curves
+from dlom_jax.utils import enable_compilation_cache, mjx_xla_flags, write_json
 
 
 def _flags(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +38,9 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   cli.tasks_flag(parser)
   parser.add_argument("--replot", default=None, metavar="ROBUSTNESS_JSON",
                       help="redraw the figure beside this results file and run nothing")
+  parser.add_argument("--merge", nargs="+", default=None, metavar="ROBUSTNESS_JSON",
+                      help="merge these runs' results into WORKDIR/robustness.json and run "
+                           "nothing")
 
 
 def main(argv=None) -> None:
@@ -41,6 +51,21 @@ def main(argv=None) -> None:
                                "a robustness.json: it holds no 'curves' and 'suites'")
     plot_curves(results, path.with_suffix(".png"))
     print(f"wrote {path.with_suffix('.png')}")
+    return
+  if args.merge:
+    if not args.workdir:
+      raise SystemExit("--merge: name the --workdir the merged robustness.json goes to")
+    parts = [cli.read_results("--merge", Path(p), is_results,
+                              "a robustness.json: it holds no 'curves' and 'suites'")
+             for p in args.merge]
+    out = Path(args.workdir)
+    try:
+      merged = merge_runs(parts)
+    except ValueError as e:
+      raise SystemExit(f"--merge: {e}") from None
+    write_json(out / "robustness.json", merged)
+    plot_curves(merged, out / "robustness.png")
+    print(f"wrote {out / 'robustness.json'}: {len(merged['curves'])} curves")
     return
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")

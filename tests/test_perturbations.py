@@ -657,6 +657,37 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
                                 policy=policy)
   assert [c["episodes"] for c in alone["curves"]] == [c["episodes"] for c in rl]
   assert alone["soak"]["episodes"] == len(rc.levels) * n
+  # Runs of the same levels with other strategies merge into one file (the MPC in one
+  # call, the policy in another); a strategy in two parts, or other levels, is refused.
+  full = json.loads((tmp_path / "robustness.json").read_text())
+  mpc = {**full, "curves": [c for c in full["curves"] if c["strategy"] != "rl"],
+         "soak": {**full["soak"], "episodes": len(rc.levels) * n}}
+  part = json.loads((tmp_path / "rl" / "robustness.json").read_text())
+  from experiments import robustness as robustness_main
+  (tmp_path / "mpc.json").write_text(json.dumps(mpc))
+  robustness_main.main(["--merge", str(tmp_path / "mpc.json"), str(tmp_path / "rl" / "robustness.json"),
+                        "--workdir", str(tmp_path / "merged")])
+  merged = json.loads((tmp_path / "merged" / "robustness.json").read_text())
+  assert [(c["strategy"], c["label"], c["episodes"]) for c in merged["curves"]] == [
+      (c["strategy"], c["label"], c["episodes"]) for c in full["curves"]]
+  assert (merged["soak"]["episodes"], merged["soak"]["unstable"], merged["soak"]["programs"]) == (
+      2 * len(rc.levels) * n, 1, 2)
+  assert merged["robustness"]["strategies"] == ["p_mpc_short"] and merged["robustness"]["ppo"]
+  assert [q["command"] for q in merged["provenance"]["parts"]] == [
+      full["provenance"]["command"], part["provenance"]["command"]]
+  assert (tmp_path / "merged" / "robustness.png").exists()
+  from dlom_jax.report import _robustness_lines
+  assert f"of {2 * len(rc.levels) * n} episodes in 2 programs" in "\n".join(
+      _robustness_lines(merged, ""))
+  with pytest.raises(ValueError, match="strategy 'rl' is in part 0 and part 1"):
+    robustness.merge_runs([full, part])
+  other = {**part, "robustness": {**part["robustness"], "levels": ["none"]}}
+  with pytest.raises(ValueError, match="part 1 differs in control.robustness.levels"):
+    robustness.merge_runs([mpc, other])
+  with pytest.raises(SystemExit, match="--merge .*mpc.json: not a robustness.json"):
+    (tmp_path / "mpc.json").write_text("{}")
+    robustness_main.main(["--merge", str(tmp_path / "mpc.json"), str(tmp_path / "mpc.json"),
+                          "--workdir", str(tmp_path / "merged")])
   with pytest.raises(config.ConfigError, match="none only with control.robustness.ppo"):
     dataclasses.replace(rc, strategies=()).validate()
   with pytest.raises(ValueError, match="no MPC strategy and no policy"):

@@ -82,6 +82,37 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
   assert out["rmse"].shape == (3,) and np.isfinite(np.asarray(out["rmse"])).all()
 
 
+def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset():
+  """pretrained/ppo, the paper-preset policy of results/ppo.json: it rebuilds from the
+  paper config, acts within the command limits on what it sees, and a preset with other
+  networks is refused by name."""
+  from pathlib import Path
+  from dlom_jax.config import get_preset
+  from dlom_jax.control.tasks import load_suites
+  from dlom_jax.rl import ppo
+  from dlom_jax.rl.env import observation_size
+  root = Path(__file__).resolve().parent.parent / "pretrained" / "ppo"
+  paper = get_preset("paper")
+  assert ppo.latest_checkpoint(root).name == "000005160960"
+  policy = jax.jit(jax.vmap(ppo.load_policy(root, paper)))
+  # Its observations on the paper suite's tasks: the start's keypoints, the target's and
+  # the start's wrench (dlom_jax.control.strategies.policy_observation).
+  suite = load_suites(root.parent.parent / "results" / "tasks_paper.npz", paper)["paper"]
+  n = len(suite)
+  here = suite.start_keypoints.reshape(n, -1)
+  obs = np.concatenate([here, suite.target_keypoints.reshape(n, -1), suite.start_wrench], 1)
+  assert obs.shape[1] == observation_size(paper.sim.n_keypoints, paper.ppo.include_wrench)
+  u = np.asarray(policy(jnp.asarray(obs)))
+  u_max = np.asarray(paper.sim.u_max)
+  assert np.isfinite(u).all() and (np.abs(u) <= u_max + 1e-6).all()
+  assert len({tuple(np.round(x, 4)) for x in u}) > n // 2  # each task its own command
+  # With the target its own start, it holds nearly still; far off, it moves.
+  still = np.asarray(policy(jnp.asarray(np.concatenate([here, here, suite.start_wrench], 1))))
+  assert np.abs(still).mean() < 0.5 * np.abs(u).mean()
+  with pytest.raises(ValueError, match=r"another kind: ppo.hidden \(actor\) \(512, 512, 512\)"):
+    ppo.load_policy(root, get_preset("quick"))
+
+
 def test_the_brax_shim_is_scoped_to_brax_calls():
   code = ("import jax; had = 'device_put_replicated' in vars(jax); "
           "import dlom_jax.rl, dlom_jax.rl.ppo, dlom_jax.rl.evaluate; "

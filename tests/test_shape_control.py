@@ -231,6 +231,15 @@ def test_rl_row_joins_the_table_whichever_experiment_writes_last():
   assert merged["table"]["rl"]["source"] == "ppo.json"
   assert set(merged["suites"]["paper"]["strategies"]) == {"hybrid", "rl"}
   assert merged["suites"]["extended"]["strategies"]["rl"] == {"all": {"n": 100}}
+  # The report's Table I takes the RL row from ppo.json, not from an older merged-in row
+  # (results/shape_control.json keeps the earlier PPO run's).
+  from dlom_jax.report import _shape_control_lines
+  root = Path(__file__).resolve().parent.parent / "results"
+  sc = json.loads((root / "shape_control.json").read_text())
+  rl = lambda pp: [x for x in _shape_control_lines(sc, pp, "", root, 25, "## Table I")
+                   if x.startswith("| rl |")][:1]  # Table I's row, not the suite's
+  assert rl(None) == ["| rl | 87.5% | 100% | 6.0 | 25.0% | 100% | 94.6 |"]
+  assert rl({**ppo, "suites": {}}) == ["| rl | 50.0% | 100% | 40.0 | 25.0% | 100% | 94.6 |"]
 
 
 def test_named_strategies_map_to_settings_of_the_loop():

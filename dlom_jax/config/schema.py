@@ -586,9 +586,10 @@ class ControlConfig:
   # Tension guard (N; 0: off): while the clamp's force exceeds it, the closed loop drops the
   # command's translation away from the clamp (closed_loop.tension_guard), so an MPC that
   # pulls the rod taut cannot tear its weld. Off by default, from the paper-scale data
-  # (docs/control.md): it changed nothing measurable on the unperturbed tasks
-  # (results/robustness_tension_guard.json), and no unguarded robustness episode tore
-  # (results/robustness*.json: 1,840 episodes, perturbed ones included).
+  # (docs/control.md): on p_mpc_short under every default perturbation it changed no
+  # outcome and lowered the largest clamp force (results/robustness_tension_guard_levels.json),
+  # no unguarded robustness episode tore (results/robustness*.json), and it is unmeasured
+  # on Hybrid and on Table I (control.max_tension_sweep=1 runs both in one program).
   max_tension: float = 0.0
   # More tension guards (N) to run every setting under, in the same program: each setting
   # runs again as <label>@max_tension=<N> (e.g. (1.0,): Table I with and without the

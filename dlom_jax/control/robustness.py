@@ -284,6 +284,62 @@ def is_results(results) -> bool:
   return isinstance(results, dict) and bool(results.get("curves")) and bool(results.get("suites"))
 
 
+# What every part of a merged file must share: the episodes' definitions and the levels.
+_SHARED = ("preset", "max_tension", "n_steps", "success_tol", "success_hold_steps", "suites")
+_SHARED_LEVELS = ("levels", "seed", "suites", "large_only")
+
+
+def merge_runs(parts: list[dict]) -> dict:
+  """One robustness.json from runs of the same levels and tasks with other strategies
+  (e.g. the MPC strategies in one call and the PPO policy, ``strategies=()``, in another).
+
+  The curves are the parts' in order, each part's provenance and timing kept under
+  ``parts``; the soak adds up, and says how many programs it spans. Refuses parts of other
+  presets, tasks, levels, seeds, success definitions or tension guards, MPC parts with
+  other solvers, a strategy that two parts ran, and models that two parts name differently.
+  """
+  if len(parts) < 2:
+    raise ValueError(f"{len(parts)} part(s): a merge needs at least two")
+  for i, p in enumerate(parts):
+    if not is_results(p):
+      raise ValueError(f"part {i}: not a robustness.json (no 'curves' and 'suites')")
+  first = parts[0]
+  for i, p in enumerate(parts[1:], 1):
+    for key in _SHARED:
+      if p.get(key) != first.get(key):
+        raise ValueError(f"part {i} differs in {key}: {p.get(key)!r}, part 0 {first.get(key)!r}")
+    for key in _SHARED_LEVELS:
+      if p["robustness"].get(key) != first["robustness"].get(key):
+        raise ValueError(f"part {i} differs in control.robustness.{key}: "
+                         f"{p['robustness'].get(key)!r}, part 0 {first['robustness'].get(key)!r}")
+  solvers = {p["robustness"]["solver"] for p in parts if p["robustness"]["strategies"]}
+  if len(solvers) > 1:
+    raise ValueError(f"the MPC parts ran other solvers: {sorted(solvers)}")
+  seen, models = {}, {}
+  for i, p in enumerate(parts):
+    for name in dict.fromkeys(c["strategy"] for c in p["curves"]):
+      if seen.setdefault(name, i) != i:
+        raise ValueError(f"strategy {name!r} is in part {seen[name]} and part {i}")
+    for key, value in (p.get("models") or {}).items():
+      if value is not None and models.setdefault(key, value) != value:
+        raise ValueError(f"parts name other {key} models: {models[key]!r} and {value!r}")
+  rc = dict(first["robustness"])
+  rc["strategies"] = [s for p in parts for s in p["robustness"]["strategies"]]
+  rc["ppo"] = next((p["robustness"]["ppo"] for p in parts if p["robustness"].get("ppo")), "")
+  soaks = [p["soak"] for p in parts]
+  return {
+      "provenance": {"merged": True, **{k: provenance()[k] for k in ("command", "commit", "date")},
+                     "parts": [p["provenance"] for p in parts]},
+      **{key: first[key] for key in _SHARED}, "robustness": rc, "models": models,
+      "curves": [c for p in parts for c in p["curves"]],
+      "soak": {"episodes": sum(s["episodes"] for s in soaks),
+               "unstable": sum(s["unstable"] for s in soaks),
+               "non_finite": sum(s["non_finite"] for s in soaks),
+               "flagged": [f for s in soaks for f in s["flagged"]], "programs": len(parts)},
+      "timing": {"parts": [p["timing"] for p in parts]},
+      "definitions": {k: v for p in parts for k, v in p["definitions"].items()}}
+
+
 def plot_curves(results: dict, path: Path) -> None:
   """Draws :func:`curves_figure` of ``results`` (robustness.json's contents) to ``path``."""
   save_figure(curves_figure(results), path)
