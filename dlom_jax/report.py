@@ -74,6 +74,8 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
                  f"{_fmt(ours.get('small'), '.0%')} | {_fmt(ours.get('rmse_mm'), '.1f')} | "
                  f"{_fmt(paper.get('large'), '.1%')} | {_fmt(paper.get('small'), '.0%')} | "
                  f"{_fmt(paper.get('rmse_mm'))} |")
+  if pp:
+    lines += ["", f"The RL row and its extended-suite row: `ppo.json`, {_prov(pp)}."]
   ext = dict(sc["suites"].get("extended", {}).get("strategies", {}))
   if pp and "extended" in pp["suites"]:
     ext["rl"] = pp["suites"]["extended"]  # the RL row's run (ppo.json)

@@ -446,6 +446,24 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   assert [dataclasses.replace(s, label="", max_tension=0.0) for s in swept[6:12]] == [
       dataclasses.replace(s, label="") for s in settings]
   np.testing.assert_array_equal(stack_settings(swept).max_tension, [0] * 6 + [1] * 6 + [2.5] * 6)
+  # An unguarded setting keeps its fingerprint and merge key from before the guard was a
+  # setting (committed resume files and solver-study points still match); a guarded one not.
+  import types
+  from dlom_jax.control import tasks as tasks_lib
+  from dlom_jax.control.benchmark import _setting_key, episodes_fingerprint
+  from dlom_jax.control.sweep import grid
+  earlier = types.SimpleNamespace(**{k: v for k, v in vars(settings[0]).items()
+                                     if k != "max_tension"})
+  guarded = dataclasses.replace(settings[0], max_tension=1.0)
+  suite = types.SimpleNamespace(**{f: np.zeros(2) for f in tasks_lib.ARRAYS})
+  fingerprint = lambda s: episodes_fingerprint([s], suite, test_cfg, controllers)
+  assert fingerprint(settings[0]) == fingerprint(earlier) != fingerprint(guarded)
+  key = lambda s: _setting_key(s.label, vars(s))
+  assert key(settings[0]) == key(earlier) != key(guarded)
+  # The sweep's grid runs under the guard, and again under each swept one.
+  g = grid(dataclasses.replace(cc, max_tension=0.5, max_tension_sweep=(1.0,)))
+  assert [s.max_tension for s in g] == [0.5] * (len(g) // 2) + [1.0] * (len(g) // 2)
+  assert g[len(g) // 2].label == g[0].label + " max_tension=1"
   start, starts, targets = _tasks(env, 2)
   program = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)
   out, _ = run_episodes(program, starts, targets, stack_settings(settings))

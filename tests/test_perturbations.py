@@ -660,8 +660,12 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   # Runs of the same levels with other strategies merge into one file (the MPC in one
   # call, the policy in another); a strategy in two parts, or other levels, is refused.
   full = json.loads((tmp_path / "robustness.json").read_text())
+  assert full["soak"]["programs"] == 2  # the MPC's program and the policy's
+  # An MPC part as the default run's is: no policy, no count of programs (it predates it).
   mpc = {**full, "curves": [c for c in full["curves"] if c["strategy"] != "rl"],
-         "soak": {**full["soak"], "episodes": len(rc.levels) * n}}
+         "robustness": {**full["robustness"], "ppo": ""},
+         "soak": {k: v for k, v in full["soak"].items() if k != "programs"}
+         | {"episodes": len(rc.levels) * n}}
   part = json.loads((tmp_path / "rl" / "robustness.json").read_text())
   from experiments import robustness as robustness_main
   (tmp_path / "mpc.json").write_text(json.dumps(mpc))
@@ -672,7 +676,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
       (c["strategy"], c["label"], c["episodes"]) for c in full["curves"]]
   assert (merged["soak"]["episodes"], merged["soak"]["unstable"], merged["soak"]["programs"]) == (
       2 * len(rc.levels) * n, 1, 2)
-  assert merged["robustness"]["strategies"] == ["p_mpc_short"] and merged["robustness"]["ppo"]
+  assert merged["robustness"]["strategies"] == ["p_mpc_short"]
+  assert merged["robustness"]["ppo"] == part["robustness"]["ppo"] == "a run"
   assert [q["command"] for q in merged["provenance"]["parts"]] == [
       full["provenance"]["command"], part["provenance"]["command"]]
   assert (tmp_path / "merged" / "robustness.png").exists()
@@ -692,6 +697,10 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
     dataclasses.replace(rc, strategies=()).validate()
   with pytest.raises(ValueError, match="no MPC strategy and no policy"):
     robustness.run_curves(alone_cfg, tmp_path / "none", models, {"paper": suite})
+  swept = dataclasses.replace(test_cfg, control=dataclasses.replace(test_cfg.control,
+                                                                    max_tension_sweep=(1.0,)))
+  with pytest.raises(ValueError, match=r"max_tension_sweep=\(1.0,\): the robustness run takes"):
+    robustness.run_curves(swept, tmp_path / "none", models, {"paper": suite}, policy=policy)
   out["curves"] = out["curves"][:len(rc.levels)]  # the MPC's rows, checked below
   occl = out["curves"][2]
   assert (occl["perturbation"], occl["level"], occl["estimate"]) == ("occluded_keypoints", 2,

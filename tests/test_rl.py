@@ -21,7 +21,7 @@ def test_base_install_imports_no_brax():
   subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
+def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   from dlom_jax.control import run_policy_episode
   from dlom_jax.rl import ppo
   rl_env = ppo.make_env(test_cfg, env)
@@ -68,9 +68,22 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg):
                                                                     include_wrench=False))
   with pytest.raises(ValueError, match="observation size"):
     ppo.load_policy(tmp_path, no_wrench)
-  from dlom_jax.rl.evaluate import train_and_evaluate
+  from dlom_jax.rl import evaluate
   with pytest.raises(ValueError, match="evaluated, not trained on"):
-    train_and_evaluate(test_cfg, tmp_path / "eval", policy_dir=tmp_path)
+    evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", policy_dir=tmp_path)
+  # --policy RUN: RUN's newest policy and training are reported, and RUN is only read.
+  before = sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+  seen = []
+  monkeypatch.setattr(evaluate.tasks_lib, "open_or_make_suites", lambda *a: {})
+  monkeypatch.setattr(evaluate, "evaluate_policy",
+                      lambda cfg, sim, policy, suites: seen.append(policy) or {})
+  out = evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", train=False,
+                                    policy_dir=tmp_path)
+  assert len(seen) == 1 and out["training"] == json.loads(json.dumps(resumed))
+  assert out["checkpoint"].endswith(ppo.latest_checkpoint(tmp_path).name)
+  assert (tmp_path / "eval" / "ppo.json").exists()
+  assert sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*")
+                if "eval" not in p.relative_to(tmp_path).parts) == before
   policy = ppo.load_policy(tmp_path, test_cfg)
   act = jax.jit(policy)
   actions = np.stack([np.asarray(act(state.obs)), np.asarray(act(stepped.obs + 0.1))])
@@ -109,6 +122,19 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset():
   # With the target its own start, it holds nearly still; far off, it moves.
   still = np.asarray(policy(jnp.asarray(np.concatenate([here, here, suite.start_wrench], 1))))
   assert np.abs(still).mean() < 0.5 * np.abs(u).mean()
+  # Why 5 mm of keypoint noise stops it (docs/control.md, robustness): the clamped end's
+  # keypoint never moves in training, so its normaliser's scale sits at brax's floor, and
+  # noise there alone saturates the commands, where the same noise elsewhere barely moves them.
+  from brax.training import checkpoint
+  scale = np.asarray(checkpoint.load(ppo.latest_checkpoint(root).absolute())[0].std)
+  k2 = 2 * paper.sim.n_keypoints
+  np.testing.assert_array_equal(scale[[0, 1, k2, k2 + 1]], np.float32(1e-6))
+  assert scale[2:k2].min() > 1e-3
+  noise = np.random.default_rng(0).normal(0.0, 5e-3, here.shape)
+  on_clamp, elsewhere = noise * (np.arange(k2) < 2), noise * (np.arange(k2) >= 2)
+  act = lambda dx: np.asarray(policy(jnp.asarray(obs + np.pad(dx, ((0, 0), (0, k2 + 3))))))
+  assert (np.abs(act(on_clamp)) >= 0.999 * u_max).mean() > 0.9
+  assert (np.abs(act(elsewhere) - u) / u_max).mean() < 0.1
   with pytest.raises(ValueError, match=r"another kind: ppo.hidden \(actor\) \(512, 512, 512\)"):
     ppo.load_policy(root, get_preset("quick"))
 

@@ -239,7 +239,12 @@ def test_rl_row_joins_the_table_whichever_experiment_writes_last():
   rl = lambda pp: [x for x in _shape_control_lines(sc, pp, "", root, 25, "## Table I")
                    if x.startswith("| rl |")][:1]  # Table I's row, not the suite's
   assert rl(None) == ["| rl | 87.5% | 100% | 6.0 | 25.0% | 100% | 94.6 |"]
-  assert rl({**ppo, "suites": {}}) == ["| rl | 50.0% | 100% | 40.0 | 25.0% | 100% | 94.6 |"]
+  run = {**ppo, "suites": {}, "provenance": {"command": "python -m experiments.train_ppo",
+                                             "commit": "1234567" + "0" * 33, "date": "d",
+                                             "device": {"devices": ["NVIDIA H200"]}}}
+  assert rl(run) == ["| rl | 50.0% | 100% | 40.0 | 25.0% | 100% | 94.6 |"]
+  assert ("The RL row and its extended-suite row: `ppo.json`, `python -m experiments.train_ppo`"
+          " · commit `1234567`") in "\n".join(_shape_control_lines(sc, run, "", root, 25, "#"))
 
 
 def test_named_strategies_map_to_settings_of_the_loop():

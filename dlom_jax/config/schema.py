@@ -594,7 +594,9 @@ class ControlConfig:
   # More tension guards (N) to run every setting under, in the same program: each setting
   # runs again as <label>@max_tension=<N> (e.g. (1.0,): Table I with and without the
   # guard, on one compiled loop, one card and the same tasks). The guard is a traced
-  # setting (closed_loop.Hyper.max_tension), so these cost no compile.
+  # setting (closed_loop.Hyper.max_tension), so these cost no compile. Read by the
+  # benchmark (experiments.shape_control) and the sweep; the robustness run and the solver
+  # study take one guard and refuse it.
   max_tension_sweep: tuple[float, ...] = ()
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);

@@ -269,8 +269,10 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
 def _setting_key(label: str, setting: dict) -> str:
   # The strategy's name joins the hyperparameters: p_mpc and p_mpc_short share them when
   # the horizons agree, and are still two rows.
+  # A setting's guard joins only when on: parts from before the field match their twins.
   return json.dumps([label.split("@")[0],
-                    {k: v for k, v in setting.items() if k != "label"}], sort_keys=True)
+                    {k: v for k, v in setting.items()
+                     if k != "label" and (k != "max_tension" or v)}], sort_keys=True)
 
 
 def _rename_latency(key: str, rename: dict[str, str]) -> str:
@@ -524,7 +526,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   latency = {}
   if bench:  # first: it needs no simulator, so it is there even if the episodes fail
     for label, setting in zip(labels, settings):
-      if label.split("@")[0] not in cfg.control.bench_strategies:
+      if (label.split("@")[0] not in cfg.control.bench_strategies
+          or setting.max_tension != cfg.control.max_tension):  # the guard's copy: same solve
         continue
       for b in cfg.control.bench_batch_sizes:
         # One task's activations fit; batches need the rematerialised backward pass.

@@ -140,11 +140,15 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   every level, on the same tasks and draws."""
   workdir = Path(workdir)
   cc, rc = cfg.control, cfg.control.robustness
+  if cc.max_tension_sweep:
+    raise ValueError(f"control.max_tension_sweep={cc.max_tension_sweep}: the robustness run "
+                     "takes one guard, control.max_tension; run it once per guard")
   cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
   k = cfg.sim.n_keypoints
   levels = [parse_level(t) for t in rc.levels]
   rows = [(name, lv) for name in rc.strategies for lv in levels]
+  settings_rows = len(rows)  # the MPC's; the policy's rows join below
   if not rows and policy is None:
     raise ValueError("control.robustness.strategies=(): no MPC strategy and no policy to run; "
                      "name strategies or control.robustness.ppo")
@@ -219,6 +223,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
       "models": model_dirs, "curves": curves,
       "soak": {"episodes": int(bad.size), "unstable": int(out["unstable"].sum()),
                "non_finite": int((~finite).sum()),
+               "programs": int(bool(settings_rows)) + int(policy is not None),
                "flagged": [{"strategy": rows[s][0], "level": rows[s][1].label,
                             **_suite_task(slices, int(b))} for s, b in np.argwhere(bad)]},
       "timing": {"wall_s": wall, "segment_s": invocations,
@@ -248,7 +253,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
                   "non-finite, named; none is dropped from the rates (they count as failures)"}}
   write_json(workdir / "robustness.json", results)
   plot_curves(results, workdir / "robustness.png")
-  resume.unlink(missing_ok=True)
+  if settings_rows:  # a policy-only run leaves another run's resume file alone
+    resume.unlink(missing_ok=True)
   return results
 
 
@@ -327,17 +333,28 @@ def merge_runs(parts: list[dict]) -> dict:
   rc["strategies"] = [s for p in parts for s in p["robustness"]["strategies"]]
   rc["ppo"] = next((p["robustness"]["ppo"] for p in parts if p["robustness"].get("ppo")), "")
   soaks = [p["soak"] for p in parts]
+  here = provenance()
   return {
-      "provenance": {"merged": True, **{k: provenance()[k] for k in ("command", "commit", "date")},
+      "provenance": {"merged": True, **{k: here[k] for k in ("command", "commit", "date")},
                      "parts": [p["provenance"] for p in parts]},
       **{key: first[key] for key in _SHARED}, "robustness": rc, "models": models,
       "curves": [c for p in parts for c in p["curves"]],
       "soak": {"episodes": sum(s["episodes"] for s in soaks),
                "unstable": sum(s["unstable"] for s in soaks),
                "non_finite": sum(s["non_finite"] for s in soaks),
-               "flagged": [f for s in soaks for f in s["flagged"]], "programs": len(parts)},
+               "flagged": [f for s in soaks for f in s["flagged"]],
+               "programs": sum(_programs(p) for p in parts)},
       "timing": {"parts": [p["timing"] for p in parts]},
       "definitions": {k: v for p in parts for k, v in p["definitions"].items()}}
+
+
+def _programs(results: dict) -> int:
+  """How many programs a robustness.json's episodes ran in: its soak says so; a file from
+  before that ran its MPC strategies in one and its policy, if any, in another."""
+  if "programs" in results["soak"]:
+    return results["soak"]["programs"]
+  mpc = any(c["strategy"] != "rl" for c in results["curves"])
+  return int(mpc) + int(any(c["strategy"] == "rl" for c in results["curves"]))
 
 
 def plot_curves(results: dict, path: Path) -> None:

@@ -253,6 +253,9 @@ def solver_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str | 
   and measures nothing: it writes the two files from the points a stopped run finished
   and its ``latency.json``, on any device, and lists the other points as not run."""
   study = cfg.control.study
+  if cfg.control.max_tension_sweep:
+    raise ValueError(f"control.max_tension_sweep={cfg.control.max_tension_sweep}: the solver "
+                     "study takes one guard, control.max_tension")
   base = point_settings(cfg.control, parse_point(study.grid[0]))
   models, suites, dirs = load_study_inputs(
       cfg, tasks_path, study.suites, study.large_only, any(s.planner == "static" for s in base),

@@ -11,6 +11,7 @@ and RMSE per setting); ``python -m experiments.sweep_mpc`` is its command line.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from pathlib import Path
 
@@ -25,7 +26,8 @@ from dlom_jax.utils import atomic_write_text, provenance, save_figure, write_jso
 
 
 def grid(cc: config_lib.ControlConfig) -> list[Setting]:
-  """The settings of the sweep, in a fixed order."""
+  """The settings of the sweep, in a fixed order, each under ``control.max_tension`` and
+  then again under each guard of ``control.max_tension_sweep`` (`` max_tension=N``)."""
   settings, seen = [], set()
   for lr, n, w, tol, h in itertools.product(cc.sweep_learning_rates, cc.sweep_grad_steps,
                                             cc.sweep_waypoints, cc.sweep_switch_tols,
@@ -36,8 +38,9 @@ def grid(cc: config_lib.ControlConfig) -> list[Setting]:
       continue
     seen.add(key)
     settings.append(Setting(f"lr={lr:g} N={n} W={w} tol={tol:g} H={h}", lr, n, w, h, tol,
-                            cc.optimizer))
-  return settings
+                            cc.optimizer, max_tension=cc.max_tension))
+  return settings + [dataclasses.replace(s, label=f"{s.label} max_tension={t:g}", max_tension=t)
+                     for t in cc.max_tension_sweep for s in settings]
 
 
 def markdown(rows: list[dict]) -> str:
