@@ -301,8 +301,10 @@ def merge_runs(parts: list[dict]) -> dict:
 
   The curves are the parts' in order, each part's provenance and timing kept under
   ``parts``; the soak adds up, and says how many programs it spans. Refuses parts of other
-  presets, tasks, levels, seeds, success definitions or tension guards, MPC parts with
-  other solvers, a strategy that two parts ran, and models that two parts name differently.
+  presets, suite sizes, levels, seeds, success definitions or tension guards, MPC parts
+  with other solvers, a strategy that two parts ran, and models that two parts name
+  differently. The files keep no task identity: that the parts ran the same tasks file is
+  the caller's to know.
   """
   if len(parts) < 2:
     raise ValueError(f"{len(parts)} part(s): a merge needs at least two")
