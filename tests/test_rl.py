@@ -38,6 +38,17 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
                                np.asarray(test_cfg.sim.u_max), rtol=1e-4)
   np.testing.assert_allclose(np.asarray(stepped.obs[2 * kp.shape[0]:4 * kp.shape[0]]),
                              target.reshape(-1))
+  # Without the clamped keypoint, which never moves, both shapes lose keypoint 0.
+  from dlom_jax.rl.env import ShapeControlEnv
+  pool = {**{key: np.asarray(v) for key, v in rl_env.pool.items()},
+          "ok": np.ones(len(rl_env.pool["qpos"]), bool)}
+  short = ShapeControlEnv(env, pool, clamped_keypoint=False, pairs=np.asarray(rl_env.pairs))
+  short_state = jax.jit(short.reset)(jax.random.PRNGKey(0))
+  k = kp.shape[0]
+  assert short_state.obs.shape == (short.observation_size,) == (4 * (k - 1) + 3,)
+  full = np.asarray(state.obs)
+  np.testing.assert_array_equal(np.asarray(short_state.obs),
+                                np.concatenate([full[2:2 * k], full[2 * k + 2:]]))
 
   summary = ppo.train(test_cfg, tmp_path, rl_env)
   steps = summary["env_steps"]
@@ -137,6 +148,10 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset():
   assert (np.abs(act(elsewhere) - u) / u_max).mean() < 0.1
   with pytest.raises(ValueError, match=r"another kind: ppo.hidden \(actor\) \(512, 512, 512\)"):
     ppo.load_policy(root, get_preset("quick"))
+  without = dataclasses.replace(paper, ppo=dataclasses.replace(
+      paper.ppo, observe_clamped_keypoint=False))  # it was trained with that keypoint
+  with pytest.raises(ValueError, match=r"observation size 47 \(the config's: 43\)"):
+    ppo.load_policy(root, without)
 
 
 def test_the_brax_shim_is_scoped_to_brax_calls():

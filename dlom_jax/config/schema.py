@@ -775,6 +775,13 @@ class PPOConfig:
   num_evals: int = 10
   num_eval_envs: int = 256
   include_wrench: bool = True  # the observation's optional wrench
+  # Keypoint 0 of the shape and of the target is the clamped end, which never moves: in
+  # training its observation normaliser's scale sits at brax's floor (1e-6 m), so any
+  # sensing noise on it saturates the policy (pretrained/ppo under 5 mm of keypoint noise:
+  # 0% success, docs/control.md). False leaves it out of the observation. True, for now,
+  # because the committed policy was trained with it; a policy trained without it has not
+  # been measured.
+  observe_clamped_keypoint: bool = True
   # Training tasks come from the task suites' generator under another seed, so the
   # evaluation tasks stay held out.
   task_seed: int = 1_000

@@ -184,7 +184,9 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   if policy is not None:  # one vmapped program: every level, every task
     levels_only = stack_perturbations([lv.config(k, rc.seed) for lv in levels], k)
     episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, cc.n_steps,
-                                                     cfg.ppo.include_wrench, perturb=lv, task=i,
+                                                     cfg.ppo.include_wrench,
+                                                     cfg.ppo.observe_clamped_keypoint,
+                                                     perturb=lv, task=i,
                                                      learned_shape=models.learned_shape)
     t1 = time.perf_counter()
     rl = to_numpy(jax.jit(jax.vmap(lambda lv: jax.vmap(episode, (None, 0, 0, 0))(

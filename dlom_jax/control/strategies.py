@@ -591,15 +591,20 @@ def check_models(models: Models, n_keypoints: int) -> None:
                        f"{n_keypoints}: load models trained on this preset's data")
 
 
-def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True) -> jax.Array:
+def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True,
+                       clamped_keypoint: bool = True) -> jax.Array:
   """A goal-conditioned policy's input: [keypoints (2K), target (2K), wrench (3, optional)]
-  of ``sim``, a simulator State or a closed-loop Observation (what the policy measured)."""
-  parts = [sim.keypoints.reshape(-1), target.reshape(-1)]
+  of ``sim``, a simulator State or a closed-loop Observation (what the policy measured).
+  ``clamped_keypoint`` false leaves out keypoint 0 of both shapes, the clamped end, which
+  never moves (2K - 2 each; ``ppo.observe_clamped_keypoint``)."""
+  first = 0 if clamped_keypoint else 1
+  parts = [sim.keypoints[first:].reshape(-1), target[first:].reshape(-1)]
   return jnp.concatenate(parts + ([sim.wrench] if include_wrench else []))
 
 
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
                        target: jax.Array, n_steps: int, include_wrench: bool = True,
+                       clamped_keypoint: bool = True,
                        perturb: Perturbation | None = None, task: jax.Array | int = 0,
                        learned_shape: Callable[[jax.Array], jax.Array] | None = None) -> dict:
   """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
@@ -617,7 +622,7 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
 
   def step(carry, _):
     sim, obs, sensing = carry
-    u = policy(policy_observation(obs, target, include_wrench))
+    u = policy(policy_observation(obs, target, include_wrench, clamped_keypoint))
     sim, _, obs, sensing = perturbed_step(plant, sim, u, sensing)
     out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
            "actions": sim.applied_u, "wrench": sim.wrench}

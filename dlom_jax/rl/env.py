@@ -23,9 +23,10 @@ from dlom_jax.control.strategies import policy_observation
 from dlom_jax.sim import DLOEnv
 
 
-def observation_size(n_keypoints: int, include_wrench: bool) -> int:
+def observation_size(n_keypoints: int, include_wrench: bool,
+                     clamped_keypoint: bool = True) -> int:
   """Length of :func:`policy_observation`'s vector."""
-  return 4 * n_keypoints + (3 if include_wrench else 0)
+  return 4 * (n_keypoints - (0 if clamped_keypoint else 1)) + (3 if include_wrench else 0)
 
 
 class ShapeControlEnv(Env):
@@ -36,7 +37,8 @@ class ShapeControlEnv(Env):
   """
 
   def __init__(self, sim: DLOEnv, pool: dict, *, include_wrench: bool = True,
-               success_tol: float = 0.01, pairs: np.ndarray | None = None):
+               clamped_keypoint: bool = True, success_tol: float = 0.01,
+               pairs: np.ndarray | None = None):
     ok = np.asarray(pool["ok"], bool)
     n = int(ok.sum())
     if n < 2:
@@ -53,11 +55,12 @@ class ShapeControlEnv(Env):
                  for k in ("qpos", "qvel", "ee_pose", "keypoints", "wrench")}
     self.pairs = jnp.asarray(pairs, jnp.int32)
     self.include_wrench = include_wrench
+    self.clamped_keypoint = clamped_keypoint
     self.success_tol = success_tol
     self.u_max = jnp.asarray(sim.cfg.u_max, jnp.float32)
 
   def _obs(self, sim_state, target):
-    return policy_observation(sim_state, target, self.include_wrench)
+    return policy_observation(sim_state, target, self.include_wrench, self.clamped_keypoint)
 
   def reset(self, rng: jax.Array) -> State:
     i, j = self.pairs[jax.random.randint(rng, (), 0, self.pairs.shape[0])]
@@ -84,7 +87,8 @@ class ShapeControlEnv(Env):
 
   @property
   def observation_size(self) -> int:
-    return observation_size(self.sim.cfg.n_keypoints, self.include_wrench)
+    return observation_size(self.sim.cfg.n_keypoints, self.include_wrench,
+                            self.clamped_keypoint)
 
   @property
   def action_size(self) -> int:

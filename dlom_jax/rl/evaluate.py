@@ -35,7 +35,8 @@ def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -
   simulator, not one per suite size).
   """
   run = jax.jit(jax.vmap(lambda s, t: run_policy_episode(
-      sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench)))
+      sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench,
+      cfg.ppo.observe_clamped_keypoint)))
   joined = tasks_lib.join_suites(suites)
   every = to_numpy(run(joined.start_states(sim), jnp.asarray(joined.target_keypoints)))
   results = {}

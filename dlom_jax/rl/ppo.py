@@ -39,6 +39,7 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
     raise ValueError(f"no pair of the PPO task pool (ppo.task_pool={cfg.ppo.task_pool}) fits "
                      f"control.tasks.max_travel_steps={cfg.control.tasks.max_travel_steps}")
   return ShapeControlEnv(sim, pool, include_wrench=cfg.ppo.include_wrench,
+                         clamped_keypoint=cfg.ppo.observe_clamped_keypoint,
                          success_tol=cfg.control.success_tol, pairs=np.argwhere(fits))
 
 
@@ -207,7 +208,8 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
   path = latest_checkpoint(workdir)
   if path is None:
     raise FileNotFoundError(f"{workdir}: no PPO checkpoint under checkpoints/")
-  obs_size = observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench)
+  obs_size = observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench,
+                              cfg.ppo.observe_clamped_keypoint)
   check_checkpoint(path, cfg.ppo.hidden, obs_size)
   params = checkpoint.load(path.absolute())
   nets = network_factory(cfg)(obs_size, 3, preprocess_observations_fn=running_statistics.normalize)
