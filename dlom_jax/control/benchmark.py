@@ -237,9 +237,7 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   """What a resume file of these episodes must match: the settings, the simulator, the
   loop's options, the tasks and the dynamics model's parameters."""
   h = hashlib.sha256()
-  # A setting's own guard joins only when on, so files from before it still resume.
-  h.update(json.dumps([{k: v for k, v in vars(s).items() if k != "max_tension" or v}
-                       for s in settings], sort_keys=True).encode())
+  h.update(json.dumps([_setting_fields(vars(s)) for s in settings], sort_keys=True).encode())
   # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
   cc = cfg.control
   h.update(config_lib.to_json(cfg.sim).encode())
@@ -266,13 +264,18 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   return table
 
 
+def _setting_fields(setting: dict) -> dict:
+  """A setting's fields as its fingerprint and merge key read them: its guard only when
+  on, so that resume files and results from before the field still match their twins."""
+  return {k: v for k, v in setting.items() if k != "max_tension" or v}
+
+
 def _setting_key(label: str, setting: dict) -> str:
   # The strategy's name joins the hyperparameters: p_mpc and p_mpc_short share them when
   # the horizons agree, and are still two rows.
-  # A setting's guard joins only when on: parts from before the field match their twins.
   return json.dumps([label.split("@")[0],
-                    {k: v for k, v in setting.items()
-                     if k != "label" and (k != "max_tension" or v)}], sort_keys=True)
+                    {k: v for k, v in _setting_fields(setting).items() if k != "label"}],
+                    sort_keys=True)
 
 
 def _rename_latency(key: str, rename: dict[str, str]) -> str:

@@ -141,8 +141,16 @@ def strategy_settings(cc: ControlConfig) -> list[Setting]:
   base = [dataclasses.replace(strategy_setting(name, cc, solver),
                               label=name if i == 0 else f"{name}@{solver}")
           for i, solver in enumerate(solvers) for name in cc.strategies]
-  return base + [dataclasses.replace(s, label=f"{s.label}@max_tension={t:g}", max_tension=t)
-                 for t in cc.max_tension_sweep for s in base]
+  return with_guards(base, cc.max_tension_sweep)
+
+
+def with_guards(settings: list[Setting], guards: tuple[float, ...],
+                separator: str = "@") -> list[Setting]:
+  """``settings``, then all of them again under each tension guard of ``guards`` (N),
+  labelled ``<label><separator>max_tension=<N>`` (``control.max_tension_sweep``)."""
+  return settings + [dataclasses.replace(s, label=f"{s.label}{separator}max_tension={t:g}",
+                                         max_tension=t)
+                     for t in guards for s in settings]
 
 
 def optimizer_names(settings: list[Setting]) -> tuple[str, ...]:

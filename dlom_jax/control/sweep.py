@@ -11,7 +11,6 @@ and RMSE per setting); ``python -m experiments.sweep_mpc`` is its command line.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.strategies import Setting
+from dlom_jax.control.strategies import Setting, with_guards
 from dlom_jax.sim import DLOEnv
 from dlom_jax.control.benchmark import check_models, default_model_dirs, load_models, run_settings
 from dlom_jax.utils import atomic_write_text, provenance, save_figure, write_json
@@ -39,8 +38,7 @@ def grid(cc: config_lib.ControlConfig) -> list[Setting]:
     seen.add(key)
     settings.append(Setting(f"lr={lr:g} N={n} W={w} tol={tol:g} H={h}", lr, n, w, h, tol,
                             cc.optimizer, max_tension=cc.max_tension))
-  return settings + [dataclasses.replace(s, label=f"{s.label} max_tension={t:g}", max_tension=t)
-                     for t in cc.max_tension_sweep for s in settings]
+  return with_guards(settings, cc.max_tension_sweep, separator=" ")
 
 
 def markdown(rows: list[dict]) -> str:
