@@ -686,6 +686,16 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
       _robustness_lines(merged, ""))
   with pytest.raises(ValueError, match="strategy 'rl' is in part 0 and part 1"):
     robustness.merge_runs([full, part])
+  # The tasks must be the same, bit for bit: another draw of the same size is refused; a
+  # part from before the digest is checked on its sizes alone.
+  assert part["suites"]["paper"]["digest"] == suite.digest() == full["suites"]["paper"]["digest"]
+  redrawn = {**part, "suites": {"paper": {**part["suites"]["paper"],
+                                          "digest": suite.take(np.arange(n)[::-1]).digest()}}}
+  with pytest.raises(ValueError, match="part 1 differs in suites"):
+    robustness.merge_runs([mpc, redrawn])
+  undigested = {**mpc, "suites": {"paper": {k: v for k, v in mpc["suites"]["paper"].items()
+                                            if k != "digest"}}}
+  assert robustness.merge_runs([undigested, part])["suites"] == undigested["suites"]
   other = {**part, "robustness": {**part["robustness"], "levels": ["none"]}}
   with pytest.raises(ValueError, match="part 1 differs in control.robustness.levels"):
     robustness.merge_runs([mpc, other])

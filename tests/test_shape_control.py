@@ -320,6 +320,20 @@ def test_runs_of_other_strategies_merge_into_one_table():
   with pytest.raises(ValueError, match="different paper suites"):
     merge_results([part(["hybrid"]), part(["p_mpc"], n_paper=11)])
 
+  # Same sizes, other tasks: the suites' digests tell them apart; a part from before the
+  # digest is checked on its sizes alone, in either order.
+  def digested(p, digest):
+    p["suites"]["paper"]["digest"] = digest
+    return p
+
+  with pytest.raises(ValueError, match="different paper suites"):
+    merge_results([digested(part(["hybrid"]), "a"), digested(part(["p_mpc"]), "b")])
+  merged = merge_results([digested(part(["hybrid"]), "a"), part(["p_mpc"]),
+                          digested(part(["hybrid_exact"]), "a")])
+  assert merged["suites"]["paper"]["digest"] == "a"
+  assert "digest" in merge_results([part(["p_mpc"]), digested(part(["hybrid"]), "a")])["suites"][
+      "paper"]
+
 
 def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):
   from dlom_jax import pipeline

@@ -296,7 +296,8 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   by its hyperparameters, not its label: ``hybrid`` run with Adam alone in one part and
   ``hybrid@adam:0.01`` in another are one row, and a label that another part gives to other
   hyperparameters is renamed ``<strategy>@<optimizer>:<learning rate>``. Refuses parts of
-  other tasks, presets or success definitions, and a setting that ran one suite twice.
+  other tasks (suite sizes, and each suite's ``digest`` where both parts have one), presets
+  or success definitions, and a setting that ran one suite twice.
   ``rl`` (a ``ppo.json``) adds the RL row.
   """
   if not parts:
@@ -307,10 +308,14 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
       if p.get(key) != first.get(key):
         raise ValueError(f"parts differ in {key}: {first.get(key)!r} and {p.get(key)!r}")
   sizes: dict[str, tuple] = {}
+  digests: dict[str, str] = {}
   for p in parts:
     for suite, entry in p["suites"].items():
       size = (entry["n_tasks"], entry.get("n_large"))
-      if sizes.setdefault(suite, size) != size:
+      # A part from before the digest (TaskSuite.digest) is checked on its sizes alone.
+      digest = entry.get("digest")
+      if (sizes.setdefault(suite, size) != size
+          or digest is not None and digests.setdefault(suite, digest) != digest):
         raise ValueError(f"parts ran different {suite} suites")
   labels: dict[str, str] = {}  # a setting's hyperparameters -> its merged label
   settings: dict[str, dict] = {}
@@ -358,6 +363,8 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
                            "one part")
         rows[rename[label]] = row
     merged["suites"][suite] = {"n_tasks": n_tasks, "n_large": n_large, "strategies": rows}
+    if digests.get(suite) is not None:
+      merged["suites"][suite]["digest"] = digests[suite]
   merged["table"] = {}
   for p, rename in zip(parts, renames):
     for label, row in p["table"].items():
@@ -571,7 +578,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   for name, sl in tasks_lib.suite_slices(suites).items():
     suite = suites[name]
     n = len(suite)
-    entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "strategies": {}}
+    entry = {"n_tasks": n, "n_large": int(suite.large.sum()), "digest": suite.digest(),
+             "strategies": {}}
     travel = tasks_lib.travel_steps(suite.start_ee_pose, suite.target_ee_pose, cfg.sim)
     every = curve_every(cfg.control.n_steps)
     for s, label in enumerate(labels):

@@ -221,7 +221,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
       "provenance": provenance(), "preset": cfg.name, "robustness": config_lib.to_dict(rc),
       "max_tension": cc.max_tension, "n_steps": cc.n_steps,
       "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
-      "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum())} for n, s in suites.items()},
+      "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum()), "digest": s.digest()}
+                 for n, s in suites.items()},
       "models": model_dirs, "curves": curves,
       "soak": {"episodes": int(bad.size), "unstable": int(out["unstable"].sum()),
                "non_finite": int((~finite).sum()),
@@ -305,8 +306,9 @@ def merge_runs(parts: list[dict]) -> dict:
   ``parts``; the soak adds up, and says how many programs it spans. Refuses parts of other
   presets, suite sizes, levels, seeds, success definitions or tension guards, MPC parts
   with other solvers, a strategy that two parts ran, and models that two parts name
-  differently. The files keep no task identity: that the parts ran the same tasks file is
-  the caller's to know.
+  differently. Each suite's ``digest`` (:meth:`TaskSuite.digest`) must match, so parts of
+  other task files are refused; a part written before the digest is checked on its suite
+  sizes alone.
   """
   if len(parts) < 2:
     raise ValueError(f"{len(parts)} part(s): a merge needs at least two")
@@ -316,7 +318,11 @@ def merge_runs(parts: list[dict]) -> dict:
   first = parts[0]
   for i, p in enumerate(parts[1:], 1):
     for key in _SHARED:
-      if p.get(key) != first.get(key):
+      a, b = p.get(key), first.get(key)
+      if key == "suites" and not all(_digests(x) for x in (a, b)):
+        # A file from before the digest: its sizes alone can be compared.
+        a, b = _without_digests(a), _without_digests(b)
+      if a != b:
         raise ValueError(f"part {i} differs in {key}: {p.get(key)!r}, part 0 {first.get(key)!r}")
     for key in _SHARED_LEVELS:
       if p["robustness"].get(key) != first["robustness"].get(key):
@@ -350,6 +356,16 @@ def merge_runs(parts: list[dict]) -> dict:
                "programs": sum(_programs(p) for p in parts)},
       "timing": {"parts": [p["timing"] for p in parts]},
       "definitions": {k: v for p in parts for k, v in p["definitions"].items()}}
+
+
+def _digests(suites: dict | None) -> bool:
+  return bool(suites) and all("digest" in s for s in suites.values())
+
+
+def _without_digests(suites: dict | None) -> dict | None:
+  if suites is None:
+    return None
+  return {n: {k: v for k, v in s.items() if k != "digest"} for n, s in suites.items()}
 
 
 def _programs(results: dict) -> int:

@@ -355,7 +355,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   out = {"provenance": provenance(), "preset": cfg.name, "finished_only": finished_only,
          "study": config_lib.to_dict(study), "n_steps": cc.n_steps,
          "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
-         "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum())}
+         "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum()), "digest": s.digest()}
                     for n, s in suites.items()},
          "models": model_dirs,
          "latency_ms": latency, "control_period_ms": 1e3 * cfg.sim.control_dt,

@@ -26,6 +26,7 @@ the start, with the config that made it, and reloads without the simulator.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,16 @@ class TaskSuite:
 
   def take(self, idx) -> "TaskSuite":
     return dataclasses.replace(self, **{f: getattr(self, f)[idx] for f in ARRAYS})
+
+  def digest(self) -> str:
+    """A short hash of the tasks' arrays (the first 16 hex digits of their SHA-256): two
+    results files with the same digest ran the same tasks, bit for bit."""
+    h = hashlib.sha256()
+    for f in ARRAYS:
+      a = np.ascontiguousarray(getattr(self, f))
+      h.update(f"{f}{a.dtype.str}{a.shape}".encode())
+      h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
   def start_states(self, env: DLOEnv) -> State:
     """The batch of start states (leading axis B), ready for ``env.step``."""
