@@ -61,6 +61,7 @@ def test_derived_physics():
     (["--control.max_tension=1", "--control.max_tension_sweep=1"],
      r"not control.max_tension \(1\)"),
     (["--control.unroll=0"], "control.unroll=0: must be positive"),
+    (["--control.hold_tol=-0.005"], "control.hold_tol=-0.005: >= 0"),
 ])
 def test_impossible_settings_are_refused(args, needle):
   with pytest.raises(ConfigError, match=needle):

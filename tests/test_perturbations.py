@@ -32,7 +32,9 @@ ROWS = {
     "delay2": PerturbConfig(delay=2),
     "rod": PerturbConfig(stiffness_scale=2.0, damping_scale=0.5),
     "bias_unguarded": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # its setting's guard off
+    "hold": PerturbConfig(),  # its setting holds on the target below HOLD_TOL
 }
+HOLD_TOL = 1.0  # m: every shape of the test rod is within it, so the loop never moves
 NAMES = list(ROWS)
 
 
@@ -297,9 +299,11 @@ def episodes(env, tasks, test_cfg):
     nets += [m, m.init(jax.random.PRNGKey(1))]
   models = Models(model, params, *nets)
   _, starts, targets = tasks
-  # The guard is each setting's own: one row runs with it off, in the same program.
+  # The guard and the hold are each setting's own: one row runs with the guard off, one
+  # holds, in the same program.
   settings = [dataclasses.replace(strategy_setting("p_mpc_short", test_cfg.control),
-                                  max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION)
+                                  max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION,
+                                  hold_tol=HOLD_TOL if name == "hold" else 0.0)
               for name in ROWS]
   hyper = stack_settings(settings)
   build = lambda: episodes_program(env, models, settings, n_steps=6)
@@ -423,6 +427,29 @@ def test_the_loop_and_its_tension_guard_read_the_biased_wrench(episodes, tasks, 
   assert outward(unguarded)[1].max() > 1e-3
 
 
+def test_the_loop_holds_still_on_the_target_below_hold_tol(episodes, tasks):
+  from dlom_jax.control import run_episodes
+  off, held = row(episodes["out"], "off"), row(episodes["out"], "hold")
+  assert np.abs(off["commands"]).max() > 1e-3  # without the hold the MPC moves
+  np.testing.assert_array_equal(held["commands"], 0.0)
+  np.testing.assert_allclose(held["keypoints"], np.broadcast_to(
+      np.asarray(episodes["starts"].keypoints)[:, None], held["keypoints"].shape), atol=1e-5)
+  # A band the first task reaches after three steps (traced: the compiled program again):
+  # it moves as without the hold until the measured error is inside, then stands still.
+  _, starts, targets = tasks
+  before = np.concatenate([[float(np.sqrt(np.mean(np.sum(np.square(
+      np.asarray(starts.keypoints[0]) - np.asarray(targets[0])), -1))))], off["rmse"][0, :-1]])
+  tol = float(off["rmse"][0, 2]) + 1e-7
+  first = int(np.argmax(before < tol))
+  assert 0 < first <= 3
+  hyper = episodes["hyper"].replace(hold_tol=episodes["hyper"].hold_tol.at[NAMES.index("hold")]
+                                    .set(tol))
+  again = {k: v[NAMES.index("hold")] for k, v in run_episodes(
+      episodes["program"], episodes["starts"], targets, hyper, perturb=episodes["levels"])[0].items()}
+  np.testing.assert_array_equal(again["commands"][0, :first], off["commands"][0, :first])
+  np.testing.assert_array_equal(again["commands"][0, first], 0.0)
+
+
 def test_a_program_without_a_guarded_setting_refuses_a_guard(env, episodes, test_cfg):
   from dlom_jax.control import episodes_program, stack_settings, strategy_setting
   plain = [strategy_setting("p_mpc_short", test_cfg.control)]
@@ -431,6 +458,10 @@ def test_a_program_without_a_guarded_setting_refuses_a_guard(env, episodes, test
   with pytest.raises(ValueError, match=r"max_tension=\[1.0\]: this program was built with no "
                                        "guarded setting"):
     program.segment(None, None, guarded)
+  holding = stack_settings([dataclasses.replace(plain[0], hold_tol=0.5)])
+  with pytest.raises(ValueError, match=r"hold_tol=\[0.5\]: this program was built with no "
+                                       "holding setting"):
+    program.segment(None, None, holding)
 
 
 def test_the_loop_executes_each_command_delay_steps_later(episodes):

@@ -598,6 +598,11 @@ class ControlConfig:
   # benchmark (experiments.shape_control) and the sweep; the robustness run and the solver
   # study take one guard and refuse it.
   max_tension_sweep: tuple[float, ...] = ()
+  # Hold on the target (m; 0: off): while the measured shape error to the target is below
+  # it, the closed loop commands zero instead of the MPC's action. The MPC's cost asks to
+  # reach the target, not to stay there, so it keeps moving a rod that has arrived
+  # (closed_loop.Hyper.hold_tol). Off by default, as the paper's Algorithm 1 has no hold.
+  hold_tol: float = 0.0
   # The MPC solve's rollout inside the episodes: remat recomputes each step's activations
   # in the backward pass (memory stays flat in tasks x horizon, as batched suites need);
   # off keeps them, the faster form for one task or a few. unroll unrolls the rollout's
@@ -651,6 +656,7 @@ class ControlConfig:
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
            "must be >= 0 (0 turns the tension guard off)")
+    _check(self.hold_tol >= 0, "control.hold_tol", self.hold_tol, ">= 0 (m; 0: no hold)")
     _check(all(t >= 0 for t in self.max_tension_sweep)
            and len(set(self.max_tension_sweep)) == len(self.max_tension_sweep)
            and self.max_tension not in self.max_tension_sweep, "control.max_tension_sweep",

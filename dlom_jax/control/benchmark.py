@@ -60,6 +60,9 @@ DEFINITIONS = {
                    "(dlom_jax.control.closed_loop.tension_guard); every setting's, but a "
                    "setting labelled @max_tension=N (control.max_tension_sweep) runs under N, "
                    "as its entry under settings says",
+    "hold_tol": "the closed loop's hold on the target (m; 0: off): while the measured "
+                "shape error to the target is below it the command is zero; each setting's "
+                "own, under settings",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
     "steps_to_success": "for a successful episode, the first control step after which the "
@@ -265,9 +268,10 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
 
 
 def _setting_fields(setting: dict) -> dict:
-  """A setting's fields as its fingerprint and merge key read them: its guard only when
-  on, so that resume files and results from before the field still match their twins."""
-  return {k: v for k, v in setting.items() if k != "max_tension" or v}
+  """A setting's fields as its fingerprint and merge key read them: its guard and its hold
+  only when on, so that resume files and results from before the fields still match their
+  twins."""
+  return {k: v for k, v in setting.items() if k not in ("max_tension", "hold_tol") or v}
 
 
 def _setting_key(label: str, setting: dict) -> str:

@@ -64,6 +64,10 @@ class Hyper:
   # program runs guarded and unguarded settings side by side; a concrete 0 (the default)
   # leaves the guard out of the program.
   max_tension: jax.Array | float = 0.0
+  # () m: on the target, the loop holds the gripper still while the measured shape error
+  # is below this (0: off), so a shape already reached is kept rather than optimised
+  # past; traced and left out of the program when a concrete 0, as the guard.
+  hold_tol: jax.Array | float = 0.0
 
 
 @struct.dataclass
@@ -292,7 +296,8 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   ``predicted`` (T,) the model's final shape error (m²) for the optimised plan.
   Splitting an episode into segments changes nothing in it; it lets a long run report
   progress and save its carry between segments. ``hyper.max_tension`` > 0 turns on
-  :func:`tension_guard`; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
+  :func:`tension_guard`; ``hyper.hold_tol`` > 0 commands zero on the target while the
+  measured shape error is below it; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
   carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
 
   A carry perturbed by :func:`episode_init` runs the plant's test rod, delays the commands
@@ -301,7 +306,8 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   stay the plant's true values. Its per-step arrays add ``measured_keypoints`` (T, K, 2),
   ``measured_wrench`` (T, 3), the true ``wrench`` (T, 3) and ``commands`` (T, 3), the
   commands as the controller sent them (after the tension guard); ``actions`` are those
-  the plant executed, ``delay`` steps later.
+  the plant executed, ``delay`` steps later. The hold, like the guard and the switching
+  test, reads the measured keypoints.
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)
@@ -327,6 +333,11 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
     if not _off(hyper.max_tension):
       u = jnp.where(hyper.max_tension > 0,
                     tension_guard(u, c.obs.ee_pose, c.obs.wrench, hyper.max_tension), u)
+    if not _off(hyper.hold_tol):
+      # The cost has no term for staying put: a plan that reached the target keeps
+      # moving the gripper and the rod drifts out of the band again.
+      hold = (c.waypoint >= last) & (shape_rmse(c.obs.keypoints, target) < hyper.hold_tol)
+      u = jnp.where(hold, jnp.zeros_like(u), u)
     state, obs, measured, p = perturbed_step(plant, c.plant, u, c.perturb)
     history = jnp.concatenate([c.history[1:], measured.keypoints[None]])
     past = jnp.concatenate([c.past_actions[1:], measured.applied_u[None]])

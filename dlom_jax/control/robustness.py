@@ -219,7 +219,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   steady = [x for inv in invocations for x in inv[1:]]
   results = {
       "provenance": provenance(), "preset": cfg.name, "robustness": config_lib.to_dict(rc),
-      "max_tension": cc.max_tension, "n_steps": cc.n_steps,
+      "max_tension": cc.max_tension, "hold_tol": cc.hold_tol, "n_steps": cc.n_steps,
       "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
       "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum()), "digest": s.digest()}
                  for n, s in suites.items()},
@@ -236,6 +236,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
       "definitions": {
           "max_tension": "the MPC strategies' tension guard (N; 0: off); the learned "
                          "policy's episodes (strategy rl) have none",
+          "hold_tol": "the MPC strategies' hold on the target (m; 0: off): the command is "
+                      "zero while the measured shape error is below it; the policy has none",
           "level": "the perturbation's level: keypoint_noise_mm, the noise's standard "
                    "deviation per coordinate (mm); occluded_keypoints, a contiguous run of "
                    "that many keypoints missing in the middle of the rod; stiffness_scale and "
@@ -294,7 +296,9 @@ def is_results(results) -> bool:
 
 
 # What every part of a merged file must share: the episodes' definitions and the levels.
-_SHARED = ("preset", "max_tension", "n_steps", "success_tol", "success_hold_steps", "suites")
+_SHARED = ("preset", "max_tension", "hold_tol", "n_steps", "success_tol", "success_hold_steps",
+           "suites")
+_ABSENT = {"hold_tol": 0.0}  # what a file from before the field ran with
 _SHARED_LEVELS = ("levels", "seed", "suites", "large_only")
 
 
@@ -318,7 +322,7 @@ def merge_runs(parts: list[dict]) -> dict:
   first = parts[0]
   for i, p in enumerate(parts[1:], 1):
     for key in _SHARED:
-      a, b = p.get(key), first.get(key)
+      a, b = p.get(key, _ABSENT.get(key)), first.get(key, _ABSENT.get(key))
       if key == "suites" and not all(_digests(x) for x in (a, b)):
         # A file from before the digest: its sizes alone can be compared.
         a, b = _without_digests(a), _without_digests(b)
@@ -347,7 +351,8 @@ def merge_runs(parts: list[dict]) -> dict:
   return {
       "provenance": {"merged": True, **{k: here[k] for k in ("command", "commit", "date")},
                      "parts": [p["provenance"] for p in parts]},
-      **{key: first[key] for key in _SHARED}, "robustness": rc, "models": models,
+      **{key: first.get(key, _ABSENT.get(key)) for key in _SHARED}, "robustness": rc,
+      "models": models,
       "curves": [c for p in parts for c in p["curves"]],
       "soak": {"episodes": sum(s["episodes"] for s in soaks),
                "unstable": sum(s["unstable"] for s in soaks),

@@ -74,6 +74,7 @@ class Setting:
   planner: str = "moving"
   repair: bool = False
   max_tension: float = 0.0  # the closed loop's tension guard (N; 0: off)
+  hold_tol: float = 0.0  # m: hold still on the target below this shape error (0: off)
 
   def __post_init__(self):
     for name in ("grad_steps", "n_waypoints", "steps_per_waypoint"):
@@ -84,6 +85,9 @@ class Setting:
     if not self.max_tension >= 0:
       raise ValueError(f"setting {self.label!r}: max_tension={self.max_tension} must be >= 0 "
                        "(0: the tension guard off)")
+    if not self.hold_tol >= 0:
+      raise ValueError(f"setting {self.label!r}: hold_tol={self.hold_tol} must be >= 0 "
+                       "(0: no hold)")
     if self.planner not in PLANNERS:
       raise ValueError(f"setting {self.label!r}: planner {self.planner!r}, choose one of "
                        f"{PLANNERS}")
@@ -118,13 +122,13 @@ def strategy_setting(name: str, cc: ControlConfig, solver: str | None = None) ->
     planner, repair, anchor = _HYBRIDS[name]
     return Setting(name, lr, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
                    cc.switch_tol, opt, anchor=anchor, planner=planner, repair=repair,
-                   max_tension=cc.max_tension)
+                   max_tension=cc.max_tension, hold_tol=cc.hold_tol)
   if name == "p_mpc":
     return Setting(name, lr, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0, opt,
-                   max_tension=cc.max_tension)
+                   max_tension=cc.max_tension, hold_tol=cc.hold_tol)
   if name == "p_mpc_short":
     return Setting(name, lr, cc.grad_steps, 1, cc.steps_per_waypoint, 0.0, opt,
-                   max_tension=cc.max_tension)
+                   max_tension=cc.max_tension, hold_tol=cc.hold_tol)
   raise ValueError(f"strategy {name!r}: choose one of {STRATEGY_NAMES}; "
                    "learned policies run through run_policy_episode")
 
@@ -189,7 +193,8 @@ def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None =
       n_waypoints=jnp.asarray([s.n_waypoints for s in settings], jnp.int32),
       anchor=jnp.asarray([s.anchor for s in settings], jnp.float32),
       optimizer=jnp.asarray(shape(index), jnp.int32),
-      max_tension=jnp.asarray([s.max_tension for s in settings], jnp.float32))
+      max_tension=jnp.asarray([s.max_tension for s in settings], jnp.float32),
+      hold_tol=jnp.asarray([s.hold_tol for s in settings], jnp.float32))
 
 
 def hyper_row(hyper: Hyper, i: int) -> Hyper:
@@ -305,7 +310,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   ``n_steps``; ``remat`` and ``unroll``: the MPC rollout's form (``control.remat``,
   ``control.unroll``). The tension guard is each setting's own (``Setting.max_tension``);
   a program none of whose settings is guarded leaves the guard out, and refuses a later
-  call that asks for it."""
+  call that asks for it; the same holds for the hold on the target (``Setting.hold_tol``)."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
@@ -331,6 +336,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
 
   n_settings = len(settings)
   guarded = any(s.max_tension > 0 for s in settings)
+  holding = any(s.hold_tol > 0 for s in settings)
 
   @jax.jit
   def start_carry(starts: State) -> LoopCarry:
@@ -368,6 +374,8 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   def segment(carry, way: jax.Array, hyper: Hyper):
     if not guarded:  # a concrete 0: the guard's arithmetic stays out of the program
       hyper = hyper.replace(max_tension=0.0)
+    if not holding:  # likewise the hold's
+      hyper = hyper.replace(hold_tol=0.0)
     return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
                            n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
                            remat=remat)
@@ -379,6 +387,9 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
       raise ValueError(f"max_tension={np.asarray(hyper.max_tension).tolist()}: this program "
                        "was built with no guarded setting, so it has no tension guard; "
                        "build it with the guarded settings")
+    if not holding and np.any(np.asarray(hyper.hold_tol) > 0):
+      raise ValueError(f"hold_tol={np.asarray(hyper.hold_tol).tolist()}: this program was "
+                       "built with no holding setting, so it never holds; build it with them")
     # One compiled segment per form of hyper: per-setting solvers, or one shared by all.
     axes = _hyper_axes(hyper)
     key = tuple(jnp.ndim(x) for x in jax.tree_util.tree_leaves(hyper))
