@@ -453,16 +453,22 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   from dlom_jax.control.benchmark import _setting_key, episodes_fingerprint
   from dlom_jax.control.sweep import grid
   earlier = types.SimpleNamespace(**{k: v for k, v in vars(settings[0]).items()
-                                     if k != "max_tension"})
+                                     if k not in ("max_tension", "hold_tol")})
   guarded = dataclasses.replace(settings[0], max_tension=1.0)
+  holding = dataclasses.replace(settings[0], hold_tol=0.005)
   suite = types.SimpleNamespace(**{f: np.zeros(2) for f in tasks_lib.ARRAYS})
   fingerprint = lambda s: episodes_fingerprint([s], suite, test_cfg, controllers)
   assert fingerprint(settings[0]) == fingerprint(earlier) != fingerprint(guarded)
+  assert fingerprint(holding) not in (fingerprint(settings[0]), fingerprint(guarded))
   key = lambda s: _setting_key(s.label, vars(s))
   assert key(settings[0]) == key(earlier) != key(guarded)
-  # The sweep's grid runs under the guard, and again under each swept one.
-  g = grid(dataclasses.replace(cc, max_tension=0.5, max_tension_sweep=(1.0,)))
+  assert key(holding) not in (key(settings[0]), key(guarded))
+  # The sweep's grid runs under the guard and the hold, and again under each swept guard.
+  g = grid(dataclasses.replace(cc, max_tension=0.5, max_tension_sweep=(1.0,), hold_tol=0.004))
   assert [s.max_tension for s in g] == [0.5] * (len(g) // 2) + [1.0] * (len(g) // 2)
+  assert {s.hold_tol for s in g} == {0.004}
+  assert {s.hold_tol for s in strategy_settings(dataclasses.replace(cc, hold_tol=0.004))} == {
+      0.004}
   assert g[len(g) // 2].label == g[0].label + " max_tension=1"
   start, starts, targets = _tasks(env, 2)
   program = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)

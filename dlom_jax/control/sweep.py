@@ -26,7 +26,8 @@ from dlom_jax.utils import atomic_write_text, provenance, save_figure, write_jso
 
 def grid(cc: config_lib.ControlConfig) -> list[Setting]:
   """The settings of the sweep, in a fixed order, each under ``control.max_tension`` and
-  then again under each guard of ``control.max_tension_sweep`` (`` max_tension=N``)."""
+  ``control.hold_tol``, then again under each guard of ``control.max_tension_sweep``
+  (`` max_tension=N``)."""
   settings, seen = [], set()
   for lr, n, w, tol, h in itertools.product(cc.sweep_learning_rates, cc.sweep_grad_steps,
                                             cc.sweep_waypoints, cc.sweep_switch_tols,
@@ -37,7 +38,7 @@ def grid(cc: config_lib.ControlConfig) -> list[Setting]:
       continue
     seen.add(key)
     settings.append(Setting(f"lr={lr:g} N={n} W={w} tol={tol:g} H={h}", lr, n, w, h, tol,
-                            cc.optimizer, max_tension=cc.max_tension))
+                            cc.optimizer, max_tension=cc.max_tension, hold_tol=cc.hold_tol))
   return with_guards(settings, cc.max_tension_sweep, separator=" ")
 
 
