@@ -97,7 +97,9 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
               f"{sc.get('success_hold_steps', hold)} control steps; peak clamp force: each "
               "episode's largest |[Fx, Fy]| of the true wrench, what the tension guard "
               f"(control.max_tension = {sc.get('max_tension', 0):g} N, 0: off; a setting "
-              "labelled @max_tension=N ran under N) bounds (– where the run predates them)."]
+              "labelled @max_tension=N ran under N) bounds (– where the run predates them)."
+              + (f" The loop held still on the target below {1e3 * sc['hold_tol']:g} mm of "
+                 "measured shape error (control.hold_tol)." if sc.get("hold_tol") else "")]
   failed = {name: s["all"] for name, s in ext.items()
             if "failed_plan_rmse_mm_median" in s.get("all", {})}
   if failed:
@@ -203,8 +205,11 @@ def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
   suite = next(iter(rb["suites"]))
   soak = rb["soak"]
   guard = rb.get("max_tension") or 0
+  hold = rb.get("hold_tol") or 0
   lines = [title, "", _prov(rb), ""] + ([
-      f"With the tension guard on (control.max_tension = {guard:g} N).", ""] if guard else []) + [
+      f"With the tension guard on (control.max_tension = {guard:g} N).", ""] if guard else []) + ([
+      f"With the hold on the target on (control.hold_tol = {1e3 * hold:g} mm).", ""]
+      if hold else []) + [
            f"| strategy | perturbation | {suite} large | held | peak clamp force, median "
            "/ largest (N) |", "| --- | --- | --- | --- | --- |"]
   for c in rb["curves"]:

@@ -33,6 +33,7 @@ ROWS = {
     "rod": PerturbConfig(stiffness_scale=2.0, damping_scale=0.5),
     "bias_unguarded": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # its setting's guard off
     "hold": PerturbConfig(),  # its setting holds on the target below HOLD_TOL
+    "hold_hybrid": PerturbConfig(),  # likewise, Hybrid: it holds on its last waypoint only
 }
 HOLD_TOL = 1.0  # m: every shape of the test rod is within it, so the loop never moves
 NAMES = list(ROWS)
@@ -301,10 +302,10 @@ def episodes(env, tasks, test_cfg):
   _, starts, targets = tasks
   # The guard and the hold are each setting's own: one row runs with the guard off, one
   # holds, in the same program.
-  settings = [dataclasses.replace(strategy_setting("p_mpc_short", test_cfg.control),
-                                  max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION,
-                                  hold_tol=HOLD_TOL if name == "hold" else 0.0)
-              for name in ROWS]
+  settings = [dataclasses.replace(
+      strategy_setting("hybrid" if name == "hold_hybrid" else "p_mpc_short", test_cfg.control),
+      max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION,
+      hold_tol=HOLD_TOL if name.startswith("hold") else 0.0) for name in ROWS]
   hyper = stack_settings(settings)
   build = lambda: episodes_program(env, models, settings, n_steps=6)
   plain, _ = run_episodes(build(), starts, targets, hyper)
@@ -432,6 +433,12 @@ def test_the_loop_holds_still_on_the_target_below_hold_tol(episodes, tasks):
   off, held = row(episodes["out"], "off"), row(episodes["out"], "hold")
   assert np.abs(off["commands"]).max() > 1e-3  # without the hold the MPC moves
   np.testing.assert_array_equal(held["commands"], 0.0)
+  # Hybrid holds only once on the target, its last waypoint: before, it moves.
+  hybrid = row(episodes["out"], "hold_hybrid")
+  on_target = hybrid["waypoint"] == episodes["hyper"].n_waypoints[NAMES.index("hold_hybrid")] - 1
+  assert on_target.any() and not on_target.all()
+  assert np.abs(hybrid["commands"][~on_target]).max() > 1e-3
+  np.testing.assert_array_equal(hybrid["commands"][on_target], 0.0)
   np.testing.assert_allclose(held["keypoints"], np.broadcast_to(
       np.asarray(episodes["starts"].keypoints)[:, None], held["keypoints"].shape), atol=1e-5)
   # A band the first task reaches after three steps (traced: the compiled program again):
@@ -444,8 +451,9 @@ def test_the_loop_holds_still_on_the_target_below_hold_tol(episodes, tasks):
   assert 0 < first <= 3
   hyper = episodes["hyper"].replace(hold_tol=episodes["hyper"].hold_tol.at[NAMES.index("hold")]
                                     .set(tol))
-  again = {k: v[NAMES.index("hold")] for k, v in run_episodes(
-      episodes["program"], episodes["starts"], targets, hyper, perturb=episodes["levels"])[0].items()}
+  again = run_episodes(episodes["program"], episodes["starts"], targets, hyper,
+                       perturb=episodes["levels"])[0]
+  again = {k: v[NAMES.index("hold")] for k, v in again.items()}
   np.testing.assert_array_equal(again["commands"][0, :first], off["commands"][0, :first])
   np.testing.assert_array_equal(again["commands"][0, first], 0.0)
 
@@ -722,11 +730,15 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   assert part["suites"]["paper"]["digest"] == suite.digest() == full["suites"]["paper"]["digest"]
   redrawn = {**part, "suites": {"paper": {**part["suites"]["paper"],
                                           "digest": suite.take(np.arange(n)[::-1]).digest()}}}
-  with pytest.raises(ValueError, match="part 1 differs in suites"):
+  with pytest.raises(ValueError, match="part 1 ran other paper tasks than part 0"):
     robustness.merge_runs([mpc, redrawn])
   undigested = {**mpc, "suites": {"paper": {k: v for k, v in mpc["suites"]["paper"].items()
                                             if k != "digest"}}}
-  assert robustness.merge_runs([undigested, part])["suites"] == undigested["suites"]
+  assert robustness.merge_runs([undigested, part])["suites"] == full["suites"]  # digest kept
+  # The digests are compared over all parts, not only with the first.
+  later = {**redrawn, "curves": [{**c, "strategy": "other"} for c in redrawn["curves"]]}
+  with pytest.raises(ValueError, match="part 2 ran other paper tasks than part 1"):
+    robustness.merge_runs([undigested, part, later])
   other = {**part, "robustness": {**part["robustness"], "levels": ["none"]}}
   with pytest.raises(ValueError, match="part 1 differs in control.robustness.levels"):
     robustness.merge_runs([mpc, other])
@@ -769,7 +781,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   assert "| rl | none |" in text
   # In results/, another run beside robustness.json has a section of its own, which says
   # when its tension guard was on.
-  guarded = {**json.loads((tmp_path / "robustness.json").read_text()), "max_tension": 1.0}
+  guarded = {**json.loads((tmp_path / "robustness.json").read_text()), "max_tension": 1.0,
+             "hold_tol": 0.005}
   (tmp_path / "robustness_guard.json").write_text(json.dumps(guarded))
   (tmp_path / "robustness_notes.json").write_text("{}")  # not a run's: named, not read
   from dlom_jax.report import report
@@ -778,6 +791,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   assert "![robustness](robustness.png)" in text
   other = text.split("### Robustness, another run: `robustness_guard.json`")[1]
   assert "With the tension guard on (control.max_tension = 1 N)." in other
+  assert "With the hold on the target on (control.hold_tol = 5 mm)." in other
+  assert "control.hold_tol" not in text.split("### Robustness, another run")[0]
   assert "| p_mpc_short | occluded_keypoints=2/force |" in other and "![" not in other
 
 

@@ -333,6 +333,12 @@ def test_runs_of_other_strategies_merge_into_one_table():
   assert merged["suites"]["paper"]["digest"] == "a"
   assert "digest" in merge_results([part(["p_mpc"]), digested(part(["hybrid"]), "a")])["suites"][
       "paper"]
+  # Parts run with another hold on the target are refused; a part from before the field
+  # held nowhere.
+  held = {**part(["hybrid"]), "hold_tol": 0.005}
+  with pytest.raises(ValueError, match="parts differ in hold_tol: 0.0 and 0.005"):
+    merge_results([part(["p_mpc"]), held])
+  assert merge_results([{**part(["p_mpc"]), "hold_tol": 0.0}, part(["hybrid"])])["hold_tol"] == 0
 
 
 def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):

@@ -290,6 +290,10 @@ def _rename_latency(key: str, rename: dict[str, str]) -> str:
   return key
 
 
+# What a results file (shape_control.json, robustness.json) from before a field ran with.
+ABSENT_DEFAULTS = {"hold_tol": 0.0}
+
+
 def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   """One ``shape_control.json`` from runs of the same tasks with other strategies or suites.
 
@@ -300,17 +304,18 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   by its hyperparameters, not its label: ``hybrid`` run with Adam alone in one part and
   ``hybrid@adam:0.01`` in another are one row, and a label that another part gives to other
   hyperparameters is renamed ``<strategy>@<optimizer>:<learning rate>``. Refuses parts of
-  other tasks (suite sizes, and each suite's ``digest`` where both parts have one), presets
-  or success definitions, and a setting that ran one suite twice.
+  other tasks (suite sizes, and each suite's ``digest`` where both parts have one), presets,
+  success definitions, tension guards or holds, and a setting that ran one suite twice.
   ``rl`` (a ``ppo.json``) adds the RL row.
   """
   if not parts:
     raise ValueError("nothing to merge")
   first = parts[0]
   for p in parts[1:]:
-    for key in ("preset", "success_hold_steps", "max_tension", "perturb"):
-      if p.get(key) != first.get(key):
-        raise ValueError(f"parts differ in {key}: {first.get(key)!r} and {p.get(key)!r}")
+    for key in ("preset", "success_hold_steps", "max_tension", "hold_tol", "perturb"):
+      a, b = first.get(key, ABSENT_DEFAULTS.get(key)), p.get(key, ABSENT_DEFAULTS.get(key))
+      if a != b:
+        raise ValueError(f"parts differ in {key}: {a!r} and {b!r}")
   sizes: dict[str, tuple] = {}
   digests: dict[str, str] = {}
   for p in parts:
@@ -342,6 +347,7 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     renames.append(rename)
   merged = {k: first[k] for k in ("preset", "definitions", "success_hold_steps", "max_tension",
                                   "models", "control_period_ms")}
+  merged["hold_tol"] = first.get("hold_tol", ABSENT_DEFAULTS["hold_tol"])
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
   merged["provenance"] = {"merged": True, **{k: provenance()[k] for k in ("command", "date")},
@@ -569,7 +575,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,
-             "max_tension": cfg.control.max_tension,
+             "max_tension": cfg.control.max_tension, "hold_tol": cfg.control.hold_tol,
              **({"perturb": config_lib.to_dict(cfg.control.perturb)}
                 if cfg.control.perturb.active else {}),
              "settings": {s.label: vars(s) for s in settings},

@@ -296,18 +296,18 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   ``predicted`` (T,) the model's final shape error (m²) for the optimised plan.
   Splitting an episode into segments changes nothing in it; it lets a long run report
   progress and save its carry between segments. ``hyper.max_tension`` > 0 turns on
-  :func:`tension_guard`; ``hyper.hold_tol`` > 0 commands zero on the target while the
-  measured shape error is below it; ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the
-  carry's solver state must be :func:`episode_init`'s for the same ``optimizer``).
+  :func:`tension_guard`; ``hyper.hold_tol`` > 0 commands zero on the target (the last
+  waypoint) while the measured shape error is below it, whatever the guard left;
+  ``optimizer``: see :func:`dlom_jax.control.mpc.solve_actions` (the carry's solver state
+  must be :func:`episode_init`'s for the same ``optimizer``).
 
   A carry perturbed by :func:`episode_init` runs the plant's test rod, delays the commands
-  and measures through the perturbations: the controller (the MPC, the switching test and
-  the tension guard) reads the measurement, while ``rmse``, ``keypoints`` and ``actions``
-  stay the plant's true values. Its per-step arrays add ``measured_keypoints`` (T, K, 2),
-  ``measured_wrench`` (T, 3), the true ``wrench`` (T, 3) and ``commands`` (T, 3), the
-  commands as the controller sent them (after the tension guard); ``actions`` are those
-  the plant executed, ``delay`` steps later. The hold, like the guard and the switching
-  test, reads the measured keypoints.
+  and measures through the perturbations: the controller (the MPC, the switching test, the
+  tension guard and the hold) reads the measurement, while ``rmse``, ``keypoints`` and
+  ``actions`` stay the plant's true values. Its per-step arrays add ``measured_keypoints``
+  (T, K, 2), ``measured_wrench`` (T, 3), the true ``wrench`` (T, 3) and ``commands`` (T, 3),
+  the commands as the controller sent them (after the tension guard and the hold);
+  ``actions`` are those the plant executed, ``delay`` steps later.
   """
   max_horizon = carry.actions.shape[-2]
   check_horizon(hyper.steps_per_waypoint, max_horizon)

@@ -36,7 +36,7 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.config import PerturbConfig
 from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
+from dlom_jax.control.benchmark import ABSENT_DEFAULTS, episodes_fingerprint, load_study_inputs
 from dlom_jax.control.perturbations import middle_run_start, stack_perturbations
 from dlom_jax.control.strategies import (Models, episodes_program, run_episodes,
                                          run_policy_episode, stack_settings, strategy_setting,
@@ -298,7 +298,6 @@ def is_results(results) -> bool:
 # What every part of a merged file must share: the episodes' definitions and the levels.
 _SHARED = ("preset", "max_tension", "hold_tol", "n_steps", "success_tol", "success_hold_steps",
            "suites")
-_ABSENT = {"hold_tol": 0.0}  # what a file from before the field ran with
 _SHARED_LEVELS = ("levels", "seed", "suites", "large_only")
 
 
@@ -308,11 +307,11 @@ def merge_runs(parts: list[dict]) -> dict:
 
   The curves are the parts' in order, each part's provenance and timing kept under
   ``parts``; the soak adds up, and says how many programs it spans. Refuses parts of other
-  presets, suite sizes, levels, seeds, success definitions or tension guards, MPC parts
-  with other solvers, a strategy that two parts ran, and models that two parts name
-  differently. Each suite's ``digest`` (:meth:`TaskSuite.digest`) must match, so parts of
-  other task files are refused; a part written before the digest is checked on its suite
-  sizes alone.
+  presets, suite sizes, levels, seeds, success definitions, tension guards or holds, MPC
+  parts with other solvers, a strategy that two parts ran, and models that two parts name
+  differently. Each suite's ``digest`` (:meth:`TaskSuite.digest`) must be the same in every
+  part that has one, so parts of other task files are refused; a part written before the
+  digest is checked on its suite sizes alone.
   """
   if len(parts) < 2:
     raise ValueError(f"{len(parts)} part(s): a merge needs at least two")
@@ -322,12 +321,19 @@ def merge_runs(parts: list[dict]) -> dict:
   first = parts[0]
   for i, p in enumerate(parts[1:], 1):
     for key in _SHARED:
-      a, b = p.get(key, _ABSENT.get(key)), first.get(key, _ABSENT.get(key))
-      if key == "suites" and not all(_digests(x) for x in (a, b)):
-        # A file from before the digest: its sizes alone can be compared.
+      a, b = p.get(key, ABSENT_DEFAULTS.get(key)), first.get(key, ABSENT_DEFAULTS.get(key))
+      if key == "suites":  # the sizes here; the digests, over all parts, below
         a, b = _without_digests(a), _without_digests(b)
       if a != b:
-        raise ValueError(f"part {i} differs in {key}: {p.get(key)!r}, part 0 {first.get(key)!r}")
+        raise ValueError(f"part {i} differs in {key}: {a!r}, part 0 {b!r}")
+  # A file from before the digest has none: its sizes alone were compared.
+  digests: dict[str, tuple[int, str]] = {}
+  for i, p in enumerate(parts):
+    for name, entry in p["suites"].items():
+      digest = entry.get("digest")
+      if digest is not None and digests.setdefault(name, (i, digest))[1] != digest:
+        raise ValueError(f"part {i} ran other {name} tasks than part {digests[name][0]}: "
+                         f"digest {digest}, not {digests[name][1]}")
     for key in _SHARED_LEVELS:
       if p["robustness"].get(key) != first["robustness"].get(key):
         raise ValueError(f"part {i} differs in control.robustness.{key}: "
@@ -351,7 +357,9 @@ def merge_runs(parts: list[dict]) -> dict:
   return {
       "provenance": {"merged": True, **{k: here[k] for k in ("command", "commit", "date")},
                      "parts": [p["provenance"] for p in parts]},
-      **{key: first.get(key, _ABSENT.get(key)) for key in _SHARED}, "robustness": rc,
+      **{key: first.get(key, ABSENT_DEFAULTS.get(key)) for key in _SHARED}, "robustness": rc,
+      "suites": {name: {**entry, **({"digest": digests[name][1]} if name in digests else {})}
+                 for name, entry in _without_digests(first["suites"]).items()},
       "models": models,
       "curves": [c for p in parts for c in p["curves"]],
       "soak": {"episodes": sum(s["episodes"] for s in soaks),
@@ -361,10 +369,6 @@ def merge_runs(parts: list[dict]) -> dict:
                "programs": sum(_programs(p) for p in parts)},
       "timing": {"parts": [p["timing"] for p in parts]},
       "definitions": {k: v for p in parts for k, v in p["definitions"].items()}}
-
-
-def _digests(suites: dict | None) -> bool:
-  return bool(suites) and all("digest" in s for s in suites.values())
 
 
 def _without_digests(suites: dict | None) -> dict | None:

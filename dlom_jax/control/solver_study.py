@@ -355,6 +355,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   out = {"provenance": provenance(), "preset": cfg.name, "finished_only": finished_only,
          "study": config_lib.to_dict(study), "n_steps": cc.n_steps,
          "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
+         "max_tension": cc.max_tension, "hold_tol": cc.hold_tol,
          "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum()), "digest": s.digest()}
                     for n, s in suites.items()},
          "models": model_dirs,
@@ -386,6 +387,8 @@ DEFINITIONS = {
                                    "segment time over its control steps, all episodes at once",
     "success_rate": "final keypoint RMSE below success_tol; held_success_rate: below it at "
                     "each of the last success_hold_steps control steps",
+    "max_tension": "every point's tension guard (N; 0: off), control.max_tension",
+    "hold_tol": "every point's hold on the target (m; 0: off), control.hold_tol",
 }
 
 
