@@ -471,9 +471,17 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
       0.004}
   assert g[len(g) // 2].label == g[0].label + " max_tension=1"
   start, starts, targets = _tasks(env, 2)
-  program = episodes_program(env, controllers, settings, n_steps=cc.n_steps, segment_steps=3)
-  out, _ = run_episodes(program, starts, targets, stack_settings(settings))
-  assert out["rmse"].shape == (6, 2, cc.n_steps) and np.isfinite(out["rmse"]).all()
+  # A seventh setting holds on the target with a band that every shape is in
+  # (control.hold_tol): Hybrid moves towards its first waypoint, then stands still.
+  held = dataclasses.replace(settings[0], label="held", hold_tol=1.0)
+  program = episodes_program(env, controllers, settings + [held], n_steps=cc.n_steps,
+                             segment_steps=3)
+  out, _ = run_episodes(program, starts, targets, stack_settings(settings + [held]))
+  assert out["rmse"].shape == (7, 2, cc.n_steps) and np.isfinite(out["rmse"]).all()
+  on_target = out["waypoint"][6] == held.n_waypoints - 1
+  assert on_target.any() and not on_target.all()
+  assert np.abs(out["actions"][6][~on_target]).max() > 1e-3
+  np.testing.assert_array_equal(out["actions"][6][on_target], 0.0)
   # The exact planner's waypoints are the static map's equilibria at the interpolated
   # wrenches, from the start's wrench to the wrench that holds the target's shape.
   target_wrench = statics.wrench_from_keypoints(env.cfg, targets[0])

@@ -33,7 +33,6 @@ ROWS = {
     "rod": PerturbConfig(stiffness_scale=2.0, damping_scale=0.5),
     "bias_unguarded": PerturbConfig(wrench_bias=(0.6, -0.8, 0.003)),  # its setting's guard off
     "hold": PerturbConfig(),  # its setting holds on the target below HOLD_TOL
-    "hold_hybrid": PerturbConfig(),  # likewise, Hybrid: it holds on its last waypoint only
 }
 HOLD_TOL = 1.0  # m: every shape of the test rod is within it, so the loop never moves
 NAMES = list(ROWS)
@@ -302,10 +301,10 @@ def episodes(env, tasks, test_cfg):
   _, starts, targets = tasks
   # The guard and the hold are each setting's own: one row runs with the guard off, one
   # holds, in the same program.
-  settings = [dataclasses.replace(
-      strategy_setting("hybrid" if name == "hold_hybrid" else "p_mpc_short", test_cfg.control),
-      max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION,
-      hold_tol=HOLD_TOL if name.startswith("hold") else 0.0) for name in ROWS]
+  settings = [dataclasses.replace(strategy_setting("p_mpc_short", test_cfg.control),
+                                  max_tension=0.0 if name == "bias_unguarded" else MAX_TENSION,
+                                  hold_tol=HOLD_TOL if name == "hold" else 0.0)
+              for name in ROWS]
   hyper = stack_settings(settings)
   build = lambda: episodes_program(env, models, settings, n_steps=6)
   plain, _ = run_episodes(build(), starts, targets, hyper)
@@ -433,12 +432,7 @@ def test_the_loop_holds_still_on_the_target_below_hold_tol(episodes, tasks):
   off, held = row(episodes["out"], "off"), row(episodes["out"], "hold")
   assert np.abs(off["commands"]).max() > 1e-3  # without the hold the MPC moves
   np.testing.assert_array_equal(held["commands"], 0.0)
-  # Hybrid holds only once on the target, its last waypoint: before, it moves.
-  hybrid = row(episodes["out"], "hold_hybrid")
-  on_target = hybrid["waypoint"] == episodes["hyper"].n_waypoints[NAMES.index("hold_hybrid")] - 1
-  assert on_target.any() and not on_target.all()
-  assert np.abs(hybrid["commands"][~on_target]).max() > 1e-3
-  np.testing.assert_array_equal(hybrid["commands"][on_target], 0.0)
+  # (Hybrid holds on its last waypoint only: tests/test_control.py.)
   np.testing.assert_allclose(held["keypoints"], np.broadcast_to(
       np.asarray(episodes["starts"].keypoints)[:, None], held["keypoints"].shape), atol=1e-5)
   # A band the first task reaches after three steps (traced: the compiled program again):

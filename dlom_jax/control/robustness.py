@@ -326,6 +326,10 @@ def merge_runs(parts: list[dict]) -> dict:
         a, b = _without_digests(a), _without_digests(b)
       if a != b:
         raise ValueError(f"part {i} differs in {key}: {a!r}, part 0 {b!r}")
+    for key in _SHARED_LEVELS:
+      if p["robustness"].get(key) != first["robustness"].get(key):
+        raise ValueError(f"part {i} differs in control.robustness.{key}: "
+                         f"{p['robustness'].get(key)!r}, part 0 {first['robustness'].get(key)!r}")
   # A file from before the digest has none: its sizes alone were compared.
   digests: dict[str, tuple[int, str]] = {}
   for i, p in enumerate(parts):
@@ -334,10 +338,6 @@ def merge_runs(parts: list[dict]) -> dict:
       if digest is not None and digests.setdefault(name, (i, digest))[1] != digest:
         raise ValueError(f"part {i} ran other {name} tasks than part {digests[name][0]}: "
                          f"digest {digest}, not {digests[name][1]}")
-    for key in _SHARED_LEVELS:
-      if p["robustness"].get(key) != first["robustness"].get(key):
-        raise ValueError(f"part {i} differs in control.robustness.{key}: "
-                         f"{p['robustness'].get(key)!r}, part 0 {first['robustness'].get(key)!r}")
   solvers = {p["robustness"]["solver"] for p in parts if p["robustness"]["strategies"]}
   if len(solvers) > 1:
     raise ValueError(f"the MPC parts ran other solvers: {sorted(solvers)}")
