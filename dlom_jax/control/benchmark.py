@@ -30,9 +30,9 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
 from dlom_jax.control.perturbations import stack_perturbations
-from dlom_jax.control.strategies import (Models, RepresentationPair, Setting, episodes_program,
-                                         resume_devices, run_episodes, stack_settings,
-                                         strategy_settings)
+from dlom_jax.control.strategies import (OPTIONAL_FIELDS, Models, RepresentationPair, Setting,
+                                         episodes_program, resume_devices, run_episodes,
+                                         stack_settings, strategy_settings)
 from dlom_jax.control.strategies import check_models as check_model_keypoints
 from dlom_jax.models import dynamics, representation
 from dlom_jax.train.trainer import CheckpointError
@@ -271,7 +271,7 @@ def _setting_fields(setting: dict) -> dict:
   """A setting's fields as its fingerprint and merge key read them: its guard and its hold
   only when on, so that resume files and results from before the fields still match their
   twins."""
-  return {k: v for k, v in setting.items() if k not in ("max_tension", "hold_tol") or v}
+  return {k: v for k, v in setting.items() if k not in OPTIONAL_FIELDS or v}
 
 
 def _setting_key(label: str, setting: dict) -> str:
@@ -317,15 +317,12 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
       if a != b:
         raise ValueError(f"parts differ in {key}: {a!r} and {b!r}")
   sizes: dict[str, tuple] = {}
-  digests: dict[str, str] = {}
   for p in parts:
     for suite, entry in p["suites"].items():
       size = (entry["n_tasks"], entry.get("n_large"))
-      # A part from before the digest (TaskSuite.digest) is checked on its sizes alone.
-      digest = entry.get("digest")
-      if (sizes.setdefault(suite, size) != size
-          or digest is not None and digests.setdefault(suite, digest) != digest):
+      if sizes.setdefault(suite, size) != size:
         raise ValueError(f"parts ran different {suite} suites")
+  digests = tasks_lib.same_tasks([p["suites"] for p in parts])
   labels: dict[str, str] = {}  # a setting's hyperparameters -> its merged label
   settings: dict[str, dict] = {}
   renames = []

@@ -330,14 +330,7 @@ def merge_runs(parts: list[dict]) -> dict:
       if p["robustness"].get(key) != first["robustness"].get(key):
         raise ValueError(f"part {i} differs in control.robustness.{key}: "
                          f"{p['robustness'].get(key)!r}, part 0 {first['robustness'].get(key)!r}")
-  # A file from before the digest has none: its sizes alone were compared.
-  digests: dict[str, tuple[int, str]] = {}
-  for i, p in enumerate(parts):
-    for name, entry in p["suites"].items():
-      digest = entry.get("digest")
-      if digest is not None and digests.setdefault(name, (i, digest))[1] != digest:
-        raise ValueError(f"part {i} ran other {name} tasks than part {digests[name][0]}: "
-                         f"digest {digest}, not {digests[name][1]}")
+  digests = tasks_lib.same_tasks([p["suites"] for p in parts])
   solvers = {p["robustness"]["solver"] for p in parts if p["robustness"]["strategies"]}
   if len(solvers) > 1:
     raise ValueError(f"the MPC parts ran other solvers: {sorted(solvers)}")
@@ -358,7 +351,7 @@ def merge_runs(parts: list[dict]) -> dict:
       "provenance": {"merged": True, **{k: here[k] for k in ("command", "commit", "date")},
                      "parts": [p["provenance"] for p in parts]},
       **{key: first.get(key, ABSENT_DEFAULTS.get(key)) for key in _SHARED}, "robustness": rc,
-      "suites": {name: {**entry, **({"digest": digests[name][1]} if name in digests else {})}
+      "suites": {name: {**entry, **({"digest": digests[name]} if name in digests else {})}
                  for name, entry in _without_digests(first["suites"]).items()},
       "models": models,
       "curves": [c for p in parts for c in p["curves"]],

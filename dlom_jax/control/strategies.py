@@ -93,6 +93,12 @@ class Setting:
                        f"{PLANNERS}")
 
 
+# The closed loop's options that are off at 0 (Setting and Hyper fields of that name):
+# field -> (a setting that has it on is ..., what the loop then has).
+OPTIONAL_FIELDS = {"max_tension": ("guarded", "tension guard"),
+                   "hold_tol": ("holding", "hold on the target")}
+
+
 # name -> (waypoints from the config?, planner, repair, anchor); the position-only ones
 # have a single waypoint.
 _HYBRIDS = {"hybrid": ("moving", False, 0.0), "hybrid_anchored": ("moving", False, 1.0),
@@ -335,8 +341,8 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return jax.jit(jax.vmap(plan, in_axes=(0, 0, None)))
 
   n_settings = len(settings)
-  guarded = any(s.max_tension > 0 for s in settings)
-  holding = any(s.hold_tol > 0 for s in settings)
+  # The traced options that no setting turns on: a concrete 0 keeps their arithmetic out.
+  unused = [f for f in OPTIONAL_FIELDS if not any(getattr(s, f) > 0 for s in settings)]
 
   @jax.jit
   def start_carry(starts: State) -> LoopCarry:
@@ -372,10 +378,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return carry, jnp.stack(ways)
 
   def segment(carry, way: jax.Array, hyper: Hyper):
-    if not guarded:  # a concrete 0: the guard's arithmetic stays out of the program
-      hyper = hyper.replace(max_tension=0.0)
-    if not holding:  # likewise the hold's
-      hyper = hyper.replace(hold_tol=0.0)
+    hyper = hyper.replace(**{f: 0.0 for f in unused})
     return episode_segment(plant, model, models.dynamics_params, carry, way, hyper,
                            n_steps=seg, max_grad_steps=max_steps, optimizer=optimizers,
                            remat=remat)
@@ -383,13 +386,12 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   compiled: dict = {}
 
   def segments(carry, way: jax.Array, hyper: Hyper):
-    if not guarded and np.any(np.asarray(hyper.max_tension) > 0):
-      raise ValueError(f"max_tension={np.asarray(hyper.max_tension).tolist()}: this program "
-                       "was built with no guarded setting, so it has no tension guard; "
-                       "build it with the guarded settings")
-    if not holding and np.any(np.asarray(hyper.hold_tol) > 0):
-      raise ValueError(f"hold_tol={np.asarray(hyper.hold_tol).tolist()}: this program was "
-                       "built with no holding setting, so it never holds; build it with them")
+    for f in unused:
+      if np.any(np.asarray(getattr(hyper, f)) > 0):
+        adjective, what = OPTIONAL_FIELDS[f]
+        raise ValueError(f"{f}={np.asarray(getattr(hyper, f)).tolist()}: this program was "
+                         f"built with no {adjective} setting, so it has no {what}; build it "
+                         f"with the {adjective} settings")
     # One compiled segment per form of hyper: per-setting solvers, or one shared by all.
     axes = _hyper_axes(hyper)
     key = tuple(jnp.ndim(x) for x in jax.tree_util.tree_leaves(hyper))

@@ -87,6 +87,20 @@ class TaskSuite:
                                     self.start_keypoints, self.start_wrench)
 
 
+def same_tasks(suites_of_parts: list[dict]) -> dict[str, str]:
+  """Each suite's digest (:meth:`TaskSuite.digest`) over the ``suites`` entries of several
+  results files, refusing parts whose recorded digests differ; a part written before the
+  digest records none and is not compared."""
+  seen: dict[str, tuple[int, str]] = {}
+  for i, suites in enumerate(suites_of_parts):
+    for name, entry in suites.items():
+      digest = entry.get("digest")
+      if digest is not None and seen.setdefault(name, (i, digest))[1] != digest:
+        raise ValueError(f"parts ran different {name} suites: part {i} ran other {name} tasks "
+                         f"than part {seen[name][0]} (digest {digest}, not {seen[name][1]})")
+  return {name: digest for name, (_, digest) in seen.items()}
+
+
 def join_suites(suites: dict[str, TaskSuite]) -> TaskSuite:
   """The suites' tasks end to end, in the dict's order (to run them as one batch)."""
   return TaskSuite("all", **{f: np.concatenate([getattr(s, f) for s in suites.values()])
