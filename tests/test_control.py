@@ -643,3 +643,53 @@ def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controller
     program.hyper([short, short])
   with pytest.raises(ValueError, match="share one optimizer and grad_steps"):
     stack_settings([short, mppi], ("adam", "mppi"), shared_solver=True)
+
+
+def test_the_handover_history_is_the_policys_last_steps():
+  from dlom_jax.control.handover import handover_history
+  start = np.zeros((1, 2, 2))
+  shapes = np.arange(1, 5, dtype=float)[None, :, None, None] * np.ones((1, 4, 2, 2))
+  actions = np.arange(1, 5, dtype=float)[None, :, None] * np.ones((1, 4, 3))
+  h, past = handover_history(start, shapes, actions, 3)  # the current shape last
+  assert h[0, :, 0, 0].tolist() == [2, 3, 4] and past[0, :, 0].tolist() == [3, 4]
+  # Fewer policy steps than the history: the rod was at rest before the start.
+  h, past = handover_history(start, shapes[:, :1], actions[:, :1], 3)
+  assert h[0, :, 0, 0].tolist() == [0, 0, 1] and past[0, :, 0].tolist() == [0, 1]
+
+
+def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test_cfg):
+  """control.handover: after the policy's steps the MPC goes on from the rod's last state,
+  its dynamics model reading the policy's last shapes and commands (a rod in motion)."""
+  from dlom_jax.control import run_episodes, stack_settings, strategy_setting
+  from dlom_jax.control.handover import handover_episodes, handover_programs
+  cc = test_cfg.control
+  # The mixed-planner test's single Adam program: its compile is cached.
+  setting = strategy_setting("p_mpc_short", cc, "adam:0.01")
+  _, starts, targets = _tasks(env, 2)
+  k = test_cfg.sim.n_keypoints
+
+  def policy(obs):  # a stand-in for a learned policy: the tip toward the target's tip
+    tip, goal = obs[2 * k - 2:2 * k], obs[4 * k - 2:4 * k]
+    return jnp.concatenate([10.0 * (goal - tip), jnp.zeros(1)])
+  with pytest.raises(ValueError, match="steps=6: need 1 <= steps < control.n_steps=6"):
+    handover_programs(env, controllers, setting, policy, test_cfg, steps=6)
+  run = handover_programs(env, controllers, setting, policy, test_cfg, steps=3)
+  out, _ = handover_episodes(env, run, setting, starts, targets)
+  assert out["rmse"].shape == (2, cc.n_steps) and not out["unstable"].any()
+  final, first = run.policy_steps(starts, targets)
+  np.testing.assert_array_equal(out["keypoints"][:, :3], np.asarray(first["keypoints"]))
+  assert np.abs(np.asarray(first["keypoints"][:, -1] - starts.keypoints)).max() > 1e-3
+  rest = dataclasses.replace(run.program, n_steps=cc.n_steps - 3)
+  h = controllers.dynamics.history
+  moving, _ = run_episodes(rest, final, targets, stack_settings([setting]),
+                           history=np.asarray(first["keypoints"])[:, -h:],
+                           past_actions=np.asarray(first["actions"])[:, -(h - 1):])
+  np.testing.assert_allclose(out["rmse"][:, 3:], moving["rmse"][0], atol=1e-6)
+  np.testing.assert_allclose(out["actions"][:, 3:], moving["actions"][0], atol=1e-6)
+  # The same state read as a rod at rest is another plan: the history reaches the model.
+  at_rest, _ = run_episodes(rest, final, targets, stack_settings([setting]))
+  assert np.abs(at_rest["actions"][0] - moving["actions"][0]).max() > 1e-4
+  with pytest.raises(ValueError, match=r"history of shape \(2, 2, 5, 2\): expected"):
+    run_episodes(rest, final, targets, stack_settings([setting]),
+                 history=np.asarray(first["keypoints"])[:, -2:],
+                 past_actions=np.asarray(first["actions"])[:, -(h - 1):])

@@ -16,14 +16,16 @@ from dlom_jax.config.presets import PRESETS, get_preset
 from dlom_jax.config.schema import (DYNAMICS_MODELS, REPRESENTATION_MODELS, STRATEGIES,
                                     STATIC_MODELS, STRATEGY_NAMES, BenchConfig, Config,
                                     ConfigError, ControlConfig, DataConfig, DynamicsConfig,
-                                    EquilibriaConfig, PPOConfig, PerturbConfig, SimConfig,
-                                    RobustnessConfig, SolverStudyConfig, StaticsConfig,
-                                    TasksConfig, TrainConfig, TransformersConfig)
+                                    EquilibriaConfig, HandoverConfig, PPOConfig,
+                                    PerturbConfig, SimConfig, RobustnessConfig,
+                                    SolverStudyConfig, StaticsConfig, TasksConfig,
+                                    TrainConfig, TransformersConfig)
 
 __all__ = [
     "DYNAMICS_MODELS", "PRESETS", "REPRESENTATION_MODELS", "STATIC_MODELS", "STRATEGIES",
     "STRATEGY_NAMES", "BenchConfig", "Config", "ConfigError", "ControlConfig", "DataConfig",
-    "DynamicsConfig", "EquilibriaConfig", "PPOConfig", "PerturbConfig", "SimConfig",
-    "RobustnessConfig", "SolverStudyConfig", "StaticsConfig", "TasksConfig", "TrainConfig", "TransformersConfig",
+    "DynamicsConfig", "EquilibriaConfig", "HandoverConfig", "PPOConfig", "PerturbConfig",
+    "SimConfig", "RobustnessConfig", "SolverStudyConfig", "StaticsConfig", "TasksConfig",
+    "TrainConfig", "TransformersConfig",
     "apply_overrides", "from_dict", "get_preset", "override", "to_dict", "to_json",
 ]

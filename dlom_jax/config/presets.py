@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from dlom_jax.config.schema import (BenchConfig, Config, ConfigError, ControlConfig, DataConfig,
-                                    DynamicsConfig, EquilibriaConfig, PPOConfig, SimConfig,
+                                    DynamicsConfig, EquilibriaConfig, HandoverConfig,
+                                    PPOConfig, SimConfig,
                                     RobustnessConfig, SolverStudyConfig, StaticsConfig,
                                     TasksConfig, TrainConfig, TransformersConfig)
 
@@ -43,6 +44,7 @@ def _quick() -> Config:
       control=ControlConfig(
           n_steps=40, success_hold_steps=10, steps_per_waypoint=10, p_mpc_horizon=40,
           grad_steps=2, segment_steps=20, one_program=True,
+          handover=HandoverConfig(steps=20),
           sweep_learning_rates=(0.1,), sweep_grad_steps=(1, 2), sweep_waypoints=(1, 4),
           sweep_switch_tols=(0.03,), sweep_horizons=(10,), bench_batch_sizes=(1,),
           bench_calls=5, tasks=TasksConfig(pool=256, n_extended=10, max_travel_steps=30,
@@ -91,7 +93,8 @@ def _test() -> Config:
           robustness=RobustnessConfig(levels=("none", "keypoint_noise_mm=5",
                                               "occluded_keypoints=2/force"),
                                       strategies=("p_mpc_short",), suites=("paper",),
-                                      large_only=False)),
+                                      large_only=False),
+          handover=HandoverConfig(steps=3, suites=("paper",))),
       ppo=PPOConfig(num_timesteps=320, num_envs=4, episode_length=6, unroll_length=5,
                     batch_size=4, num_minibatches=2, num_updates_per_batch=1,
                     hidden=(16, 16, 16), num_evals=2, num_eval_envs=4, task_pool=4),

@@ -494,6 +494,20 @@ PERTURBATION_NAMES = ("keypoint_noise_mm", "dropout", "occluded_keypoints", "del
                       "stiffness_scale", "damping_scale", "wrench_noise")
 
 
+def _check_solver_and_suites(section: str, solver: str, suites: tuple[str, ...]) -> None:
+  """A study's one ``optimizer:value`` solver and its task suites."""
+  name, _, value = solver.partition(":")
+  try:
+    ok = name in OPTIMIZER_NAMES and float(value) > 0
+  except ValueError:
+    ok = False
+  _check(ok, f"{section}.solver", solver,
+         f"write optimizer:value with an optimizer of {OPTIMIZER_NAMES}, e.g. adam:0.01")
+  _check(len(suites) > 0 and len(set(suites)) == len(suites)
+         and set(suites) <= {"paper", "extended"}, f"{section}.suites", suites,
+         "must name paper and/or extended, each once")
+
+
 @dataclasses.dataclass(frozen=True)
 class RobustnessConfig:
   """experiments.robustness: every strategy under every perturbation level, one program
@@ -541,16 +555,35 @@ class RobustnessConfig:
            and len(set(self.strategies)) == len(self.strategies),
            "control.robustness.strategies", self.strategies,
            "need at least one, each once (none only with control.robustness.ppo)")
-    name, _, value = self.solver.partition(":")
-    try:
-      ok = name in OPTIMIZER_NAMES and float(value) > 0
-    except ValueError:
-      ok = False
-    _check(ok, "control.robustness.solver", self.solver,
-           f"write optimizer:value with an optimizer of {OPTIMIZER_NAMES}, e.g. adam:0.01")
-    _check(len(self.suites) > 0 and len(set(self.suites)) == len(self.suites)
-           and set(self.suites) <= {"paper", "extended"}, "control.robustness.suites",
-           self.suites, "must name paper and/or extended, each once")
+    _check_solver_and_suites("control.robustness", self.solver, self.suites)
+
+
+@dataclasses.dataclass(frozen=True)
+class HandoverConfig:
+  """experiments.handover: a learned policy drives the rod for the first ``steps`` control
+  steps, then an MPC strategy finishes the episode from where the policy left it
+  (dlom_jax.control.handover)."""
+
+  # Control steps the policy drives; the MPC has control.n_steps - steps, which
+  # control.segment_steps must divide. 100 of 200: on Table I's ten tasks (the paper
+  # suite) the committed policy is within 38 mm of the target by step 100 on all but one.
+  steps: int = 100
+  strategy: str = "p_mpc_short"  # the MPC strategy that finishes (config.STRATEGY_NAMES)
+  solver: str = "adam:0.01"  # "optimizer:value" of that strategy
+  suites: tuple[str, ...] = ("paper", "extended")
+  large_only: bool = False  # run only the suites' large tasks
+  # Also run the policy alone and the MPC strategy alone over the whole episode, on the
+  # same tasks in the same run: the comparison that says what the handover adds.
+  baselines: bool = True
+
+  def validate(self, n_steps: int, segment_steps: int) -> None:
+    _check(1 <= self.steps < n_steps and (n_steps - self.steps) % segment_steps == 0,
+           "control.handover.steps", self.steps,
+           f"need 1 <= steps < control.n_steps={n_steps}, and control.segment_steps="
+           f"{segment_steps} must divide the MPC's n_steps - steps")
+    _check(self.strategy in STRATEGY_NAMES, "control.handover.strategy", self.strategy,
+           f"choose one of {STRATEGY_NAMES}")
+    _check_solver_and_suites("control.handover", self.solver, self.suites)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -634,6 +667,7 @@ class ControlConfig:
   perturb: PerturbConfig = PerturbConfig()
   study: SolverStudyConfig = SolverStudyConfig()
   robustness: RobustnessConfig = RobustnessConfig()
+  handover: HandoverConfig = HandoverConfig()
 
   def validate(self) -> None:
     for s in self.strategies:
@@ -692,6 +726,7 @@ class ControlConfig:
     self.tasks.validate()
     self.study.validate()
     self.robustness.validate()
+    self.handover.validate(self.n_steps, self.segment_steps)
     self.perturb.validate()
 
 

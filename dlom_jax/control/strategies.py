@@ -263,8 +263,10 @@ class Models:
 class EpisodesProgram:
   """Jitted closed-loop programs over S settings x B tasks, run in segments.
 
-  ``init(starts, targets, hyper, perturb=None) -> (carry, waypoints)`` plans each
-  setting's waypoints with its own planner; ``segment(carry, waypoints, hyper) -> (carry,
+  ``init(starts, targets, hyper, perturb=None, history=None, past_actions=None) -> (carry,
+  waypoints)`` plans each setting's waypoints with its own planner; ``history`` (B, H, K,
+  2) and ``past_actions`` (B, H - 1, 3), the measured keypoints and applied commands of the
+  last H control steps, start a rod in motion (by default each start has been at rest); ``segment(carry, waypoints, hyper) -> (carry,
   out)`` advances every episode by ``segment_steps`` control steps. ``starts`` is a State
   with a leading (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`;
   every output gains leading axes (S, B). One compiled segment serves the whole episode.
@@ -351,6 +353,14 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
 
   @jax.jit
+  def start_moving(starts: State, history: jax.Array, past_actions: jax.Array) -> LoopCarry:
+    one = jax.vmap(lambda s, h, p: episode_init(plant, s, model.history, max_horizon,
+                                                history=h, past_actions=p,
+                                                optimizer=optimizers))(starts, history,
+                                                                       past_actions)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
+
+  @jax.jit
   def start_perturbed(starts: State, perturb: Perturbation) -> LoopCarry:
     def one(start, task, levels):
       return episode_init(plant, start, model.history, max_horizon, optimizer=optimizers,
@@ -359,8 +369,24 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     return jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(None, None, 0))(
         starts, jnp.arange(n_tasks), perturb)
 
-  def init(starts: State, targets: jax.Array, hyper: Hyper, perturb: Perturbation | None = None):
-    if perturb is None:
+  def init(starts: State, targets: jax.Array, hyper: Hyper, perturb: Perturbation | None = None,
+           history: jax.Array | None = None, past_actions: jax.Array | None = None):
+    if (history is None) != (past_actions is None):
+      raise ValueError("history and past_actions go together: a rod in motion needs both")
+    if history is not None:
+      if perturb is not None:
+        raise ValueError("a start in motion (history) is not perturbed here: the "
+                         "perturbations start their sensing at rest")
+      n_tasks = np.shape(starts.ee_pose)[0]
+      for name, x, shape in (("history", history, (n_tasks, model.history) + targets.shape[1:]),
+                             ("past_actions", past_actions,
+                              (n_tasks, model.history - 1, 3))):
+        if np.shape(x) != shape:
+          raise ValueError(f"{name} of shape {np.shape(x)}: expected {shape} (tasks, the "
+                           "dynamics model's history, ...)")
+      carry = start_moving(starts, jnp.asarray(history), jnp.asarray(past_actions))
+      seen = [starts] * n_settings
+    elif perturb is None:
       carry = start_carry(starts)
       seen = [starts] * n_settings
     else:
@@ -431,7 +457,9 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
                  log: Callable[[str], None] | None = None,
                  devices: list | None = None,
                  perturb: Perturbation | None = None,
-                 outputs: tuple[str, ...] | None = None) -> tuple[dict, list[list[float]]]:
+                 outputs: tuple[str, ...] | None = None,
+                 history: jax.Array | None = None,
+                 past_actions: jax.Array | None = None) -> tuple[dict, list[list[float]]]:
   """Runs whole episodes segment by segment.
 
   Returns (numpy outputs (S, B, T, ...), the wall seconds of the segments, one list per
@@ -441,6 +469,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   the fingerprint of a resumed run must cover it. ``outputs``: the per-step arrays to keep
   (e.g. ``("rmse", "keypoints")``; None: every one the loop returns), in memory and in the
   resume file, which a large perturbed run's measured keypoints would otherwise double.
+  ``history`` and ``past_actions``: the starts are in motion (see :class:`EpisodesProgram`),
+  e.g. where a learned policy hands the rod over (:mod:`dlom_jax.control.handover`).
 
   With ``resume`` (a file path) the carry, the outputs so far, the segment times and the
   devices each invocation ran on (:func:`resume_devices`) are saved there (atomically)
@@ -456,7 +486,8 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   from dlom_jax.control.mpc import check_horizon
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
   starts, targets = shard_tasks((starts, targets), devices)
-  carry, way = program.init(starts, targets, hyper, perturb)
+  carry, way = program.init(starts, targets, hyper, perturb, history=history,
+                            past_actions=past_actions)
   paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
   names = [carry_key(p) for p, _ in paths]
   leaves = [x for _, x in paths]
@@ -638,6 +669,21 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
   (:func:`dlom_jax.control.perturbations.episode_key`); ``learned_shape`` serves the
   ``f2pt`` estimate (:meth:`Models.learned_shape`). The outputs are the true rod's.
   """
+  final, out = run_policy_steps(env, policy, start, target, n_steps, include_wrench,
+                                clamped_keypoint, perturb, task, learned_shape)
+  out["unstable"] = final.unstable
+  return out
+
+
+def run_policy_steps(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
+                     target: jax.Array, n_steps: int, include_wrench: bool = True,
+                     clamped_keypoint: bool = True, perturb: Perturbation | None = None,
+                     task: jax.Array | int = 0,
+                     learned_shape: Callable[[jax.Array], jax.Array] | None = None
+                     ) -> tuple[State, dict]:
+  """:func:`run_policy_episode`'s ``n_steps`` control steps: (the simulator's state after
+  the last, the per-step arrays without ``unstable``), so that another controller can go
+  on from where the policy left the rod (:mod:`dlom_jax.control.handover`)."""
   plant, start, sensing, obs = perturbed_start(SimPlant(env, learned_shape=learned_shape),
                                                start, perturb, task)
 
@@ -650,8 +696,7 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
     return (sim, obs, sensing), out
 
   (final, _, _), out = jax.lax.scan(step, (start, obs, sensing), None, length=n_steps)
-  out["unstable"] = final.unstable
-  return out
+  return final, out
 
 
 def to_numpy(tree: Any) -> Any:
