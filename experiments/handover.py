@@ -42,9 +42,10 @@ def main(argv=None) -> None:
     for suite in results["suites"]:
       large = row[suite].get("large")
       if large:
+        median = large["final_rmse_mm_median"]  # None where every episode was unstable
         print(f"{row['strategy']} {suite} large: success {large['success_rate']:.3f}, held "
               f"{large['held_success_rate']:.3f}, final RMSE median "
-              f"{large['final_rmse_mm_median']:.2f} mm")
+              + ("n/a" if median is None else f"{median:.2f} mm"))
   print(f"wrote {workdir / 'handover.json'}")
 
 

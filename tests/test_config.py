@@ -76,9 +76,7 @@ def test_impossible_settings_are_refused(args, needle):
     (["--control.solvers=adam:0.01,adam:0.01"], "lists a solver twice"),
     (["--control.suites=paper,papr"], "control.suites=('paper', 'papr'): must name paper"),
     (["--control.suites=paper,paper"], "control.suites=('paper', 'paper')"),
-    (["--control.handover.steps=200"], "control.handover.steps=200: need 1 <= steps < "
-                                       "control.n_steps=200"),
-    (["--control.handover.steps=90"], "segment_steps=25 must divide the MPC's n_steps - steps"),
+    (["--control.handover.steps=0"], "control.handover.steps=0: must be positive"),
     (["--control.handover.solver=adom:0.01"], "control.handover.solver='adom:0.01': write "
                                               "optimizer:value"),
     (["--control.robustness.suites=papr"], "control.robustness.suites=('papr',): must name"),

@@ -645,16 +645,23 @@ def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controller
     stack_settings([short, mppi], ("adam", "mppi"), shared_solver=True)
 
 
-def test_the_handover_history_is_the_policys_last_steps():
-  from dlom_jax.control.handover import handover_history
-  start = np.zeros((1, 2, 2))
+def test_the_handover_history_is_the_policys_last_steps(test_cfg):
+  from dlom_jax.control.handover import handover_history, handover_setting
+  start = np.full((1, 2, 2), 0.5)
   shapes = np.arange(1, 5, dtype=float)[None, :, None, None] * np.ones((1, 4, 2, 2))
   actions = np.arange(1, 5, dtype=float)[None, :, None] * np.ones((1, 4, 3))
   h, past = handover_history(start, shapes, actions, 3)  # the current shape last
   assert h[0, :, 0, 0].tolist() == [2, 3, 4] and past[0, :, 0].tolist() == [3, 4]
-  # Fewer policy steps than the history: the rod was at rest before the start.
+  # Fewer policy steps than the history: the rod was at rest in its start shape before.
   h, past = handover_history(start, shapes[:, :1], actions[:, :1], 3)
-  assert h[0, :, 0, 0].tolist() == [0, 0, 1] and past[0, :, 0].tolist() == [0, 1]
+  assert h[0, :, 0, 0].tolist() == [0.5, 0.5, 1] and past[0, :, 0].tolist() == [0, 1]
+  with pytest.raises(ValueError, match=r"actions \(1, 3, 3\): expected"):
+    handover_history(start, shapes, actions[:, :3], 3)
+  # P-MPC plans over what is left of the episode after the policy (3 of 6 steps).
+  cc = test_cfg.control
+  cfg = dataclasses.replace(test_cfg, control=dataclasses.replace(
+      cc, handover=dataclasses.replace(cc.handover, strategy="p_mpc")))
+  assert handover_setting(cfg).steps_per_waypoint == 3 < cc.p_mpc_horizon
 
 
 def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test_cfg):
@@ -674,7 +681,7 @@ def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test
   with pytest.raises(ValueError, match="steps=6: need 1 <= steps < control.n_steps=6"):
     handover_programs(env, controllers, setting, policy, test_cfg, steps=6)
   run = handover_programs(env, controllers, setting, policy, test_cfg, steps=3)
-  out, _ = handover_episodes(env, run, setting, starts, targets)
+  out, _ = handover_episodes(run, starts, targets)
   assert out["rmse"].shape == (2, cc.n_steps) and not out["unstable"].any()
   final, first = run.policy_steps(starts, targets)
   np.testing.assert_array_equal(out["keypoints"][:, :3], np.asarray(first["keypoints"]))
@@ -689,6 +696,19 @@ def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test
   # The same state read as a rod at rest is another plan: the history reaches the model.
   at_rest, _ = run_episodes(rest, final, targets, stack_settings([setting]))
   assert np.abs(at_rest["actions"][0] - moving["actions"][0]).max() > 1e-4
+  # The past commands reach the loop's carry (EA-PE-GAT itself reads only the newest).
+  carry, _ = rest.init(final, targets, stack_settings([setting]),
+                       history=np.asarray(first["keypoints"])[:, -h:],
+                       past_actions=np.asarray(first["actions"])[:, -(h - 1):])
+  np.testing.assert_array_equal(np.asarray(carry.past_actions[0]),
+                                np.asarray(first["actions"])[:, -(h - 1):])
+  np.testing.assert_array_equal(np.asarray(carry.history[0]),
+                                np.asarray(first["keypoints"])[:, -h:])
+  with pytest.raises(ValueError, match="resume without a fingerprint"):
+    handover_episodes(run, starts, targets, resume=Path("unused.npz"))
+  # A plan that needs more steps than the policy leaves is refused.
+  with pytest.raises(ValueError, match=r"take 6 control steps, more than the 3 left"):
+    handover_programs(env, controllers, strategy_setting("p_mpc", cc), policy, test_cfg, 3)
   with pytest.raises(ValueError, match=r"history of shape \(2, 2, 5, 2\): expected"):
     run_episodes(rest, final, targets, stack_settings([setting]),
                  history=np.asarray(first["keypoints"])[:, -2:],

@@ -565,7 +565,7 @@ class HandoverConfig:
   (dlom_jax.control.handover)."""
 
   # Control steps the policy drives; the MPC has control.n_steps - steps, which
-  # control.segment_steps must divide. 100 of 200: on Table I's ten tasks (the paper
+  # control.segment_steps must divide (the handover run refuses it otherwise). 100 of 200: on Table I's ten tasks (the paper
   # suite) the committed policy is within 38 mm of the target by step 100 on all but one.
   steps: int = 100
   strategy: str = "p_mpc_short"  # the MPC strategy that finishes (config.STRATEGY_NAMES)
@@ -576,11 +576,11 @@ class HandoverConfig:
   # same tasks in the same run: the comparison that says what the handover adds.
   baselines: bool = True
 
-  def validate(self, n_steps: int, segment_steps: int) -> None:
-    _check(1 <= self.steps < n_steps and (n_steps - self.steps) % segment_steps == 0,
-           "control.handover.steps", self.steps,
-           f"need 1 <= steps < control.n_steps={n_steps}, and control.segment_steps="
-           f"{segment_steps} must divide the MPC's n_steps - steps")
+  def validate(self) -> None:
+    # How steps fits control.n_steps and segment_steps is checked by the handover run
+    # itself (dlom_jax.control.handover.handover_programs), so that other experiments'
+    # episode lengths are not bound by it.
+    _check(self.steps >= 1, "control.handover.steps", self.steps, "must be positive")
     _check(self.strategy in STRATEGY_NAMES, "control.handover.strategy", self.strategy,
            f"choose one of {STRATEGY_NAMES}")
     _check_solver_and_suites("control.handover", self.solver, self.suites)
@@ -726,7 +726,7 @@ class ControlConfig:
     self.tasks.validate()
     self.study.validate()
     self.robustness.validate()
-    self.handover.validate(self.n_steps, self.segment_steps)
+    self.handover.validate()
     self.perturb.validate()
 
 

@@ -38,7 +38,7 @@ from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
 from dlom_jax.control.robustness import EPISODE_KEYS, _value
 from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
-                                         run_policy_steps, stack_settings, strategy_setting,
+                                         run_policy_steps, strategy_setting,
                                          to_numpy)
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
@@ -56,12 +56,15 @@ def handover_history(start_keypoints: np.ndarray, keypoints: np.ndarray,
   policy's per-step ``keypoints`` (B, T, K, 2) and ``actions`` (B, T, 3); with T < H the
   rod was at rest before the start (its shape repeated, zero commands), as
   :func:`dlom_jax.control.closed_loop.episode_init` assumes of every start."""
-  start = np.asarray(start_keypoints)
+  start, keypoints, acts = (np.asarray(x) for x in (start_keypoints, keypoints, actions))
   if history < 1:
     raise ValueError(f"history={history}: the dynamics model reads at least one shape")
-  shapes = np.concatenate([np.repeat(start[:, None], history, axis=1), np.asarray(keypoints)],
+  if (keypoints.shape[:1] != start.shape[:1] or keypoints.shape[2:] != start.shape[1:]
+      or acts.shape[:2] != keypoints.shape[:2] or acts.shape[2:] != (3,)):
+    raise ValueError(f"start_keypoints {start.shape}, keypoints {keypoints.shape} and actions "
+                     f"{acts.shape}: expected (B, K, 2), (B, T, K, 2) and (B, T, 3)")
+  shapes = np.concatenate([np.repeat(start[:, None], history, axis=1), keypoints],
                           axis=1)[:, -history:]
-  acts = np.asarray(actions)
   commands = np.concatenate([np.zeros((acts.shape[0], history - 1, 3), acts.dtype), acts],
                             axis=1)[:, acts.shape[1]:]
   return shapes, commands
@@ -73,37 +76,66 @@ class HandoverRun:
 
   policy_steps: Callable  # (starts (B,), targets (B, K, 2)) -> (final states, outputs)
   program: object  # EpisodesProgram of the MPC over the whole episode
+  setting: Setting  # the MPC's
   steps: int  # the policy's control steps
   history: int  # H, the shapes the MPC's dynamics model reads
 
 
 def handover_programs(env: DLOEnv, models: Models, setting: Setting, policy: Policy,
-                      cfg: config_lib.Config, steps: int) -> HandoverRun:
+                      cfg: config_lib.Config, steps: int,
+                      alone: Setting | None = None) -> HandoverRun:
   """The jitted programs of :func:`handover_episodes`. The MPC's program runs the whole
   episode (the MPC alone) or its last ``n_steps - steps`` (after the policy) with one
   compiled segment; the policy's program runs ``steps`` control steps, called again from
-  where it stopped for the policy alone when that is half the episode."""
+  where it stopped for the policy alone when that is half the episode. ``setting``'s
+  time budget must fit the MPC's part: its waypoints' ``n_waypoints * steps_per_waypoint``
+  control steps at most ``n_steps - steps`` (see :func:`handover_setting`). ``alone``: the
+  strategy's own setting, which the same program runs over the whole episode (its plan
+  buffer holds the longer horizon of the two)."""
   cc = cfg.control
   if not 1 <= steps < cc.n_steps or (cc.n_steps - steps) % cc.segment_steps:
     raise ValueError(f"steps={steps}: need 1 <= steps < control.n_steps={cc.n_steps}, and "
                      f"control.segment_steps={cc.segment_steps} must divide n_steps - steps")
-  program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
+  budget = setting.n_waypoints * setting.steps_per_waypoint
+  if budget > cc.n_steps - steps:
+    raise ValueError(f"setting {setting.label!r}: its {setting.n_waypoints} waypoint(s) of "
+                     f"{setting.steps_per_waypoint} steps take {budget} control steps, more "
+                     f"than the {cc.n_steps - steps} left after the policy's {steps}")
+  sizes = setting if alone is None or alone.steps_per_waypoint <= setting.steps_per_waypoint \
+      else alone
+  program = episodes_program(env, models, [sizes], n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps, remat=cc.remat, unroll=cc.unroll)
   run = jax.jit(jax.vmap(lambda s, t: run_policy_steps(
       env, policy, s, t, steps, cfg.ppo.include_wrench, cfg.ppo.observe_clamped_keypoint)))
-  return HandoverRun(run, program, steps, models.dynamics.history)
+  return HandoverRun(run, program, setting, steps, models.dynamics.history)
 
 
-def handover_episodes(env: DLOEnv, run: HandoverRun, setting: Setting, starts: State,
-                      targets: jax.Array, resume: Path | None = None, fingerprint: str = "",
+def handover_setting(cfg: config_lib.Config) -> Setting:
+  """``control.handover``'s MPC setting. Position-only MPC over one horizon (``p_mpc``)
+  plans over what is left of the episode after the policy, as it plans over the whole
+  episode from a start; a Hybrid whose waypoints' time budget does not fit what is left
+  is refused by :func:`handover_programs`."""
+  hc, cc = cfg.control.handover, cfg.control
+  setting = strategy_setting(hc.strategy, cc, hc.solver)
+  if setting.n_waypoints == 1:
+    setting = dataclasses.replace(
+        setting, steps_per_waypoint=min(setting.steps_per_waypoint, cc.n_steps - hc.steps))
+  return setting
+
+
+def handover_episodes(run: HandoverRun, starts: State, targets: jax.Array,
+                      resume: Path | None = None, fingerprint: str = "",
                       log=None) -> tuple[dict, dict]:
   """The policy's ``run.steps`` control steps from ``starts`` (B,) toward ``targets``
   (B, K, 2), then the MPC's ``n_steps - run.steps`` from where it left each rod. Returns
   (numpy per-step arrays over the whole episode, ``rmse`` (B, T), ``keypoints`` (B, T, K,
   2), ``actions`` (B, T, 3), ``wrench`` (B, T, 3), and ``unstable`` (B,), either part's;
-  the wall seconds of each part, compile included). ``resume``: the MPC part's resume file
-  (:func:`dlom_jax.control.strategies.run_episodes`), whose ``fingerprint`` must cover the
-  policy and ``run.steps``."""
+  the wall seconds of each part, compile included unless an earlier call compiled it).
+  ``resume``: the MPC part's resume file (:func:`dlom_jax.control.strategies.run_episodes`),
+  whose ``fingerprint`` must cover the policy's parameters and ``run.steps``."""
+  if resume is not None and not fingerprint:
+    raise ValueError("resume without a fingerprint: name what the saved MPC part must match "
+                     "(the policy, run.steps, the setting and the tasks)")
   program = run.program
   t0 = time.perf_counter()
   final, first = run.policy_steps(starts, targets)
@@ -112,13 +144,25 @@ def handover_episodes(env: DLOEnv, run: HandoverRun, setting: Setting, starts: S
   shapes, commands = handover_history(np.asarray(starts.keypoints), first["keypoints"],
                                       first["actions"], run.history)
   rest = dataclasses.replace(program, n_steps=program.n_steps - run.steps)
-  second, _ = run_episodes(rest, final, targets, stack_settings([setting]), resume=resume,
+  resumed = resume is not None and Path(resume).exists()
+  second, _ = run_episodes(rest, final, targets, program.hyper([run.setting]), resume=resume,
                            fingerprint=fingerprint, log=log, outputs=KEYS, history=shapes,
                            past_actions=commands)
   t2 = time.perf_counter()
   out = {k: np.concatenate([first[k], second[k][0]], axis=1) for k in KEYS}
   out["unstable"] = np.asarray(final.unstable) | second["unstable"][0]
-  return out, {"policy_s": t1 - t0, "mpc_s": t2 - t1}
+  return out, {"policy_s": t1 - t0, "mpc_s": t2 - t1, "mpc_resumed": resumed}
+
+
+def checkpoint_digest(path: str | Path) -> str:
+  """SHA-256 over a checkpoint directory's files (names and bytes): what a resumed run's
+  policy must match, since checkpoints are named by their step count alone."""
+  path = Path(path)
+  h = hashlib.sha256()
+  for f in sorted(p for p in path.rglob("*") if p.is_file()):
+    h.update(str(f.relative_to(path)).encode())
+    h.update(f.read_bytes())
+  return h.hexdigest()
 
 
 def policy_alone(env: DLOEnv, run: HandoverRun, policy: Policy, starts: State,
@@ -152,30 +196,34 @@ def handover_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str 
   hc = cfg.control.handover
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
-  setting = strategy_setting(hc.strategy, cfg.control, hc.solver)
+  setting = handover_setting(cfg)
   models, suites, dirs = load_study_inputs(cfg, tasks_path, hc.suites, hc.large_only,
                                            setting.planner == "static", transformers_dir,
                                            dynamics_dir, static_dir)
   policy = ppo.load_policy(policy_dir, cfg)
   dirs = {**dirs, "ppo": str(ppo.latest_checkpoint(policy_dir))}
   env = DLOEnv(cfg.sim)
-  run = handover_programs(env, models, setting, policy, cfg, hc.steps)
+  alone = strategy_setting(hc.strategy, cfg.control, hc.solver)
+  run = handover_programs(env, models, setting, policy, cfg, hc.steps, alone)
   joined = tasks_lib.join_suites(suites)
   starts, targets = joined.start_states(env), jnp.asarray(joined.target_keypoints)
   base = episodes_fingerprint([setting], joined, cfg, models)
-  h = hashlib.sha256(f"{base}|handover|{hc.steps}|{dirs['ppo']}".encode()).hexdigest()
+  h = hashlib.sha256(f"{base}|handover|{hc.steps}|".encode())
+  h.update(checkpoint_digest(ppo.latest_checkpoint(policy_dir)).encode())
   label = f"rl>{hc.strategy}"
   outs, timing = {}, {}
   outs[label], timing[label] = handover_episodes(
-      env, run, setting, starts, targets, resume=workdir / "handover.resume.npz",
-      fingerprint=h, log=log)
+      run, starts, targets, resume=workdir / "handover.resume.npz", fingerprint=h.hexdigest(),
+      log=log)
   if hc.baselines:
     t0 = time.perf_counter()
     outs["rl"] = policy_alone(env, run, policy, starts, targets, cfg)
     timing["rl"] = {"wall_s": time.perf_counter() - t0}
     t0 = time.perf_counter()
-    mpc, invocations = run_episodes(run.program, starts, targets, stack_settings([setting]),
-                                    resume=workdir / "mpc.resume.npz", fingerprint=base,
+    mpc, invocations = run_episodes(run.program, starts, targets, run.program.hyper([alone]),
+                                    resume=workdir / "mpc.resume.npz",
+                                    fingerprint=episodes_fingerprint([alone], joined, cfg,
+                                                                     models),
                                     log=log, outputs=KEYS)
     outs[hc.strategy] = {**{k: mpc[k][0] for k in KEYS}, "unstable": mpc["unstable"][0]}
     steady = [x for inv in invocations for x in inv[1:]]
@@ -213,9 +261,14 @@ def handover_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str 
           "held_success": "RMSE below control.success_tol at each of the last "
                           "control.success_hold_steps control steps",
           "hold_tol": "the MPC's hold on the target (m; 0: off); the policy has none",
-          "timing": "wall seconds, compile included: policy_s and mpc_s, the handover's two "
-                    "parts; ms_per_control_step, the MPC alone's median segment over its "
-                    "control steps, all episodes at once",
+          "timing": "wall seconds: policy_s and mpc_s, the handover's two parts, each with "
+                    "its program's compile (mpc_resumed: the MPC part was read back from an "
+                    "earlier call's resume file); the baselines reuse those compiled programs "
+                    "(the policy alone when handover.steps is half the episode); "
+                    "ms_per_control_step, the MPC alone's median segment over its control "
+                    "steps, all episodes at once",
+          "setting": "the MPC's setting after the policy (p_mpc's horizon is what is left of "
+                     "the episode); the MPC alone runs the strategy's own",
           "episodes": "per suite, each task's own success, held success, final RMSE (mm) "
                       "and peak clamp force (N), in the suite's task order"}}
   write_json(workdir / "handover.json", results)

@@ -265,9 +265,10 @@ class EpisodesProgram:
 
   ``init(starts, targets, hyper, perturb=None, history=None, past_actions=None) -> (carry,
   waypoints)`` plans each setting's waypoints with its own planner; ``history`` (B, H, K,
-  2) and ``past_actions`` (B, H - 1, 3), the measured keypoints and applied commands of the
-  last H control steps, start a rod in motion (by default each start has been at rest); ``segment(carry, waypoints, hyper) -> (carry,
-  out)`` advances every episode by ``segment_steps`` control steps. ``starts`` is a State
+  2), the measured keypoints of the last H control steps, and ``past_actions`` (B, H - 1,
+  3), the last H - 1 applied commands, start a rod in motion (by default each start has
+  been at rest). ``segment(carry, waypoints, hyper) -> (carry, out)`` advances every
+  episode by ``segment_steps`` control steps. ``starts`` is a State
   with a leading (B,) axis, ``targets`` (B, K, 2), ``hyper`` from :func:`stack_settings`;
   every output gains leading axes (S, B). One compiled segment serves the whole episode.
   ``optimizers`` and ``max_grad_steps`` are the program's static solver tuple and step
