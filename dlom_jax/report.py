@@ -227,6 +227,27 @@ def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
   return lines
 
 
+def _handover_lines(ho: dict, title: str) -> list[str]:
+  """The report's section for a handover.json (experiments.handover): each strategy's
+  success, held success and median final error on each suite's large tasks."""
+  hc, hold = ho["handover"], ho.get("hold_tol") or 0
+  lines = [title, "", _prov(ho), "",
+           f"The policy drives for the first {hc['steps']} of {ho['n_steps']} control steps, "
+           f"then {hc['strategy']} ({hc['solver']}) finishes"
+           + (f", holding on the target below {1e3 * hold:g} mm" if hold else "") + ".", "",
+           "| strategy | suite | large tasks | success | held | final RMSE, median (mm) |",
+           "| --- | --- | --- | --- | --- | --- |"]
+  for row in ho["rows"]:
+    for suite in ho["suites"]:
+      large = row[suite].get("large")
+      if large:
+        lines.append(f"| {row['strategy']} | {suite} | {large['n']} | "
+                     f"{_fmt(large['success_rate'], '.1%')} | "
+                     f"{_fmt(large.get('held_success_rate'), '.1%')} | "
+                     f"{_fmt(large['final_rmse_mm_median'], '.3g')} |")
+  return lines + [""]
+
+
 def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
   """What a preset smaller than the paper's can show, and which large tasks it solved."""
   if cfg.name == "paper":
@@ -380,6 +401,12 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
       continue
     figure = path.with_suffix(".png")
     lines += _robustness_lines(other, "", title, figure.name if figure.exists() else None)
+  ho, d = _load(workdir, "control", "handover.json")
+  if ho:
+    lines += _handover_lines(ho, "## Policy first, MPC to finish (ours)")
+  for path in sorted(workdir.glob("handover_*/handover.json")):  # runs kept in results/
+    lines += _handover_lines(json.loads(path.read_text()),
+                             f"### Policy first, MPC to finish: `{path.parent.name}`")
   pf, d = _load(workdir, "control", "perf.json")
   if pf:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module

@@ -713,3 +713,22 @@ def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test
     run_episodes(rest, final, targets, stack_settings([setting]),
                  history=np.asarray(first["keypoints"])[:, -2:],
                  past_actions=np.asarray(first["actions"])[:, -(h - 1):])
+
+
+def test_the_report_shows_each_handover_run(test_cfg, tmp_path):
+  from dlom_jax.report import report
+  large = {"n": 8, "success_rate": 0.875, "held_success_rate": 0.75,
+           "final_rmse_mm_median": 2.5}
+  run = {"provenance": {"command": "python -m experiments.handover", "commit": "abcdef0",
+                        "device": {"devices": ["cpu"]}, "date": "2026-12-16"},
+         "handover": {"steps": 100, "strategy": "p_mpc_short", "solver": "adam:0.01"},
+         "hold_tol": 0.005, "n_steps": 200, "suites": {"paper": {"n_tasks": 8}},
+         "rows": [{"strategy": "rl>p_mpc_short", "paper": {"large": large}},
+                  {"strategy": "rl", "paper": {"large": {**large, "success_rate": 0.75}}}]}
+  (tmp_path / "handover_cpu").mkdir()
+  (tmp_path / "handover_cpu" / "handover.json").write_text(json.dumps(run))
+  text = report(test_cfg, tmp_path).split("### Policy first, MPC to finish: `handover_cpu`")[1]
+  assert "first 100 of 200 control steps, then p_mpc_short (adam:0.01) finishes, holding on " \
+         "the target below 5 mm." in text
+  assert "| rl>p_mpc_short | paper | 8 | 87.5% | 75.0% | 2.5 |" in text
+  assert "| rl | paper | 8 | 75.0% | 75.0% | 2.5 |" in text
