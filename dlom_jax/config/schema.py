@@ -565,8 +565,9 @@ class HandoverConfig:
   (dlom_jax.control.handover)."""
 
   # Control steps the policy drives; the MPC has control.n_steps - steps, which
-  # control.segment_steps must divide (the handover run refuses it otherwise). 100 of 200: on Table I's ten tasks (the paper
-  # suite) the committed policy is within 38 mm of the target by step 100 on all but one.
+  # control.segment_steps must divide (the handover run refuses it otherwise). 100 of
+  # 200: on Table I's ten tasks (the paper suite) the committed policy is within 38 mm of
+  # the target by step 100 on all but one.
   steps: int = 100
   strategy: str = "p_mpc_short"  # the MPC strategy that finishes (config.STRATEGY_NAMES)
   solver: str = "adam:0.01"  # "optimizer:value" of that strategy
