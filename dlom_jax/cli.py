@@ -90,3 +90,9 @@ def tasks_flag(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--tasks", default=None,
                       help="task file (default WORKDIR/tasks.npz, drawn and saved there if "
                       "missing); a named file must exist")
+
+
+def require_tasks(args: argparse.Namespace) -> None:
+  """Refuses a run of the committed suites' studies without ``--tasks`` (they draw none)."""
+  if args.tasks is None:
+    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")

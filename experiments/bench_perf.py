@@ -42,8 +42,7 @@ def main(argv=None) -> None:
   if args.summarise:
     _summarise(Path(args.summarise), args.demo_before, args.demo_after)
     return
-  if args.tasks is None:
-    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  cli.require_tasks(args)
   import jax
   if jax.config.jax_compilation_cache_dir:
     raise SystemExit(f"a persistent compile cache is on ({jax.config.jax_compilation_cache_dir}"

@@ -29,8 +29,7 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
-  if args.tasks is None:
-    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  cli.require_tasks(args)
   mjx_xla_flags()
   enable_compilation_cache()
   from dlom_jax.control.handover import handover_study

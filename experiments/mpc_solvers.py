@@ -37,8 +37,7 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
-  if args.tasks is None:
-    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  cli.require_tasks(args)
   if args.latency_only and args.finished_only:
     raise SystemExit("--latency-only measures, --finished-only runs nothing: name one")
   if not args.latency_only:

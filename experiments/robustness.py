@@ -67,8 +67,7 @@ def main(argv=None) -> None:
     plot_curves(merged, out / "robustness.png")
     print(f"wrote {out / 'robustness.json'}: {len(merged['curves'])} curves")
     return
-  if args.tasks is None:
-    raise SystemExit("--tasks: name the task file (e.g. results/tasks_paper.npz)")
+  cli.require_tasks(args)
   mjx_xla_flags()
   enable_compilation_cache()
   workdir = Path(args.workdir or f"runs/robustness_{cfg.name}")
