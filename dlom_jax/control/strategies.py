@@ -348,13 +348,9 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   unused = [f for f in OPTIONAL_FIELDS if not any(getattr(s, f) > 0 for s in settings)]
 
   @jax.jit
-  def start_carry(starts: State) -> LoopCarry:
-    one = jax.vmap(lambda s: episode_init(plant, s, model.history, max_horizon,
-                                          optimizer=optimizers))(starts)
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), one)
-
-  @jax.jit
-  def start_moving(starts: State, history: jax.Array, past_actions: jax.Array) -> LoopCarry:
+  def start_carry(starts: State, history: jax.Array | None = None,
+                  past_actions: jax.Array | None = None) -> LoopCarry:
+    # None (no leaves) for both: every start at rest, episode_init's default.
     one = jax.vmap(lambda s, h, p: episode_init(plant, s, model.history, max_horizon,
                                                 history=h, past_actions=p,
                                                 optimizer=optimizers))(starts, history,
@@ -385,10 +381,9 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
         if np.shape(x) != shape:
           raise ValueError(f"{name} of shape {np.shape(x)}: expected {shape} (tasks, the "
                            "dynamics model's history, ...)")
-      carry = start_moving(starts, jnp.asarray(history), jnp.asarray(past_actions))
-      seen = [starts] * n_settings
-    elif perturb is None:
-      carry = start_carry(starts)
+      history, past_actions = jnp.asarray(history), jnp.asarray(past_actions)
+    if perturb is None:
+      carry = start_carry(starts, history, past_actions)
       seen = [starts] * n_settings
     else:
       rows = np.shape(perturb.keypoint_sigma)
