@@ -36,7 +36,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
-from dlom_jax.control.robustness import EPISODE_KEYS, _value
+from dlom_jax.control.robustness import suite_outcomes
 from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
                                          run_policy_steps, strategy_setting,
                                          to_numpy)
@@ -105,9 +105,15 @@ def handover_programs(env: DLOEnv, models: Models, setting: Setting, policy: Pol
       else alone
   program = episodes_program(env, models, [sizes], n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps, remat=cc.remat, unroll=cc.unroll)
-  run = jax.jit(jax.vmap(lambda s, t: run_policy_steps(
-      env, policy, s, t, steps, cfg.ppo.include_wrench, cfg.ppo.observe_clamped_keypoint)))
-  return HandoverRun(run, program, setting, steps, models.dynamics.history)
+  return HandoverRun(policy_program(env, policy, cfg, steps), program, setting, steps,
+                     models.dynamics.history)
+
+
+def policy_program(env: DLOEnv, policy: Policy, cfg: config_lib.Config, n_steps: int):
+  """The policy's ``n_steps`` control steps over a batch, jitted: (starts (B,), targets (B,
+  K, 2)) -> (final states, per-step arrays), with ``ppo``'s observation."""
+  return jax.jit(jax.vmap(lambda s, t: run_policy_steps(
+      env, policy, s, t, n_steps, cfg.ppo.include_wrench, cfg.ppo.observe_clamped_keypoint)))
 
 
 def handover_setting(cfg: config_lib.Config) -> Setting:
@@ -177,9 +183,7 @@ def policy_alone(env: DLOEnv, run: HandoverRun, policy: Policy, starts: State,
     out = {k: np.concatenate([np.asarray(first[k]), np.asarray(second[k])], axis=1)
            for k in KEYS}
   else:
-    final, out = jax.jit(jax.vmap(lambda s, t: run_policy_steps(
-        env, policy, s, t, n, cfg.ppo.include_wrench,
-        cfg.ppo.observe_clamped_keypoint)))(starts, targets)
+    final, out = policy_program(env, policy, cfg, n)(starts, targets)
     out = to_numpy(out)
   out["unstable"] = np.asarray(final.unstable)
   return out
@@ -237,12 +241,8 @@ def handover_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str 
     m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
                                 joined.start_keypoints, cfg.sim, cfg.control, out["unstable"],
                                 wrench=out["wrench"])
-    row = {"strategy": name, "timing": timing[name]}
-    for suite, sl in slices.items():
-      row[suite] = metrics.summarise({k: v[sl] for k, v in m.items()}, suites[suite].large)
-    row["episodes"] = {suite: {k: [_value(x) for x in m[k][sl]] for k in EPISODE_KEYS}
-                       for suite, sl in slices.items()}
-    rows.append(row)
+    rows.append({"strategy": name, "timing": timing[name],
+                 **suite_outcomes(m, suites, slices)})
   results = {
       "provenance": provenance(), "preset": cfg.name,
       "handover": config_lib.to_dict(hc), "setting": vars(setting),

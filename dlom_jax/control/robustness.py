@@ -205,15 +205,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
     entry = {"strategy": name, "perturbation": lv.perturbation, "level": lv.level,
              "estimate": lv.estimate, "label": lv.label,
              "perturb": config_lib.to_dict(lv.config(k, rc.seed))}
-    for suite, sl in slices.items():
-      entry[suite] = metrics.summarise({key: v[sl] for key, v in row_metrics[s].items()},
-                                       suites[suite].large)
-    # Each task's own outcome, in the suite's task order: what a summary cannot say (which
-    # tasks a perturbation costs, whether two strategies ran one episode).
-    entry["episodes"] = {suite: {key: [_value(x) for x in row_metrics[s][key][sl]]
-                                 for key in EPISODE_KEYS if key in row_metrics[s]}
-                         for suite, sl in slices.items()}
-    curves.append(entry)
+    curves.append({**entry, **suite_outcomes(row_metrics[s], suites, slices)})
   finite = np.isfinite(out["rmse"]).all(axis=-1)
   bad = out["unstable"] | ~finite
   steady = [x for inv in invocations for x in inv[1:]]
@@ -265,6 +257,19 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
 
 # The per-episode outcomes each curve keeps (metrics.episode_metrics' names).
 EPISODE_KEYS = ("success", "held_success", "final_rmse_mm", "peak_clamp_force_n")
+
+
+def suite_outcomes(m: dict, suites: dict[str, tasks_lib.TaskSuite],
+                   slices: dict[str, slice]) -> dict:
+  """Per-episode metrics ``m`` (``metrics.episode_metrics`` over the joined suites, cut by
+  ``slices``, :func:`dlom_jax.control.tasks.suite_slices`) as each suite's summary under
+  its name, and ``episodes``: each task's own outcome, in the suite's task order, what a summary cannot say (which tasks a
+  perturbation costs, whether two strategies ran one episode)."""
+  out = {suite: metrics.summarise({k: v[sl] for k, v in m.items()}, suites[suite].large)
+         for suite, sl in slices.items()}
+  out["episodes"] = {suite: {k: [_value(x) for x in m[k][sl]] for k in EPISODE_KEYS if k in m}
+                     for suite, sl in slices.items()}
+  return out
 
 
 def _value(x) -> bool | float | None:
