@@ -22,11 +22,13 @@ demo: $(STAMP)
 	$(PY) -m experiments.reproduce --preset quick --workdir runs/quick --jobs 2
 
 # Two workers: XLA compiles one program per core, and compiling is most of the suite's time.
-# Whole files go to one worker, so a module's compiled fixtures are built once.
+# Whole files go to one worker, so a module's compiled fixtures are built once. The notebooks
+# keep the paper preset's outputs; they run here on the test preset, first and in the same
+# run, so that no worker idles: xdist's default order (most tests first) would queue all
+# three one-cell notebooks on one worker at the end.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile tests
-	# The notebooks keep the paper preset's outputs; CI executes them on the test preset.
-	cd notebooks && DLOM_JAX_PRESET=test ../$(PY) -m pytest -q -n 2 --nbmake -p no:cacheprovider .
+	DLOM_JAX_PRESET=test $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder \
+	  --nbmake notebooks tests
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_sim --preset quick
