@@ -131,7 +131,8 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
 
 def _failure_lines(diag: dict, d: str) -> list[str]:
   """The failed large tasks of each Hybrid row, by cause (experiments.diagnose_hybrid)."""
-  lines = ["", f"What stops the failed large tasks ([hybrid_failures.json]({d}hybrid_failures.json); "
+  lines = ["",
+           f"What stops the failed large tasks ([hybrid_failures.json]({d}hybrid_failures.json); "
            "plans: the MPC's own plans predicted the failure; infeasible: a waypoint the exact "
            "map cannot hold; outside: an input outside the learned maps' trained range; "
            "reference: solved by position-only MPC with the same solver):", "",
@@ -220,7 +221,8 @@ def _robustness_lines(rb: dict, d: str, title: str = "## Robustness (ours)",
                  f"{_fmt(large.get('peak_clamp_force_n_max'), '.3g')} |")
   programs = soak.get("programs", 1)  # a merged file's parts ran one program each
   lines += ["", f"Soak: {soak['unstable']} unstable and {soak['non_finite']} non-finite of "
-            f"{soak['episodes']} episodes in {'one program' if programs == 1 else f'{programs} programs'} "
+            f"{soak['episodes']} episodes in "
+            f"{'one program' if programs == 1 else f'{programs} programs'} "
             "(each counted as a failure).", ""]
   if figure:
     lines += [f"![robustness]({d}{figure})", ""]

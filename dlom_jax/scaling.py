@@ -15,8 +15,8 @@ so every efficiency is against n = 1 of the same run:
   windows of ``dataset_path`` (default ``WORKDIR/dataset``, collected there if missing), the
   global batch ``dynamics.train.batch_size`` times n (weak scaling).
 
-:func:`bench_scaling` writes ``WORKDIR/scaling.json`` (per part and device count: compile and steady-state wall
-times, throughput and efficiency, with the definitions, devices, config and
+:func:`bench_scaling` writes ``WORKDIR/scaling.json`` (per part and device count: compile and
+steady-state wall times, throughput and efficiency, with the definitions, devices, config and
 provenance) and ``WORKDIR/scaling.png`` (efficiency against device count). A run of some
 parts keeps the other parts of an earlier run of the same config, so the benchmark can
 be split into runs within a time limit. On a CPU, forced host devices stand in for GPUs

@@ -9,7 +9,8 @@ Writes ``DIR/perf.json`` (``before``, ``after``, ``runs``, ``definitions``) and
 ``DIR/perf.md`` (:func:`dlom_jax.control.perf.perf`). Run it alone on the device: its
 figures are wall times. It enables no persistent compile cache, so compiles are cold.
 
-    python -m experiments.bench_perf --summarise DIR/perf.json [--demo-before ...] [--demo-after ...]
+    python -m experiments.bench_perf --summarise DIR/perf.json [--demo-before ...]
+        [--demo-after ...]
 
 fills in the figures of a run that a time limit cut off, from the measurements its
 perf.json kept (:func:`dlom_jax.control.perf.summarise`; the missing ones are None), and

@@ -5,8 +5,8 @@
     python -m experiments.reproduce --preset paper --workdir results --stages report
 
 Stages, in order: collect, dynamics, transformers, equilibria, statics, prediction,
-tasks, shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is recorded in
-``DIR/stages.json`` once done; after a failure or a time limit the same command resumes.
+tasks, shape_control, sweep, ppo and report (:mod:`dlom_jax.pipeline`). Each writes under DIR and is
+recorded in ``DIR/stages.json`` once done; after a failure or a time limit the same command resumes.
 ``DIR/REPORT.md`` sets every result beside the paper's. The second form draws the report
 alone over a folder that holds the result files of separate runs side by side, such as
 ``results/``.

@@ -27,8 +27,8 @@ def main(argv=None):
         f"{summary['rollout_s'] * 1e3:.1f} ms (first call with compile: "
         f"{summary['compile_and_first_run_s']:.1f} s)")
   print(f"final wrench [Fx, Fy, Mz] per rod: {np.round(summary['final_wrench'], 5).tolist()}")
-  print(f"after the end-effector stops the rod still creeps {summary['creep_after_stop_mm']:.1f} mm "
-        f"before it settles; outputs in {workdir}/")
+  print("after the end-effector stops the rod still creeps "
+        f"{summary['creep_after_stop_mm']:.1f} mm before it settles; outputs in {workdir}/")
 
 
 if __name__ == "__main__":

@@ -89,7 +89,8 @@ def test_bad_sweeps_and_solvers_are_refused(args, needle):
 def test_stored_configs_with_unknown_fields_are_refused():
   data = config.to_dict(config.get_preset("test"))
   data["control"]["tasks"]["n_extendd"] = 3
-  with pytest.raises(ConfigError, match=r"control.tasks.TasksConfig: unknown field\(s\) \['n_extendd'\]"):
+  with pytest.raises(ConfigError,
+                     match=r"control.tasks.TasksConfig: unknown field\(s\) \['n_extendd'\]"):
     config.from_dict(config.Config, data)
 
 

@@ -642,7 +642,8 @@ def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controller
   assert int(hyper.optimizer) == 1 and int(hyper.grad_steps) == 4 and hyper.optimizer.ndim == 0
   with pytest.raises(ValueError, match="grad_steps=5 exceeds the program's 4"):
     program.hyper([dataclasses.replace(short, grad_steps=5)])
-  with pytest.raises(ValueError, match="optimizer 'levenberg_marquardt' is not one of the program's"):
+  with pytest.raises(ValueError,
+                     match="optimizer 'levenberg_marquardt' is not one of the program's"):
     program.hyper([dataclasses.replace(short, optimizer="levenberg_marquardt")])
   with pytest.raises(ValueError, match="n_waypoints=3 exceeds the program's 1"):
     program.hyper([dataclasses.replace(short, n_waypoints=3)])

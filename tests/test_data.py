@@ -108,7 +108,8 @@ def test_same_seed_same_dataset_and_sharding_changes_nothing(tmp_path, ds, data_
   for name in ("keypoints", "ee_pose", "actions"):
     np.testing.assert_allclose(other[name], ds[name], atol=SHARDED_TOL, rtol=0, err_msg=name)
   scale = np.abs(ds["wrench"]).max(axis=(0, 1))
-  assert (np.abs(other["wrench"] - ds["wrench"]).max(axis=(0, 1)) <= SHARDED_WRENCH_RTOL * scale).all()
+  assert (np.abs(other["wrench"] - ds["wrench"]).max(axis=(0, 1))
+          <= SHARDED_WRENCH_RTOL * scale).all()
   for name in ("ee_clipped", "stiffness", "damping", "reset_bend", "unstable"):
     np.testing.assert_array_equal(other[name], ds[name], err_msg=name)
 
@@ -261,7 +262,8 @@ def test_rod_properties_randomised_and_recorded(tmp_path, data_cfg):
   collect(cfg, path, devices=jax.devices()[:1], progress=False)
   ds = load_dataset(path)
   k0, c0 = cfg.sim.bending_stiffness, cfg.sim.joint_damping
-  assert ((ds["stiffness"] >= 0.5 * k0 * (1 - 1e-5)) & (ds["stiffness"] <= 2 * k0 * (1 + 1e-5))).all()
+  assert ((ds["stiffness"] >= 0.5 * k0 * (1 - 1e-5))
+          & (ds["stiffness"] <= 2 * k0 * (1 + 1e-5))).all()
   assert ((ds["damping"] >= 0.5 * c0 * (1 - 1e-5)) & (ds["damping"] <= 2 * c0 * (1 + 1e-5))).all()
   assert len(set(ds["stiffness"].tolist())) == 4
   # The reset's moment is the rod's own stiffness times its curvature.

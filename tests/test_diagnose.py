@@ -108,4 +108,5 @@ def test_the_report_names_each_part_of_a_merged_run_and_the_causes():
   hybrid = [{"large": True, "success": False, "final_rmse_mm": 50.0, "plan_rmse_mm": 40.0}] * 2
   diag = hybrid_failures(_results(hybrid, [{"success": True}] * 2), {"paper": _suite()}, SIM,
                          load_planners(SIM))
-  assert "| paper | hybrid_exact@adam:0.01 | 2 of 2 | 2 | 0 | 1 | 0 | 2 |" in _failure_lines(diag, "")
+  assert ("| paper | hybrid_exact@adam:0.01 | 2 of 2 | 2 | 0 | 1 | 0 | 2 |"
+          in _failure_lines(diag, ""))

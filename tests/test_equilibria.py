@@ -33,7 +33,8 @@ def test_the_equilibria_are_settled_states_of_the_simulator(collected):
   np.testing.assert_allclose(ds["keypoints"][valid][:, -1], ds["ee_pose"][valid][:, :2], atol=1e-4)
   # The poses are the data policy's: inside the destination annulus, the angle near 2 phi.
   radius = np.linalg.norm(ds["ee_pose"][:, :2], axis=-1)
-  assert radius.min() >= cfg.data.dest_radius_min - 1e-4 and radius.max() <= cfg.data.dest_radius_max + 1e-4
+  assert (radius.min() >= cfg.data.dest_radius_min - 1e-4
+          and radius.max() <= cfg.data.dest_radius_max + 1e-4)
   # Pairs share a pose and start from arcs bent differently.
   first = np.nonzero((ds["partner"] >= 0) & (np.arange(ds.n_trajectories) < ds["partner"]))[0]
   assert len(first) == round(cfg.equilibria.shared_pose_fraction * ds.n_trajectories / 2)

@@ -702,7 +702,8 @@ def test_robustness_curves_run_every_level_in_one_program_and_count_the_soak(
   part = json.loads((tmp_path / "rl" / "robustness.json").read_text())
   from experiments import robustness as robustness_main
   (tmp_path / "mpc.json").write_text(json.dumps(mpc))
-  robustness_main.main(["--merge", str(tmp_path / "mpc.json"), str(tmp_path / "rl" / "robustness.json"),
+  robustness_main.main(["--merge", str(tmp_path / "mpc.json"),
+                        str(tmp_path / "rl" / "robustness.json"),
                         "--workdir", str(tmp_path / "merged")])
   merged = json.loads((tmp_path / "merged" / "robustness.json").read_text())
   assert [(c["strategy"], c["label"], c["episodes"]) for c in merged["curves"]] == [

@@ -125,7 +125,8 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   shutil.copy(tmp_path / "bench" / "shape_control_latency.json",
               flat / "shape_control_latency_other.json")
   # The held-success note names the run's hold, not the hold of the config drawing the report.
-  text = report_lib.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(), flat)
+  text = report_lib.report(apply_overrides(cfg, ["--control.success_hold_steps=1"]).validate(),
+                           flat)
   assert "## Shape control" in text and "![errors](shape_control_errors.png)" in text
   assert f"each of the last {cfg.control.success_hold_steps} control steps" in text
   assert "### Shape control, another run: `shape_control_other/`" in text
@@ -300,7 +301,8 @@ def test_runs_of_other_strategies_merge_into_one_table():
   assert list(merged["table"]) == ["hybrid", "hybrid@adam:0.01", "rl"]
   # A label that another part gives to other hyperparameters is renamed by them.
   merged = merge_results([part(["hybrid"]),
-                          part(["hybrid"], suites=("extended",), named={"hybrid": "hybrid@adam:1"})])
+                          part(["hybrid"], suites=("extended",),
+                               named={"hybrid": "hybrid@adam:1"})])
   assert list(merged["suites"]["extended"]["strategies"]) == ["hybrid@adam:1"]
   assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid"]
   # Two strategies with the same hyperparameters stay two rows; latencies follow the labels.

@@ -327,8 +327,8 @@ class TasksConfig:
   # How the pool's equilibria are found: "mjx", by settling the simulator along the path
   # from the reset arc to each pose (DLOEnv.equilibria); "exact", by the static map's
   # continuation along the same path (DLOEnv.static_equilibria), which agrees with it to
-  # a fraction of a millimetre, drops the poses whose path crosses a fold, and takes seconds on a CPU
-  # where settling takes minutes.
+  # a fraction of a millimetre, drops the poses whose path crosses a fold, and takes seconds on a
+  # CPU where settling takes minutes.
   source: str = "mjx"
 
   def validate(self) -> None:

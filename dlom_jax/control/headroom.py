@@ -229,7 +229,8 @@ def plot(curves: dict[str, np.ndarray], tol_mm: float, path: Path,
   save_figure(fig, path)
 
 
-def write_start_states(cfg: config_lib.Config, tasks_path, states_path, suite: str = "paper") -> dict:
+def write_start_states(cfg: config_lib.Config, tasks_path, states_path,
+                       suite: str = "paper") -> dict:
   """:func:`start_states` of a task file, saved as a states file; returns the states."""
   states = start_states(tasks_path, cfg, suite)
   meta = {"provenance": provenance(), "tasks": display_path(tasks_path), "suite": suite,

@@ -263,8 +263,8 @@ def suite_outcomes(m: dict, suites: dict[str, tasks_lib.TaskSuite],
                    slices: dict[str, slice]) -> dict:
   """Per-episode metrics ``m`` (``metrics.episode_metrics`` over the joined suites, cut by
   ``slices``, :func:`dlom_jax.control.tasks.suite_slices`) as each suite's summary under
-  its name, and ``episodes``: each task's own outcome, in the suite's task order, what a summary cannot say (which tasks a
-  perturbation costs, whether two strategies ran one episode)."""
+  its name, and ``episodes``: each task's own outcome, in the suite's task order, what a summary
+  cannot say (which tasks a perturbation costs, whether two strategies ran one episode)."""
   out = {suite: metrics.summarise({k: v[sl] for k, v in m.items()}, suites[suite].large)
          for suite, sl in slices.items()}
   out["episodes"] = {suite: {k: [_value(x) for x in m[k][sl]] for k in EPISODE_KEYS if k in m}

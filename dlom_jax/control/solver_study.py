@@ -442,7 +442,8 @@ def plot_study(results: dict, path: Path) -> None:
         ax.plot(x, 100 * np.asarray(held), ":x", color=colours[solver], lw=0.8, ms=4)
     ax.axvline(results["control_period_ms"], color="k", lw=0.6, ls=":")
     ax.set(xscale="log", xlabel="one task's MPC solve per control step (ms)",
-           ylabel="large-task success (%)", title=f"{suite} suite ({results['suites'][suite]['n_large']} large)",
+           ylabel="large-task success (%)",
+           title=f"{suite} suite ({results['suites'][suite]['n_large']} large)",
            ylim=(0, 102))
   axes[0][0].legend(fontsize=7)
   fig.tight_layout()

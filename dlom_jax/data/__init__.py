@@ -11,6 +11,6 @@ from dlom_jax.data.policy import PolicyState, RandomDestinationPolicy, sample_de
 __all__ = [
     "SCHEMA_VERSION", "CollectStats", "Dataset", "DatasetError", "DatasetWriter", "FieldStats",
     "PolicyState", "RandomDestinationPolicy", "collect", "collection_program", "dataset_id",
-    "gather_windows", "load_dataset", "open_dataset", "sample_destination", "split_indices", "trajectory_program",
-    "trajectory_keys", "trajectory_mesh", "window_index",
+    "gather_windows", "load_dataset", "open_dataset", "sample_destination", "split_indices",
+    "trajectory_program", "trajectory_keys", "trajectory_mesh", "window_index",
 ]

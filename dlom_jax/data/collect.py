@@ -3,9 +3,9 @@
 ``trajectory_program`` simulates a batch of trajectories of the random-destination
 policy (``lax.scan`` over control steps, the step vmapped over trajectories);
 ``collection_program`` jits it with the batch sharded over every local device
-through a ``jax.sharding`` mesh. ``collect`` runs the chunks one after the other, writing each to the dataset
-while the device simulates the next, so memory stays bounded by two chunks however
-large the dataset.
+through a ``jax.sharding`` mesh. ``collect`` runs the chunks one after the other, writing each
+to the dataset while the device simulates the next, so memory stays bounded by two chunks
+however large the dataset.
 
 Trajectory i's randomness comes from ``fold_in(PRNGKey(seed), i)`` alone, so the data
 do not depend on where a resumed collection picked up, nor (up to float32 round-off

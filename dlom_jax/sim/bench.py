@@ -4,8 +4,8 @@ Writes ``bench_sim.json`` with, per backend and batch size, control steps/s,
 physics steps/s and compile seconds; the same workload on C MuJoCo
 (``mujoco.rollout`` on every CPU core); ``speedup_vs_cpu``; and
 ``paper_dataset_seconds``, the time to simulate the paper's 3000 trajectories x 150
-control steps in one batched program. Timings are medians of ``bench.repeats`` runs. ``python -m experiments.bench_sim`` is its
-command line.
+control steps in one batched program. Timings are medians of ``bench.repeats`` runs.
+``python -m experiments.bench_sim`` is its command line.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 One jitted program rolls out the same end-effector motion on three rods of different
 stiffness (vmap over physical parameters); the equilibrium helper then settles the rod
-at a target pose. Writes ``sim_demo.json`` and ``sim_demo.png`` to the workdir. ``python -m experiments.sim_demo`` is its
-command line.
+at a target pose. Writes ``sim_demo.json`` and ``sim_demo.png`` to the workdir.
+``python -m experiments.sim_demo`` is its command line.
 """
 
 from __future__ import annotations

@@ -500,7 +500,8 @@ class DLOEnv:
     travel takes. Not ok where a step did not converge (the path crosses a fold, where the
     simulated rod would snap to another branch) or the end is unstable. The states are at
     rest (zero velocity), like :meth:`state_from`'s; they match the simulator's settled
-    ones to a fraction of a millimetre (tests/test_tasks.py). A state that is not ok has the requested pose and NaN elsewhere.
+    ones to a fraction of a millimetre (tests/test_tasks.py). A state that is not ok has the
+    requested pose and NaN elsewhere.
     """
     from dlom_jax.sim import statics
 

@@ -170,7 +170,8 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path,
     entry["training"] = {"steps": tcfg.train.steps, "best_step": result.best_step,
                          "best_val_loss": result.best_val, "resumed_from": result.resumed_from,
                          "train_s": result.train_s, "steps_per_s": result.steps_per_s,
-                         "n_params": int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params)))}
+                         "n_params": int(sum(np.size(p)
+                                             for p in jax.tree_util.tree_leaves(params)))}
     results["models"][name] = entry
     trained[name] = (model, params)
     write_json(workdir / "transformers.json", results)

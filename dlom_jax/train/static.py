@@ -136,7 +136,8 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
     moving = load_dataset(moving_dataset)
     sets["moving_test_split"] = state_pairs(moving, moving.splits()["test"])
   results = {"provenance": provenance(), "preset": cfg.name,
-             "dataset": {"equilibria": display_path(equilibria_path), "id": ds.manifest["dataset_id"],
+             "dataset": {"equilibria": display_path(equilibria_path),
+                         "id": ds.manifest["dataset_id"],
                          **{f"{k}_equilibria": int(len(v)) for k, v in splits.items()}},
              "sets": {k: int(len(v[0])) for k, v in sets.items()},
              "tasks": display_path(tasks_path) if tasks_path else None,
@@ -178,7 +179,8 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
   f2pt = results["models"].get("f2pt_static", {}).get("heldout_equilibria")
   p2ft = results["models"].get("p2ft_static", {}).get("heldout_equilibria")
   results["goals_met"] = {
-      "f2pt": None if f2pt is None else f2pt["keypoint_error_mm"] <= GOALS["f2pt_keypoint_error_mm"],
+      "f2pt": None if f2pt is None else f2pt["keypoint_error_mm"] <= GOALS[
+          "f2pt_keypoint_error_mm"],
       "p2ft": None if p2ft is None else max(p2ft["mae_over_mean_abs"]) <= GOALS[
           "p2ft_mae_over_mean_abs"]}
   write_json(workdir / "transformers_static.json", results)
