@@ -1,6 +1,7 @@
 """The force-space planner and the gradient MPC solver."""
 
 import dataclasses
+import functools
 import json
 import os
 from pathlib import Path
@@ -265,23 +266,21 @@ def controllers(problem, test_cfg):
   return Models(model, params, *nets["p2ft"], *nets["f2pt"])
 
 
-_TASKS = {}
+@functools.lru_cache(maxsize=None)
+def _task_targets(env):
+  """The reset arc and the shapes that three known actions take it to. Computed once per
+  environment: tracing MJX's rollout costs seconds even when XLA's cache holds its program."""
+  start = jax.jit(env.reset)()
+  moves = jnp.array([[-0.03, 0.02, 0.1], [0.02, -0.03, -0.1], [0.0, 0.04, 0.2]])
+  return start, jax.jit(jax.vmap(
+      lambda u: env.rollout(start, jnp.tile(u, (4, 1)))[0].keypoints))(moves)
 
 
+@functools.lru_cache(maxsize=None)  # stacking MJX's many leaves eagerly takes a second
 def _tasks(env, n):
-  """Start at the reset arc; targets where known actions take the rod (the first n of 3).
-  Computed once per environment: tracing MJX's rollout costs seconds even when XLA's
-  cache holds its compiled program."""
-  if id(env) not in _TASKS:
-    start = jax.jit(env.reset)()
-    moves = jnp.array([[-0.03, 0.02, 0.1], [0.02, -0.03, -0.1], [0.0, 0.04, 0.2]])
-    targets = jax.jit(jax.vmap(
-        lambda u: env.rollout(start, jnp.tile(u, (4, 1)))[0].keypoints))(moves)
-    _TASKS[id(env)] = (env, start, targets)  # env kept alive, so its id is not reused
-  _, start, targets = _TASKS[id(env)]
-  if (id(env), n) not in _TASKS:  # stacking MJX's many leaves eagerly takes a second
-    _TASKS[id(env), n] = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), start)
-  return start, _TASKS[id(env), n], targets[:n]
+  """Start at the reset arc; targets where known actions take the rod (the first n of 3)."""
+  start, targets = _task_targets(env)
+  return start, jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), start), targets[:n]
 
 
 def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg, tmp_path):
