@@ -17,14 +17,20 @@ from dlom_jax.utils import atomic_write_text
 def parse(description: str, argv: list[str] | None = None, default_preset: str = "paper",
           default_workdir: str | None = None,
           add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+          subcommand: str | None = None, usage: str | None = None,
           ) -> tuple[config_lib.Config, argparse.Namespace]:
   """Parses ``--preset``, ``--workdir`` and ``--section.field=value`` overrides.
 
-  ``add_arguments`` adds an experiment's own flags. Returns the validated config and
-  the parsed flags.
+  ``add_arguments`` adds an experiment's own flags; ``subcommand`` names the form of a
+  command that has several (``plan_headroom extract``), for its usage line, and ``usage``
+  replaces the generated one. Returns the validated config and the parsed flags.
   """
   parser = argparse.ArgumentParser(
+      prog=" ".join(filter(None, [_prog(), subcommand])),
+      usage=usage,
       description=description,
+      # The experiments' docstrings are the help text: keep their usage lines as written.
+      formatter_class=argparse.RawDescriptionHelpFormatter,
       epilog="Any config field can be overridden, e.g. --sim.n_capsules=10 --sim.timestep=0.001.")
   parser.add_argument("--preset", default=default_preset, choices=sorted(config_lib.PRESETS))
   parser.add_argument("--workdir", default=default_workdir,
@@ -46,6 +52,14 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   except config_lib.ConfigError as e:
     parser.error(str(e))
   return cfg, args
+
+
+def _prog() -> str:
+  """``python -m experiments.<name>`` for a module run with ``-m``, else the script's name."""
+  spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+  if spec is not None and spec.name:
+    return f"python -m {spec.name}"
+  return Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "dlom_jax"
 
 
 def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],

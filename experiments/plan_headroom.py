@@ -54,18 +54,21 @@ def main(argv=None) -> None:
   argv = list(sys.argv[1:] if argv is None else argv)
   enable_compilation_cache()
   if argv[:1] == ["starts"]:
-    cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper", add_arguments=_starts_flags)
+    cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper", add_arguments=_starts_flags,
+                          subcommand="starts")
     states = headroom.write_start_states(cfg, args.tasks, args.states, args.suite)
     print(f"wrote {args.states}: the starts of {len(states['task'])} tasks")
     return
   if argv[:1] == ["extract"]:
     cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper",
-                          add_arguments=_extract_flags)
+                          add_arguments=_extract_flags, subcommand="extract")
     states = headroom.write_stalled_states(cfg, args.resume, args.tasks, args.states,
                                            args.setting, args.suite)
     print(f"wrote {args.states}: {len(states['task'])} failed episodes")
     return
-  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags,
+                        usage="%(prog)s {extract,starts} ... | %(prog)s --states FILE "
+                        "[--solvers S] [--steps N | --loop K] [flags]")
   if args.steps < 1 or args.loop < 0:
     raise SystemExit(f"--steps={args.steps}, --loop={args.loop}: need steps >= 1, loop >= 0")
   workdir = Path(args.workdir or f"runs/plan_headroom_{cfg.name}")

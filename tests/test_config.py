@@ -106,3 +106,15 @@ def test_a_mistyped_command_flag_is_named(capsys):
   with pytest.raises(SystemExit):
     cli.parse("test", ["--preset=test", "--sim.implicit_damping=ture"], add_arguments=flags)
   assert "sim.implicit_damping='ture': not a valid bool" in capsys.readouterr().err
+
+
+def test_help_keeps_the_docstrings_usage_lines(capsys):
+  from dlom_jax import cli
+
+  doc = ("What it does.\n\n    python -m experiments.x extract --states FILE\n"
+         "    python -m experiments.x --states FILE\n")
+  with pytest.raises(SystemExit):
+    cli.parse(doc, ["--help"], subcommand="extract")
+  out = capsys.readouterr().out
+  assert "\n    python -m experiments.x extract --states FILE\n" in out
+  assert out.splitlines()[0].startswith("usage: ") and " extract [-h]" in out.splitlines()[0]
