@@ -26,7 +26,7 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   replaces the generated one. Returns the validated config and the parsed flags.
   """
   parser = argparse.ArgumentParser(
-      prog=" ".join(filter(None, [_prog(), subcommand])),
+      prog=" ".join(filter(None, [_prog(), subcommand])) or None,
       usage=usage,
       description=description,
       # The experiments' docstrings are the help text: keep their usage lines as written.
@@ -55,11 +55,12 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
 
 
 def _prog() -> str:
-  """``python -m experiments.<name>`` for a module run with ``-m``, else the script's name."""
+  """``python -m experiments.<name>`` for an experiment run with ``-m``, else the script's
+  name (argparse's own choice; "" lets it choose)."""
   spec = getattr(sys.modules.get("__main__"), "__spec__", None)
-  if spec is not None and spec.name:
+  if spec is not None and (spec.name or "").startswith("experiments."):
     return f"python -m {spec.name}"
-  return Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "dlom_jax"
+  return Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
 
 
 def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],
