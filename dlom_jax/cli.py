@@ -26,12 +26,14 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   replaces the generated one. Returns the validated config and the parsed flags.
   """
   parser = argparse.ArgumentParser(
-      prog=" ".join(filter(None, [_prog(), subcommand])) or None,
+      prog=_experiment_prog(),
       usage=usage,
       description=description,
       # The experiments' docstrings are the help text: keep their usage lines as written.
       formatter_class=argparse.RawDescriptionHelpFormatter,
       epilog="Any config field can be overridden, e.g. --sim.n_capsules=10 --sim.timestep=0.001.")
+  if subcommand is not None:
+    parser.prog += f" {subcommand}"
   parser.add_argument("--preset", default=default_preset, choices=sorted(config_lib.PRESETS))
   parser.add_argument("--workdir", default=default_workdir,
                       help="where outputs go (default depends on the experiment)")
@@ -54,13 +56,13 @@ def parse(description: str, argv: list[str] | None = None, default_preset: str =
   return cfg, args
 
 
-def _prog() -> str:
-  """``python -m experiments.<name>`` for an experiment run with ``-m``, else the script's
-  name (argparse's own choice; "" lets it choose)."""
+def _experiment_prog() -> str | None:
+  """``python -m experiments.<name>`` for an experiment run with ``-m``; else None, and
+  argparse names the script itself."""
   spec = getattr(sys.modules.get("__main__"), "__spec__", None)
   if spec is not None and (spec.name or "").startswith("experiments."):
     return f"python -m {spec.name}"
-  return Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+  return None
 
 
 def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],
