@@ -14,7 +14,6 @@ whether position-only MPC with the same solver solved the task
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dlom_jax import cli
@@ -34,13 +33,12 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
   results_path = Path(args.results)
-  if not results_path.exists():
-    raise SystemExit(f"{results_path}: no such file")
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file the results ran")
-  from dlom_jax.control.benchmark import default_model_dirs
+  from dlom_jax.control.benchmark import default_model_dirs, is_shape_control
 
-  results = json.loads(results_path.read_text())
+  results = cli.read_results("--results", results_path, is_shape_control,
+                             "a shape_control.json: it holds no 'settings', 'suites' and 'table'")
   planners = diagnose.load_planners(cfg.sim, args.transformers or default_model_dirs(cfg.name)[0],
                                     args.static_transformers)
   out = diagnose.hybrid_failures(results, tasks_lib.load_suites(args.tasks, cfg), cfg.sim,

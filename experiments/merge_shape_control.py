@@ -13,26 +13,29 @@ with their union, each part's provenance and timing kept
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 from pathlib import Path
 
-from dlom_jax.control.benchmark import merge_results
+from dlom_jax import cli
+from dlom_jax.control.benchmark import is_ppo_results, is_shape_control, merge_results
 from dlom_jax.utils import write_json
 
 
 def main(argv=None) -> None:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser = argparse.ArgumentParser(prog="python -m experiments.merge_shape_control",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("parts", nargs="+", help="shape_control.json files to merge, in order")
   parser.add_argument("--workdir", required=True, help="where the merged table goes")
   parser.add_argument("--rl", default=None, help="a ppo.json whose RL row joins the table")
   args = parser.parse_args(argv)
   paths = [Path(p) for p in args.parts]
-  for p in paths:
-    if not p.exists():
-      raise SystemExit(f"{p}: no such file")
-  merged = merge_results([json.loads(p.read_text()) for p in paths],
-                         json.loads(Path(args.rl).read_text()) if args.rl else None)
+  why = "a shape_control.json: it holds no 'settings', 'suites' and 'table'"
+  parts = [cli.read_results("part", p, is_shape_control, why) for p in paths]
+  rl = (cli.read_results("--rl", args.rl, is_ppo_results,
+                         "a ppo.json: it lacks 'training', 'suites' or a table with an 'rl' row")
+        if args.rl else None)
+  merged = merge_results(parts, rl)
   out = Path(args.workdir)
   # Each part's figures, in the parts' order: in place when the part lies in DIR already,
   # copied to DIR/part<i>/ otherwise.

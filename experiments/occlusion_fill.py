@@ -23,7 +23,9 @@ from dlom_jax.utils import provenance, write_json
 
 
 def main(argv=None) -> None:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser = argparse.ArgumentParser(prog="python -m experiments.occlusion_fill",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--dataset", required=True, help="a collected dataset's directory")
   parser.add_argument("--transformers", help="a transformers run's directory (its f2pt/)")
   parser.add_argument("--occluded", type=int, default=3, help="keypoints hidden mid-rod")

@@ -62,6 +62,16 @@ def test_derived_physics():
      r"not control.max_tension \(1\)"),
     (["--control.unroll=0"], "control.unroll=0: must be positive"),
     (["--control.hold_tol=-0.005"], "control.hold_tol=-0.005: >= 0"),
+    (["--control.tasks.n_large=-1"], "control.tasks.n_large=-1: a number of tasks"),
+    (["--control.strategies="], r"control.strategies=\(\): need at least one strategy"),
+    (["--control.success_tol=-0.01"], "control.success_tol=-0.01: must be positive"),
+    (["--transformers.vit_heads=0"], "transformers.vit_heads=0: must be positive"),
+    (["--sim.control_dt=inf"], "sim.control_dt=inf: must be finite"),
+    (["--sim.length=inf"], "sim.length=inf: must be finite"),
+    (["--ppo.discounting=nan"], "ppo.discounting=nan: must be finite"),
+    (["--ppo.discounting=1.5"], r"ppo.discounting=1.5: must lie in \(0, 1\]"),
+    (["--sim.iterations=0"], "sim.iterations=0: must be positive"),
+    (["--control.perturb.seed=-2"], "control.perturb.seed=-2: must be >= 0"),
 ])
 def test_impossible_settings_are_refused(args, needle):
   with pytest.raises(ConfigError, match=needle):

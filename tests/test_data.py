@@ -63,6 +63,17 @@ def test_dataset_contents(ds, data_cfg):
   assert np.abs(ds["actions"][0] - ds["actions"][1]).max() > 1e-3
 
 
+def test_a_dataset_with_no_stable_item_says_so(ds):
+  torn = dataclasses.replace(ds, arrays={**ds.arrays, "unstable": np.ones_like(ds["unstable"])})
+  with pytest.raises(DatasetError, match=rf"none of the {ds.n_trajectories} items of .* stayed "
+                                         rf"stable: the simulator went unstable in "
+                                         rf"{ds.n_trajectories} of them"):
+    torn.splits()
+  from dlom_jax.data.coverage import coverage_stats
+  with pytest.raises(DatasetError, match="stayed stable"):
+    coverage_stats(torn)
+
+
 def test_actions_are_the_applied_velocities(ds, data_cfg):
   sim = data_cfg.sim
   u_max = np.asarray(sim.u_max)

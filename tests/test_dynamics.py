@@ -193,6 +193,10 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   cfg = apply_overrides(test_cfg, ["--dynamics.models=ea_pe_gat,mlp",
                                    "--dynamics.train.steps=50"]).validate()
   train_all(cfg, tmp_path, progress=False)
+  from dlom_jax.train import CheckpointError
+  with pytest.raises(CheckpointError, match="no trained ga_net under"):  # named, not trained
+    evaluate_prediction(apply_overrides(cfg, ["--dynamics.models=ea_pe_gat,mlp,ga_net"]),
+                        tmp_path, progress=False)
   results = evaluate_prediction(cfg, tmp_path, progress=False)
   assert set(results["models"]) == {"ea_pe_gat", "mlp"}
   assert len(results["models"]["mlp"]["rmse_mm"]) == cfg.dynamics.eval_horizon

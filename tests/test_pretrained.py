@@ -1,5 +1,6 @@
 """The committed pretrained transformers load from their directories and still work."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -77,3 +78,13 @@ def test_pretrained_static_pair_maps_the_suites_equilibria():
   # Outside its training range it refuses to extrapolate.
   with pytest.raises(ValueError, match="outside the trained range"):
     pair.f2pt.predict(pair.f2pt_params, np.array([1.0, 0.0, 0.0]))
+
+
+def test_every_committed_checkpoint_carries_the_digest_of_its_files():
+  from dlom_jax.train.trainer import BEST_DIGEST, checkpoint_digest
+  cards = sorted((ROOT.parent).rglob("card.json"))
+  assert len(cards) >= 7
+  for card in cards:
+    record = json.loads((card.parent / "checkpoints" / BEST_DIGEST).read_text())
+    step_dir = card.parent / "checkpoints" / "best" / str(record["step"])
+    assert checkpoint_digest(step_dir) == record["sha256"], card.parent

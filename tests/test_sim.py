@@ -254,11 +254,25 @@ def test_bad_actions_rejected(env, jit_reset):
     env.step(s0, jnp.zeros(2))
   with pytest.raises(ValueError, match="dtype int32"):
     env.step(s0, jnp.zeros(3, jnp.int32))
+  # A NaN would poison the state and an inf would be clipped to u_max without a word.
+  for bad in (jnp.nan, jnp.inf):
+    with pytest.raises(ValueError, match=r"action u=\[.*, 0.0, 0.0\]: not finite"):
+      env.step(s0, jnp.array([bad, 0.0, 0.0]))
+  with pytest.raises(ValueError, match="bend=nan: expected one finite angle"):
+    env.reset(bend=jnp.nan)
+  with pytest.raises(ValueError, match="stiffness=-1.0: the hinge stiffness must be finite and "
+                                       "positive"):
+    env.with_params(stiffness=-1.0)
+  with pytest.raises(ValueError, match="settle_steps=-3: need a whole number"):
+    env.equilibria(np.asarray(s0.ee_pose)[None], settle_steps=-3)
 
 
 def test_nan_is_detected_not_passed_on(env, jit_reset, jit_step):
   s0 = jit_reset()
-  broken = env.with_params(damping=jnp.nan)
+  with pytest.raises(ValueError, match="damping=nan: the hinge damping must be finite"):
+    env.with_params(damping=jnp.nan)  # refused where it is concrete
+  n = env.cfg.n_capsules
+  broken = env.model.replace(dof_damping=env.model.dof_damping.at[:n].set(jnp.nan))
   s1 = jit_step(s0, jnp.array([0.01, 0.0, 0.0]), broken)
   assert bool(s1.unstable)
   with pytest.raises(SimulationError, match="became unstable"):

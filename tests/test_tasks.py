@@ -132,7 +132,17 @@ def test_malformed_or_infeasible_targets_are_refused():
   sim = get_preset("paper").sim
   k = sim.n_keypoints
   line = np.stack([np.linspace(0, sim.length, k), np.zeros(k)], -1)
-  check_target(sim, line)
+  radius = sim.length / (np.pi / 2)  # a quarter circle: a shape of this rod
+  s = np.linspace(0, sim.length, k) / radius
+  check_target(sim, radius * np.stack([np.sin(s), 1 - np.cos(s)], -1))
+  with pytest.raises(TaskError, match=r"unreachable: its grasped end \[1.0, 0.0\] lies 1.0000 m"
+                                      r" from the clamp, beyond the workspace radius 0.9500 m"):
+    check_target(sim, line)  # fully stretched
+  # Three straight segments, then turns of 70 degrees: a loop that crosses the rod's start.
+  heading = np.concatenate([np.zeros(3), np.cumsum(np.full(k - 4, np.radians(70)))])
+  step = sim.length / (k - 1) * np.stack([np.cos(heading), np.sin(heading)], -1)
+  with pytest.raises(TaskError, match="crosses itself"):
+    check_target(sim, np.concatenate([np.zeros((1, 2)), np.cumsum(step, 0)]))
   with pytest.raises(TaskError, match=r"shape \(7, 2\): expected \(11, 2\)"):
     check_target(sim, line[:7])
   bad = line.copy()

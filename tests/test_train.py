@@ -181,9 +181,20 @@ def test_mismatched_and_corrupt_checkpoints_rejected(tmp_path, data):
         card=other.card(), progress=False)
   with pytest.raises(CheckpointError, match="do not match|cannot restore"):
     restore_best(tmp_path / "run", other.init(jax.random.PRNGKey(0)))
-  # Damaged checkpoint files.
+  # One flipped byte in the largest file (the arrays) loads as other weights unless the
+  # recorded digest catches it.
   files = [p for p in (tmp_path / "run" / "checkpoints" / "best").rglob("*") if p.is_file()]
   assert files
+  biggest = max(files, key=lambda f: f.stat().st_size)
+  good = biggest.read_bytes()
+  biggest.write_bytes(good[:-9] + bytes([good[-9] ^ 0xFF]) + good[-8:])
+  with pytest.raises(CheckpointError, match="have changed since training wrote them"):
+    restore_best(tmp_path / "run", params)
+  biggest.write_bytes(good)
+  restore_best(tmp_path / "run", params)
+  # Damaged checkpoint files in a directory without the digest (one written before it was
+  # recorded): orbax's own failure, named.
+  (tmp_path / "run" / "checkpoints" / "best_sha256.json").unlink()
   for f in files:
     f.write_bytes(b"\0garbage")
   with pytest.raises(CheckpointError, match="cannot restore the best checkpoint"):

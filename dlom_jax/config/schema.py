@@ -109,6 +109,10 @@ class SimConfig:
     _check(self.settle_tol > 0, "sim.settle_tol", self.settle_tol, "must be positive")
     _check(self.weld_solref[0] >= 2 * self.timestep, "sim.weld_solref", self.weld_solref,
            f"timeconst must be >= 2 * timestep = {2 * self.timestep}")
+    for name in ("iterations", "ls_iterations", "equilibrium_settle_steps"):
+      _check(getattr(self, name) >= 1, f"sim.{name}", getattr(self, name), "must be positive")
+    _check(self.max_weld_error > 0, "sim.max_weld_error", self.max_weld_error,
+           "must be positive (m)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,6 +243,14 @@ class TransformersConfig:
     for m in self.models:
       _check(m in REPRESENTATION_MODELS, "transformers.models", self.models,
              f"{m!r} is not one of {REPRESENTATION_MODELS}")
+    for name in ("vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim", "dit_dim", "dit_depth",
+                 "dit_heads", "dit_mlp_dim", "dit_steps", "bench_calls"):
+      _check(getattr(self, name) >= 1, f"transformers.{name}", getattr(self, name),
+             "must be positive")
+    for name in ("p2ft_hidden", "f2pt_hidden"):
+      _check(len(getattr(self, name)) >= 1 and all(w >= 1 for w in getattr(self, name)),
+             f"transformers.{name}", getattr(self, name),
+             "need at least one hidden layer, each width positive")
     _check(self.vit_dim % self.vit_heads == 0, "transformers.vit_heads", self.vit_heads,
            f"must divide vit_dim={self.vit_dim}")
     _check(self.dit_dim % self.dit_heads == 0, "transformers.dit_heads", self.dit_heads,
@@ -288,6 +300,14 @@ class DynamicsConfig:
            "must be >= 0 (0: the explicit action encoder moves the grasped node alone)")
     _check(self.radius > 0, "dynamics.radius", self.radius, "must be positive")
     _check(self.eval_horizon >= 1, "dynamics.eval_horizon", self.eval_horizon, "must be positive")
+    for name in ("latent", "gru_layers", "mlp_layers", "transformer_depth", "transformer_heads",
+                 "transformer_head_dim", "transformer_mlp_dim", "bench_calls"):
+      _check(getattr(self, name) >= 1, f"dynamics.{name}", getattr(self, name),
+             "must be positive")
+    _check(len(self.mlp_hidden) >= 1 and all(w >= 1 for w in self.mlp_hidden),
+           "dynamics.mlp_hidden", self.mlp_hidden,
+           "need at least one hidden layer, each width positive")
+    _check(self.noise >= 0, "dynamics.noise", self.noise, "must be >= 0")
     self.train.validate("dynamics.train")
 
 
@@ -333,6 +353,10 @@ class TasksConfig:
 
   def validate(self) -> None:
     _check(self.pool >= 2, "control.tasks.pool", self.pool, "need at least 2 equilibria")
+    # A negative count would slice the pairs from the end and pick other tasks silently.
+    for name in ("n_large", "n_small", "n_extended"):
+      _check(getattr(self, name) >= 0, f"control.tasks.{name}", getattr(self, name),
+             "a number of tasks: must be >= 0")
     _check(self.source in ("mjx", "exact"), "control.tasks.source", self.source,
            "choose mjx or exact")
     _check(0 < self.small_min_rmse <= self.small_max_rmse < self.large_min_rmse,
@@ -674,6 +698,13 @@ class ControlConfig:
     for s in self.strategies:
       _check(s in STRATEGY_NAMES, "control.strategies", self.strategies,
              f"{s!r} is not one of {STRATEGY_NAMES}")
+    _check(len(self.strategies) >= 1 and len(set(self.strategies)) == len(self.strategies),
+           "control.strategies", self.strategies, "need at least one strategy, each once")
+    _check(self.success_tol > 0, "control.success_tol", self.success_tol, "must be positive (m)")
+    _check(self.switch_tol >= 0, "control.switch_tol", self.switch_tol, "must be >= 0 (m)")
+    _check(self.abrupt_factor > 0, "control.abrupt_factor", self.abrupt_factor,
+           "must be positive")
+    _check(self.bench_calls >= 1, "control.bench_calls", self.bench_calls, "must be positive")
     _check(len(self.suites) > 0 and len(set(self.suites)) == len(self.suites)
            and set(self.suites) <= {"paper", "extended"}, "control.suites", self.suites,
            "must name paper and/or extended, each once")
@@ -838,6 +869,16 @@ class PPOConfig:
     _check(self.episode_length >= 1, "ppo.episode_length", self.episode_length, "must be positive")
     _check(self.max_grad_norm >= 0, "ppo.max_grad_norm", self.max_grad_norm,
            "must be >= 0 (0: no clipping)")
+    for name in ("num_timesteps", "unroll_length", "batch_size", "num_minibatches",
+                 "num_updates_per_batch", "num_evals", "num_eval_envs", "task_pool"):
+      _check(getattr(self, name) >= 1, f"ppo.{name}", getattr(self, name), "must be positive")
+    _check(self.learning_rate > 0, "ppo.learning_rate", self.learning_rate, "must be positive")
+    _check(self.entropy_cost >= 0, "ppo.entropy_cost", self.entropy_cost, "must be >= 0")
+    _check(0 < self.discounting <= 1, "ppo.discounting", self.discounting, "must lie in (0, 1]")
+    _check(self.reward_scaling > 0, "ppo.reward_scaling", self.reward_scaling,
+           "must be positive")
+    _check(len(self.hidden) >= 1 and all(w >= 1 for w in self.hidden), "ppo.hidden",
+           self.hidden, "need at least one hidden layer, each width positive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -893,6 +934,8 @@ class Config:
   bench: BenchConfig = BenchConfig()
 
   def validate(self) -> "Config":
+    # First, as some checks below compute with the values (control_dt / timestep).
+    _walk_numbers(self, integers=False)
     _check(self.dynamics.rigid_neighbours <= self.sim.n_keypoints - 2,
            "dynamics.rigid_neighbours", self.dynamics.rigid_neighbours,
            f"the rod has sim.n_keypoints={self.sim.n_keypoints}: at most "
@@ -911,11 +954,32 @@ class Config:
            "must differ from control.tasks.seed and ppo.task_seed: the equilibria are held "
            "apart from the task suites and PPO's training pool")
     self.bench.validate()
+    # The sections above name what each count means; this catches the ones they leave out.
+    _walk_numbers(self, integers=True)
     return self
 
 
 class ConfigError(ValueError):
   """An impossible or unknown configuration value."""
+
+
+def _walk_numbers(section: Any, integers: bool, where: str = "") -> None:
+  """Every real value of the config must be finite (``integers=False``) and every whole
+  number, a count, size, number of steps or seed, >= 0 (``integers=True``): no field means
+  anything at inf, nan or below zero."""
+  for field in dataclasses.fields(section):
+    value = getattr(section, field.name)
+    name = f"{where}{field.name}"
+    if dataclasses.is_dataclass(value):
+      _walk_numbers(value, integers, f"{name}.")
+      continue
+    for v in value if isinstance(value, tuple) else (value,):
+      if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        continue
+      if isinstance(v, numbers.Integral):
+        _check(not integers or v >= 0, name, value, "must be >= 0")
+      else:
+        _check(integers or math.isfinite(v), name, value, "must be finite")
 
 
 def _check(ok: bool, field: str, value: Any, why: str) -> None:

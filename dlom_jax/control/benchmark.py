@@ -257,6 +257,17 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   return h.hexdigest()
 
 
+def is_shape_control(results: object) -> bool:
+  """Whether a loaded JSON is a benchmark's ``shape_control.json``."""
+  return isinstance(results, dict) and {"settings", "suites", "table"} <= set(results)
+
+
+def is_ppo_results(results: object) -> bool:
+  """Whether a loaded JSON is a PPO run's ``ppo.json`` (the RL row and its training)."""
+  return (isinstance(results, dict) and isinstance(results.get("table"), dict)
+          and "rl" in results["table"] and "suites" in results and "training" in results)
+
+
 def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   """Puts the RL row and per-suite summaries of ``ppo.json`` into a ``shape_control.json``
   dict, in place (whichever of the two experiments finishes last writes the full table)."""
@@ -292,6 +303,9 @@ def _rename_latency(key: str, rename: dict[str, str]) -> str:
 
 # What a results file (shape_control.json, robustness.json) from before a field ran with.
 ABSENT_DEFAULTS = {"hold_tol": 0.0}
+# What a merged table takes from its first part (the others must agree where it matters).
+MERGED_FIELDS = ("preset", "definitions", "success_hold_steps", "max_tension", "models",
+                 "control_period_ms")
 
 
 def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
@@ -310,6 +324,12 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   """
   if not parts:
     raise ValueError("nothing to merge")
+  for i, p in enumerate(parts):
+    missing = [k for k in MERGED_FIELDS + ("settings", "suites", "table", "provenance")
+               if k not in p]
+    if missing:
+      raise ValueError(f"part {i} has no {missing}: not a shape_control.json, or one written "
+                       "before these fields were recorded (run it again to merge it)")
   first = parts[0]
   for p in parts[1:]:
     for key in ("preset", "success_hold_steps", "max_tension", "hold_tol", "perturb"):
@@ -342,8 +362,7 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
         settings[new] = {**setting, "label": new}
       rename[label] = labels[key]
     renames.append(rename)
-  merged = {k: first[k] for k in ("preset", "definitions", "success_hold_steps", "max_tension",
-                                  "models", "control_period_ms")}
+  merged = {k: first[k] for k in MERGED_FIELDS}
   merged["hold_tol"] = first.get("hold_tol", ABSENT_DEFAULTS["hold_tol"])
   if "perturb" in first:
     merged["perturb"] = first["perturb"]

@@ -379,6 +379,8 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
                      "moving rods, a dataset of trajectories (experiments.collect_data)")
   cfg = data.config
   k = cfg.sim.n_keypoints
+  if max_frames < 1:
+    raise ValueError(f"max_frames={max_frames}: measure at least one frame")
   if not 1 <= n_occluded <= k - 2:
     raise ValueError(f"n_occluded={n_occluded}: hide 1 to {k - 2} of the {k} keypoints "
                      "(the clamped one and another stay visible)")
@@ -398,6 +400,9 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
           else None)
   if f2pt is not None and f2pt[0].name != "f2pt":
     raise ValueError(f"{transformers_dir}/f2pt holds a {f2pt[0].name!r} model, not an F2PT")
+  if f2pt is not None and int(f2pt[0].y_stats.mean.size) != 2 * k:
+    raise ValueError(f"{transformers_dir}/f2pt predicts {f2pt[0].y_stats.mean.size // 2} "
+                     f"keypoints; the rod of {dataset_path} has {k} (another preset's model?)")
   errors = occlusion_fill_errors(cfg.sim, kp[i, t], data["wrench"][test][i, t], occluded, f2pt)
   v = speed[i, t]
   edges = np.quantile(v, [0.0, 0.25, 0.5, 0.75, 1.0])

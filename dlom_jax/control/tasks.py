@@ -38,6 +38,7 @@ import numpy as np
 from dlom_jax.config import (Config, ConfigError, DataConfig, SimConfig, TasksConfig, from_dict,
                              to_dict)
 from dlom_jax.sim import DLOEnv, State, travel_steps, workspace_radius
+from dlom_jax.data.coverage import self_intersects
 from dlom_jax.utils import atomic_file
 
 SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
@@ -131,8 +132,9 @@ def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
 
   Raises TaskError naming the problem: wrong shape, non-finite values, a first
   keypoint away from the clamp, a keypoint spacing longer than the rod allows
-  (``stretch_tol`` relative), or a polyline shorter than ``min_extent`` of the rod
-  (keypoint chords shorten only a little when the rod bends smoothly).
+  (``stretch_tol`` relative), a polyline shorter than ``min_extent`` of the rod
+  (keypoint chords shorten only a little when the rod bends smoothly), a grasped end
+  beyond the workspace radius, or a polyline that crosses itself.
   """
   k = cfg.n_keypoints
   arr = np.asarray(target, dtype=np.float64)
@@ -153,6 +155,14 @@ def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
   if chords.sum() < min_extent * cfg.length:
     raise TaskError(f"target polyline is {chords.sum():.3f} m long; the rod is {cfg.length} m, "
                     "so this shape would need it to shrink")
+  # The last keypoint is the grasped end, which the end-effector can bring no farther out.
+  tip = float(np.hypot(*arr[-1]))
+  if tip > workspace_radius(cfg) + 1e-6:
+    raise TaskError(f"target is unreachable: its grasped end {arr[-1].tolist()} lies {tip:.4f} m "
+                    f"from the clamp, beyond the workspace radius {workspace_radius(cfg):.4f} m "
+                    "((1 - sim.workspace_margin) * sim.length)")
+  if self_intersects(arr):
+    raise TaskError("target crosses itself: the rod cannot take a self-intersecting shape")
   return arr.astype(np.float32)
 
 

@@ -270,10 +270,17 @@ class Dataset:
     return self.arrays[name]
 
   def valid_trajectories(self) -> np.ndarray:
-    """Indices of the items that stayed stable (and, for equilibria, settled)."""
+    """Indices of the items that stayed stable (and, for equilibria, settled); raises
+    DatasetError if there is none, as nothing could be learned or measured from it."""
     ok = ~self.arrays["unstable"]
     if "settled" in self.arrays:
       ok = ok & self.arrays["settled"]
+    if not ok.any():
+      what = "stayed stable" + (" and settled" if "settled" in self.arrays else "")
+      raise DatasetError(
+          f"none of the {len(ok)} items of {self.path} {what}: the simulator went unstable "
+          f"in {int(self.arrays['unstable'].sum())} of them (a stiffer or less damped rod "
+          "than sim.timestep can integrate?)")
     return np.nonzero(ok)[0]
 
   def splits(self, fractions: Optional[tuple[float, float, float]] = None,

@@ -224,6 +224,10 @@ def _check_action(u: Any) -> jax.Array:
                      "vmap over batches")
   if not jnp.issubdtype(u.dtype, jnp.floating):
     raise ValueError(f"action u of dtype {u.dtype}: expected a floating-point array")
+  # Concrete actions only: inside a trace the step's own instability flag is the check.
+  if not _traced(u) and not np.isfinite(np.asarray(u)).all():
+    raise ValueError(f"action u={np.asarray(u).tolist()}: not finite (a NaN or inf would be "
+                     "clipped to u_max or poison the state)")
   return u
 
 
@@ -272,6 +276,11 @@ class DLOEnv:
       if value.ndim != 0:
         raise ValueError(f"{field} of shape {value.shape}: expected a scalar; vmap over a "
                          "batch of them")
+      if not _traced(value):
+        v, name = float(value), ("stiffness" if field == "jnt_stiffness" else "damping")
+        if not (math.isfinite(v) and (v > 0 if name == "stiffness" else v >= 0)):
+          raise ValueError(f"{name}={v!r}: the hinge {name} must be finite and "
+                           f"{'positive' if name == 'stiffness' else 'non-negative'}")
       # Only the rod's hinges change; the end-effector's joints stay free of both.
       updates[field] = getattr(model, field).at[:n].set(value)
     return model.replace(**updates)
@@ -333,6 +342,8 @@ class DLOEnv:
     committed to the device that eager ops run on (``jax.default_device`` applies).
     """
     bend = jnp.asarray(self.cfg.reset_bend if bend is None else bend, float)
+    if not _traced(bend) and not (bend.ndim == 0 and np.isfinite(np.asarray(bend))):
+      raise ValueError(f"bend={np.asarray(bend).tolist()}: expected one finite angle (rad)")
     if _traced((model, bend)):
       return self._reset(self.model if model is None else model, bend, forward)
     if model is None:  # the env's model stays a compile-time constant, as in a traced reset
@@ -490,6 +501,8 @@ class DLOEnv:
     start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
     n_move = int(travel_steps(start, flat, self.cfg).max()) + 1  # one more: arrive, then hold
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
+    if int(n_settle) != n_settle or n_settle < 1:
+      raise ValueError(f"settle_steps={settle_steps!r}: need a whole number of control steps >= 1")
     state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
     return state, np.asarray(settled) & ~np.asarray(state.unstable)
 

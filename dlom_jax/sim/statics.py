@@ -60,7 +60,18 @@ def _check_last(x: Any, size: int, what: str) -> jax.Array:
     raise ValueError(f"{what} of shape {x.shape}: expected (..., {size})")
   if not jnp.issubdtype(x.dtype, jnp.floating):
     x = x.astype(float)
+  _check_finite(x, what)
   return x
+
+
+def _check_finite(x: jax.Array, what: str) -> None:
+  """A concrete input must be finite: a NaN would come back as a NaN shape or wrench."""
+  if not isinstance(x, jax.core.Tracer):
+    bad = ~np.isfinite(np.asarray(x))
+    if bad.any():
+      first = np.argwhere(bad)[0].tolist()
+      raise ValueError(f"{what} of shape {x.shape} is not finite ({int(bad.sum())} non-finite "
+                       f"values, the first at index {first})")
 
 
 def _chain_one(wrench: jax.Array, cfg: SimConfig, stiffness) -> tuple[jax.Array, jax.Array]:
@@ -176,6 +187,7 @@ def wrench_from_keypoints(cfg: SimConfig, keypoints: Any, stiffness=None, iterat
     raise ValueError(f"keypoints of shape {keypoints.shape}: expected (..., {cfg.n_keypoints}, 2)")
   if not jnp.issubdtype(keypoints.dtype, jnp.floating):
     keypoints = keypoints.astype(float)
+  _check_finite(keypoints, "keypoints")
   k = cfg.bending_stiffness if stiffness is None else stiffness
   wrench, rmse = _vectorize(lambda x: _inverse_one(x, cfg, k, iterations), 2)(keypoints)
   return (wrench, rmse) if return_residual else wrench

@@ -25,7 +25,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.data import open_dataset
 from dlom_jax.models import dynamics
-from dlom_jax.train.trainer import fit
+from dlom_jax.train.trainer import CheckpointError, fit
 from dlom_jax.utils import call_times_ms, map_padded, provenance, save_figure, write_json
 
 
@@ -157,8 +157,14 @@ def plot_prediction(results: dict, workdir: Path) -> None:
 
 def evaluate_prediction(cfg: config_lib.Config, workdir: str | Path,
                         dataset_path: str | Path | None = None, progress: bool = True) -> dict:
-  """Evaluates every trained model under ``workdir``; writes dynamics.json and figures."""
+  """Evaluates each model of ``dynamics.models``, trained under ``workdir``; writes
+  dynamics.json and figures. A named model that was not trained there is an error."""
   workdir = Path(workdir)
+  missing = [n for n in cfg.dynamics.models if not (workdir / n / "card.json").exists()]
+  if missing:
+    raise CheckpointError(
+        f"no trained {', '.join(missing)} under {workdir} (no card.json): train them there "
+        "(python -m experiments.train_dynamics) or leave them out of --dynamics.models")
   ds = open_dataset(cfg, Path(dataset_path) if dataset_path else workdir / "dataset",
                     collect_missing=dataset_path is None, progress=progress)
   dcfg = cfg.dynamics
@@ -168,8 +174,6 @@ def evaluate_prediction(cfg: config_lib.Config, workdir: str | Path,
              "test_windows": len(batch["keypoints"]), "horizon": dcfg.eval_horizon,
              "models": {}}
   for name in dcfg.models:
-    if not (workdir / name / "card.json").exists():
-      continue
     model, params = dynamics.load_model(workdir / name)
     err = rollout_errors(model, params, batch, dcfg.eval_horizon)
     results["models"][name] = {

@@ -18,6 +18,7 @@ A work directory holds::
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -37,6 +38,9 @@ from dlom_jax.utils import atomic_write_text
 LossFn = Callable[[Any, dict, jax.Array], jax.Array]
 CARD = "card.json"
 METRICS = "metrics.jsonl"
+# The best checkpoint's step and the SHA-256 of its files: orbax stores raw arrays with no
+# checksum, so flipped bytes would otherwise load as wrong weights without a word.
+BEST_DIGEST = "best_sha256.json"
 
 
 class CheckpointError(RuntimeError):
@@ -119,10 +123,50 @@ def read_card(workdir: str | Path) -> dict:
     raise CheckpointError(f"{file}: corrupt model card ({e})") from None
 
 
+def checkpoint_digest(step_dir: Path) -> str:
+  """SHA-256 over the relative paths and contents of every file of one checkpoint step."""
+  h = hashlib.sha256()
+  for f in sorted(p for p in Path(step_dir).rglob("*") if p.is_file()):
+    h.update(f.relative_to(step_dir).as_posix().encode() + b"\0")
+    h.update(hashlib.sha256(f.read_bytes()).digest())
+  return h.hexdigest()
+
+
+def write_best_digest(workdir: str | Path, step: int) -> None:
+  """Records the digest of ``workdir``'s best checkpoint of ``step`` (see BEST_DIGEST)."""
+  root = Path(workdir) / "checkpoints"
+  atomic_write_text(root / BEST_DIGEST, json.dumps(
+      {"step": int(step), "sha256": checkpoint_digest(root / "best" / str(step))}) + "\n")
+
+
+def _check_best_digest(path: Path, step: int) -> None:
+  """Refuses a best checkpoint whose files differ from what training wrote. A directory
+  without the record (written before it existed) is read unchecked."""
+  file = path.parent / BEST_DIGEST
+  if not file.exists():
+    return
+  try:
+    want = json.loads(file.read_text())
+    want_step, want_sha = int(want["step"]), str(want["sha256"])
+  except (ValueError, KeyError, TypeError) as e:
+    raise CheckpointError(f"{file}: corrupt checkpoint digest ({type(e).__name__}: {e})") from None
+  if want_step != step:
+    raise CheckpointError(f"{path}: the best checkpoint is of step {step} but {file} records "
+                          f"step {want_step}; the run was interrupted (resume it) or the "
+                          "files were mixed")
+  got = checkpoint_digest(path / str(step))
+  if got != want_sha:
+    raise CheckpointError(f"{path}: the files of the best checkpoint of step {step} have "
+                          f"changed since training wrote them (SHA-256 {got[:12]}..., recorded "
+                          f"{want_sha[:12]}...); it is corrupt")
+
+
 def _restore(manager, abstract: Any, what: str, path: Path) -> Any:
   step = manager.latest_step()
   if step is None:
     raise CheckpointError(f"{path}: no {what} checkpoint")
+  if what == "best":
+    _check_best_digest(path, step)
   try:
     return manager.restore(step, args=ocp.args.StandardRestore(abstract))
   except Exception as e:  # orbax raises many types for damaged files
@@ -330,6 +374,8 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
       best_params = jax.tree_util.tree_map(jnp.copy, state.params)
       if best.latest_step() != int(state.step):
         best.save(int(state.step), args=ocp.args.StandardSave(best_params), force=True)
+      best.wait_until_finished()
+      write_best_digest(workdir, int(state.step))
     latest.save(int(state.step), args=ocp.args.StandardSave(state), force=True)
     bar.update(n)
     bar.set_postfix(train=f"{float(train_loss):.3g}", val=f"{val:.3g}")
