@@ -324,18 +324,18 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   """
   if not parts:
     raise ValueError("nothing to merge")
-  for i, p in enumerate(parts):
-    missing = [k for k in MERGED_FIELDS + ("settings", "suites", "table", "provenance")
-               if k not in p]
-    if missing:
-      raise ValueError(f"part {i} has no {missing}: not a shape_control.json, or one written "
-                       "before these fields were recorded (run it again to merge it)")
   first = parts[0]
   for p in parts[1:]:
     for key in ("preset", "success_hold_steps", "max_tension", "hold_tol", "perturb"):
       a, b = first.get(key, ABSENT_DEFAULTS.get(key)), p.get(key, ABSENT_DEFAULTS.get(key))
       if a != b:
         raise ValueError(f"parts differ in {key}: {a!r} and {b!r}")
+  for i, p in enumerate(parts):
+    missing = [k for k in MERGED_FIELDS + ("settings", "suites", "table", "provenance")
+               if k not in p]
+    if missing:
+      raise ValueError(f"part {i} has no {missing}: not a shape_control.json, or one written "
+                       "before these fields were recorded (run it again to merge it)")
   sizes: dict[str, tuple] = {}
   for p in parts:
     for suite, entry in p["suites"].items():
