@@ -289,8 +289,8 @@ def test_runs_of_other_strategies_merge_into_one_table():
   assert list(merged["table"]) == ["hybrid", "hybrid_exact", "p_mpc", "rl"]
   assert merged["table"]["rl"]["ours"]["large"] == 0.9
   old = part(["p_mpc"])
-  del old["success_hold_steps"]
-  with pytest.raises(ValueError, match=r"part 1 has no \['success_hold_steps'\]"):
+  del old["control_period_ms"]
+  with pytest.raises(ValueError, match=r"part 1 has no \['control_period_ms'\]"):
     merge_results([part(["hybrid"]), old])
   from dlom_jax.control.benchmark import is_ppo_results, is_shape_control
   assert is_shape_control(part(["hybrid"])) and not is_ppo_results(part(["hybrid"]))
