@@ -147,6 +147,10 @@ def test_a_named_dataset_path_that_holds_none_is_refused(tmp_path, dataset_dir, 
     open_dataset(data_cfg, tmp_path / "typo")
   assert not (tmp_path / "typo").exists()  # nothing was collected in its place
   assert open_dataset(data_cfg, dataset_dir).n_trajectories == data_cfg.data.n_trajectories
+  other = config_lib.apply_overrides(data_cfg, ["--sim.joint_damping=0.07"])
+  with pytest.raises(DatasetError, match=r"another sim/data config or seed than this run's "
+                                         r"\(sim.joint_damping: 0.05 vs 0.07\)"):
+    open_dataset(other, dataset_dir)
 
 
 def test_existing_dataset_of_another_config_is_not_overwritten(dataset_dir, data_cfg):

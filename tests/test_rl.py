@@ -106,7 +106,7 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   assert out["rmse"].shape == (3,) and np.isfinite(np.asarray(out["rmse"])).all()
 
 
-def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset():
+def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset(tmp_path):
   """pretrained/ppo, the paper-preset policy of results/ppo.json: it rebuilds from the
   paper config, acts within the command limits on what it sees, and a preset with other
   networks is refused by name."""
@@ -152,6 +152,18 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset():
       paper.ppo, observe_clamped_keypoint=False))  # it was trained with that keypoint
   with pytest.raises(ValueError, match=r"observation size 47 \(the config's: 43\)"):
     ppo.load_policy(root, without)
+  with pytest.raises(ValueError, match=r"observation of shape \(46,\): this policy reads "
+                                       r"\(\.\.\., 47\)"):
+    policy(jnp.asarray(obs[:, 1:]))  # vmapped: each row is seen alone
+  # A truncated copy: the damaged file is named as such, not left to orbax's own message.
+  import shutil
+  copy = tmp_path / "ppo"
+  shutil.copytree(root / "checkpoints", copy / "checkpoints")
+  metadata = next(copy.rglob("_METADATA"))
+  metadata.write_bytes(metadata.read_bytes()[:100])
+  with pytest.raises(ValueError, match="cannot restore the PPO checkpoint .* corrupt or "
+                                       "incomplete"):
+    ppo.load_policy(copy, paper)
 
 
 def test_the_brax_shim_is_scoped_to_brax_calls():

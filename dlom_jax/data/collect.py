@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from dlom_jax import config as config_lib
 from dlom_jax.config import Config
 from dlom_jax.data.dataset import DatasetWriter, field_specs
 from dlom_jax.data.policy import RandomDestinationPolicy
@@ -252,5 +253,22 @@ def open_dataset(cfg: Config, path: str | Path, *, collect_missing: bool = False
   ds = load_dataset(path)
   if ds.manifest["dataset_id"] != dataset_id(cfg):
     raise DatasetError(f"{path} was collected with another sim/data config or seed than this "
-                       "run's; pass the matching --preset and overrides, or another path")
+                       f"run's ({_first_difference(ds.manifest.get('config', {}), cfg)}); pass "
+                       "the matching --preset and overrides, or another path")
   return ds
+
+
+def _first_difference(stored: dict, cfg: config_lib.Config) -> str:
+  """The first field of sim, data or seed where a dataset's stored config and ``cfg``
+  differ, as ``field: stored vs ours`` (the split is left out, as the dataset id leaves it)."""
+  ours = config_lib.to_dict(cfg)
+  for section in ("seed", "sim", "data"):
+    a, b = stored.get(section), ours[section]
+    if not isinstance(b, dict):
+      if a != b:
+        return f"{section}: {a!r} vs {b!r}"
+      continue
+    for key in sorted(set(a or {}) | set(b)):
+      if key not in ("split", "split_seed") and (a or {}).get(key) != b.get(key):
+        return f"{section}.{key}: {(a or {}).get(key)!r} vs {b.get(key)!r}"
+  return "the schema version"

@@ -211,13 +211,20 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
   obs_size = observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench,
                               cfg.ppo.observe_clamped_keypoint)
   check_checkpoint(path, cfg.ppo.hidden, obs_size)
-  params = checkpoint.load(path.absolute())
+  try:
+    params = checkpoint.load(path.absolute())
+  except Exception as e:  # orbax raises many types for damaged files
+    raise ValueError(f"{path}: cannot restore the PPO checkpoint ({type(e).__name__}: "
+                     f"{str(e)[:300]}); it is corrupt or incomplete") from None
   nets = network_factory(cfg)(obs_size, 3, preprocess_observations_fn=running_statistics.normalize)
   make_policy = ppo_networks.make_inference_fn(nets)
   inference = make_policy((params[0], params[1]), deterministic=True)
   u_max = jnp.asarray(cfg.sim.u_max, jnp.float32)
 
   def policy(obs: jax.Array) -> jax.Array:
+    if jnp.shape(obs)[-1:] != (obs_size,):
+      raise ValueError(f"observation of shape {jnp.shape(obs)}: this policy reads (..., "
+                       f"{obs_size}) (rl.env.observation_size of the config's rod)")
     action, _ = inference(obs, jax.random.PRNGKey(0))
     return jnp.clip(action, -1.0, 1.0) * u_max
 
