@@ -37,8 +37,7 @@ import numpy as np
 
 from dlom_jax.config import (Config, ConfigError, DataConfig, SimConfig, TasksConfig, from_dict,
                              to_dict)
-from dlom_jax.sim import DLOEnv, State, travel_steps, workspace_radius
-from dlom_jax.data.coverage import self_intersects
+from dlom_jax.sim import DLOEnv, State, statics, travel_steps, workspace_radius
 from dlom_jax.utils import atomic_file
 
 SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
@@ -161,7 +160,7 @@ def check_target(cfg: SimConfig, target: Any, stretch_tol: float = 0.05,
     raise TaskError(f"target is unreachable: its grasped end {arr[-1].tolist()} lies {tip:.4f} m "
                     f"from the clamp, beyond the workspace radius {workspace_radius(cfg):.4f} m "
                     "((1 - sim.workspace_margin) * sim.length)")
-  if self_intersects(arr):
+  if bool(statics.self_intersects(arr)):
     raise TaskError("target crosses itself: the rod cannot take a self-intersecting shape")
   return arr.astype(np.float32)
 
