@@ -95,6 +95,17 @@ def device_info() -> dict[str, Any]:
   }
 
 
+def differences(a: Any, b: Any, where: str = "") -> list[str]:
+  """Where two JSON-like values differ: ``path: a vs b`` for each differing leaf, keys in
+  sorted order (values shown as JSON, cut to 60 characters)."""
+  if isinstance(a, dict) and isinstance(b, dict):
+    out = []
+    for k in sorted(set(a) | set(b)):
+      out += differences(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))
+    return out
+  return [] if a == b else [f"{where}: {json.dumps(a)[:60]} vs {json.dumps(b)[:60]}"]
+
+
 def _command_line() -> str:
   """The command as typed (``python -m experiments.x ...``), without the interpreter's path."""
   argv = list(getattr(sys, "orig_argv", sys.argv))

@@ -15,6 +15,7 @@ from other batch shapes) on the chunk size or the number of devices.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from pathlib import Path
@@ -30,6 +31,7 @@ from dlom_jax.config import Config
 from dlom_jax.data.dataset import DatasetWriter, field_specs
 from dlom_jax.data.policy import RandomDestinationPolicy
 from dlom_jax.sim import DLOEnv
+from dlom_jax.utils import differences
 
 TRAJ_AXIS = "traj"
 
@@ -260,15 +262,10 @@ def open_dataset(cfg: Config, path: str | Path, *, collect_missing: bool = False
 
 def _first_difference(stored: dict, cfg: config_lib.Config) -> str:
   """The first field of sim, data or seed where a dataset's stored config and ``cfg``
-  differ, as ``field: stored vs ours`` (the split is left out, as the dataset id leaves it)."""
-  ours = config_lib.to_dict(cfg)
-  for section in ("seed", "sim", "data"):
-    a, b = stored.get(section), ours[section]
-    if not isinstance(b, dict):
-      if a != b:
-        return f"{section}: {a!r} vs {b!r}"
-      continue
-    for key in sorted(set(a or {}) | set(b)):
-      if key not in ("split", "split_seed") and (a or {}).get(key) != b.get(key):
-        return f"{section}.{key}: {(a or {}).get(key)!r} vs {b.get(key)!r}"
-  return "the schema version"
+  differ (the split is left out, as the dataset id leaves it)."""
+  def key(c: dict) -> dict:
+    data = {k: v for k, v in c.get("data", {}).items() if k not in ("split", "split_seed")}
+    return {"seed": c.get("seed"), "sim": c.get("sim"), "data": data}
+  ours = json.loads(config_lib.to_json(cfg))  # tuples -> lists, as stored
+  diffs = differences(key(stored), key(ours))
+  return diffs[0] if diffs else "the schema version"

@@ -33,7 +33,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 
 from dlom_jax.config import TrainConfig
-from dlom_jax.utils import atomic_write_text
+from dlom_jax.utils import atomic_write_text, differences
 
 LossFn = Callable[[Any, dict, jax.Array], jax.Array]
 CARD = "card.json"
@@ -86,15 +86,6 @@ def _managers(workdir: Path):
           ocp.CheckpointManager(root / "best", options=options))
 
 
-def _diff(a: Any, b: Any, where: str = "") -> list[str]:
-  if isinstance(a, dict) and isinstance(b, dict):
-    out = []
-    for k in sorted(set(a) | set(b)):
-      out += _diff(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))
-    return out
-  return [] if a == b else [f"{where}: {json.dumps(a)[:60]} vs {json.dumps(b)[:60]}"]
-
-
 def write_card(workdir: Path, card: dict) -> None:
   """Writes the model card, refusing to reuse a directory of a different model."""
   file = workdir / CARD
@@ -104,7 +95,7 @@ def write_card(workdir: Path, card: dict) -> None:
       old = json.loads(file.read_text())
     except json.JSONDecodeError as e:
       raise CheckpointError(f"{file}: corrupt model card ({e})") from None
-    diffs = _diff(old, card)
+    diffs = differences(old, card)
     if diffs:
       raise CheckpointError(
           f"{workdir} holds a checkpoint of a different model or config ({len(diffs)} "
