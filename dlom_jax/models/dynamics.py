@@ -212,6 +212,12 @@ class DynamicsModel:
     return base + self.stats.step_std * delta
 
   def init(self, key: jax.Array) -> Any:
+    """Fresh parameters."""
+    # One program: flax's eager init compiles each of its ops apart (8 s against 2.5 s for
+    # the quick preset's EA-PE-GAT on a CPU).
+    return jax.jit(self._init)(key)
+
+  def _init(self, key: jax.Array) -> Any:
     kp = jnp.zeros((self.history, self.n_keypoints, 2))
     inputs, _ = self._inputs(kp, jnp.zeros((self.history, 3)), jnp.zeros(3))
     return self.net.init(key, *inputs)

@@ -114,6 +114,11 @@ class RepresentationModel:
     return int(self.x_stats.mean.size)
 
   def init(self, key: jax.Array) -> Any:
+    """Fresh parameters."""
+    # One program, not one per op as flax's eager init (see DynamicsModel.init).
+    return jax.jit(self._init)(key)
+
+  def _init(self, key: jax.Array) -> Any:
     x = jnp.zeros((1, self.in_dim))
     if self.diffusion is None:
       return self.net.init(key, x)

@@ -189,7 +189,15 @@ def load_model(workdir: str | Path, from_card: Callable[[dict], Any],
   except (KeyError, TypeError, ValueError) as e:
     raise CheckpointError(f"{workdir}: its {CARD} does not describe a model this version "
                           f"builds ({type(e).__name__}: {e})") from None
-  return model, restore_best(workdir, model.init(jax.random.PRNGKey(0)))
+  # The structure alone: an eager init compiles each of its ops apart (~10 s for
+  # EA-PE-GAT on a CPU), and its values would be overwritten. The sharding is where an
+  # eager init would have put them: without one orbax restores onto the devices that
+  # saved the checkpoint, which a GPU-trained model's CPU user does not have.
+  where = jnp.zeros(()).sharding
+  abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                                   sharding=where),
+                                    jax.eval_shape(model.init, jax.random.PRNGKey(0)))
+  return model, restore_best(workdir, abstract)
 
 
 def _check_tree(restored: Any, expected: Any, where: Path) -> None:
