@@ -35,10 +35,10 @@ def main(argv=None) -> None:
   results_path = Path(args.results)
   if args.tasks is None:
     raise SystemExit("--tasks: name the task file the results ran")
-  from dlom_jax.control.benchmark import default_model_dirs, is_shape_control
+  from dlom_jax.control.benchmark import (SHAPE_CONTROL_KIND, default_model_dirs,
+                                          is_shape_control)
 
-  results = cli.read_results("--results", results_path, is_shape_control,
-                             "a shape_control.json: it holds no 'settings', 'suites' and 'table'")
+  results = cli.read_results("--results", results_path, is_shape_control, SHAPE_CONTROL_KIND)
   planners = diagnose.load_planners(cfg.sim, args.transformers or default_model_dirs(cfg.name)[0],
                                     args.static_transformers)
   out = diagnose.hybrid_failures(results, tasks_lib.load_suites(args.tasks, cfg), cfg.sim,

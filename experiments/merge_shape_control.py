@@ -17,7 +17,8 @@ import shutil
 from pathlib import Path
 
 from dlom_jax import cli
-from dlom_jax.control.benchmark import is_ppo_results, is_shape_control, merge_results
+from dlom_jax.control.benchmark import (PPO_RESULTS_KIND, SHAPE_CONTROL_KIND, is_ppo_results,
+                                        is_shape_control, merge_results)
 from dlom_jax.utils import write_json
 
 
@@ -30,10 +31,8 @@ def main(argv=None) -> None:
   parser.add_argument("--rl", default=None, help="a ppo.json whose RL row joins the table")
   args = parser.parse_args(argv)
   paths = [Path(p) for p in args.parts]
-  why = "a shape_control.json: it holds no 'settings', 'suites' and 'table'"
-  parts = [cli.read_results("part", p, is_shape_control, why) for p in paths]
-  rl = (cli.read_results("--rl", args.rl, is_ppo_results,
-                         "a ppo.json: it lacks 'training', 'suites' or a table with an 'rl' row")
+  parts = [cli.read_results("part", p, is_shape_control, SHAPE_CONTROL_KIND) for p in paths]
+  rl = (cli.read_results("--rl", args.rl, is_ppo_results, PPO_RESULTS_KIND)
         if args.rl else None)
   merged = merge_results(parts, rl)
   out = Path(args.workdir)

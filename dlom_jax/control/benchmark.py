@@ -257,6 +257,11 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   return h.hexdigest()
 
 
+# What the readers of results files say a file is not, beside the tests that decide it.
+SHAPE_CONTROL_KIND = "a shape_control.json: it holds no 'settings', 'suites' and 'table'"
+PPO_RESULTS_KIND = "a ppo.json: it lacks 'training', 'suites' or a table with an 'rl' row"
+
+
 def is_shape_control(results: object) -> bool:
   """Whether a loaded JSON is a benchmark's ``shape_control.json``."""
   return isinstance(results, dict) and {"settings", "suites", "table"} <= set(results)
