@@ -62,9 +62,15 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   # Run again, it has nothing left to do; asked for more, it goes on from its checkpoint
   # and trains only the steps still to do, counting them on from the first run's.
   assert ppo.train(test_cfg, tmp_path, rl_env)["curve"] == summary["curve"]
-  longer = dataclasses.replace(test_cfg.ppo, num_timesteps=2 * steps)
+  # ppo.num_evals=1: brax evaluates after training alone, not also before it.
+  longer = dataclasses.replace(test_cfg.ppo, num_timesteps=2 * steps, num_evals=1)
   more = dataclasses.replace(test_cfg, ppo=longer)
+  from brax.training import acting
+  evaluations, run_evaluation = [], acting.Evaluator.run_evaluation
+  monkeypatch.setattr(acting.Evaluator, "run_evaluation",
+                      lambda self, *a, **k: evaluations.append(1) or run_evaluation(self, *a, **k))
   resumed = ppo.train(more, tmp_path, rl_env)
+  assert len(evaluations) == 1
   assert resumed["restored_from"].endswith(first.name) and resumed["legs"] == 2
   assert resumed["curve"][:len(summary["curve"])] == summary["curve"]
   assert 2 * steps <= resumed["env_steps"] < 3 * steps
@@ -104,6 +110,14 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   out = jax.jit(lambda s, t: run_policy_episode(env, policy, s, t, n_steps=3))(
       state.pipeline_state, state.info["target"])
   assert out["rmse"].shape == (3,) and np.isfinite(np.asarray(out["rmse"])).all()
+
+
+def test_brax_num_evals_keeps_the_spacing_over_legs_and_honours_one():
+  from dlom_jax.rl.ppo import brax_num_evals
+  assert brax_num_evals(11, 100, 100) == 11  # ten iterations and the evaluation before
+  assert brax_num_evals(11, 50, 100) == 6  # half the steps left: half the iterations
+  assert brax_num_evals(11, 1, 100) == 2  # at least one iteration
+  assert brax_num_evals(1, 100, 100) == brax_num_evals(1, 10, 100) == 1
 
 
 def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset(tmp_path):

@@ -23,7 +23,9 @@ def _quick() -> Config:
   # one of 96 (1.34 s and 1.0 s), so two chunks of 96 took half as long again.
   # PPO trains for one iteration only (2,560 environment steps on 20-step episodes; each
   # batched step of the simulator costs about a second on 2 cores, 1.0 s for 96 rods):
-  # here it has only to show that the RL stage runs. The episodes last 40 steps, so the
+  # here it has only to show that the RL stage runs, and it evaluates only after that
+  # iteration (ppo.num_evals=1), which saves a compile of brax's evaluation (18 s on 2
+  # cores; see dlom_jax.rl.ppo.brax_num_evals). The episodes last 40 steps, so the
   # tasks are those whose gripper travel at u_max takes at most 30 of them
   # (tasks.max_travel_steps); a pool of 256 poses holds enough large ones among those.
   # The task pools' equilibria come from the static map's continuation
@@ -50,7 +52,7 @@ def _quick() -> Config:
           bench_calls=5, tasks=TasksConfig(pool=256, n_extended=10, max_travel_steps=30,
                                            source="exact")),
       ppo=PPOConfig(num_timesteps=2_560, num_envs=128, episode_length=20, unroll_length=5,
-                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=2,
+                    batch_size=64, num_minibatches=8, hidden=(64, 64, 64), num_evals=1,
                     num_eval_envs=4, task_pool=4),
       # The static map's continuation (seconds: 941 of 1024 valid in 3.9 s on 2 cores), not
       # MJX settling (7 minutes for 256 on 2 cores, most of the demo's equilibria stage).

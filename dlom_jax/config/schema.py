@@ -845,6 +845,7 @@ class PPOConfig:
   max_grad_norm: float = 1.0
   # The paper: actor and critic are each an MLP with three hidden layers of 512.
   hidden: tuple[int, ...] = (512, 512, 512)
+  # Evaluations, the one before training included; 1: only the one after training.
   num_evals: int = 10
   num_eval_envs: int = 256
   include_wrench: bool = True  # the observation's optional wrench

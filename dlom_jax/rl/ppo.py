@@ -103,8 +103,7 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
         log(f"PPO {row['env_steps']} env steps: eval reward "
             f"{row.get('eval/episode_reward', float('nan')):.3f}")
 
-    # The evaluations keep their spacing: a leg with half the steps to do gets half.
-    num_evals = max(2, 1 + round((pc.num_evals - 1) * remaining / pc.num_timesteps))
+    num_evals = brax_num_evals(pc.num_evals, remaining, pc.num_timesteps)
     with brax_compat():
       _, params, _ = ppo_train.train(
           environment=env, num_timesteps=remaining, episode_length=pc.episode_length,
@@ -121,6 +120,20 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   # Kept beside the checkpoints, so an evaluation-only run still reports the training.
   atomic_write_text(workdir / "summary.json", json.dumps(summary, indent=1) + "\n")
   return summary
+
+
+def brax_num_evals(num_evals: int, remaining: int, num_timesteps: int) -> int:
+  """brax's ``num_evals`` for a leg with ``remaining`` of ``num_timesteps`` steps to do.
+
+  brax trains ``max(num_evals - 1, 1)`` iterations, evaluating after each and, only when
+  ``num_evals`` > 1, once before training. The evaluations keep their spacing: a leg with
+  half the steps to do gets half. ``ppo.num_evals`` = 1 asks for one iteration and the
+  evaluation after it alone: brax's evaluation compiles twice when it runs both before
+  and after training (docs/control.md), and the quick preset saves that compile.
+  """
+  if num_evals == 1:
+    return 1
+  return max(2, 1 + round((num_evals - 1) * remaining / num_timesteps))
 
 
 def _summary(curve: list[dict], train_s: float | None, restore: Path | None, params) -> dict:
