@@ -107,11 +107,22 @@ def test_wrench_consistent_with_static_equilibrium(env, settled):
 def test_the_static_map_reproduces_a_settled_state(env, settled):
   from dlom_jax.sim import statics
   _, state = settled
+  fitted = statics.wrench_from_keypoints(env.cfg, state.keypoints)
+  np.testing.assert_allclose(np.asarray(fitted), np.asarray(state.wrench), atol=1e-5)
+  # The hinge angles are the elastica of the keypoints' own wrench, to float rounding.
+  n = env.cfg.n_capsules
+  headings = np.cumsum(np.asarray(state.data.qpos[:n]))
+  np.testing.assert_allclose(np.asarray(statics.static_chain(env.cfg, fitted).headings),
+                             headings, atol=1e-5)
+  # The sensor's wrench gives the shape to a fraction of a millimetre, not exactly: on the
+  # test preset's four 25 cm capsules the settled rod keeps a steady joint acceleration
+  # (qacc up to 4e-4 rad/s^2, unchanged by 30 solver iterations or 300 more settling
+  # steps) and the sensor reads 0.2% off the keypoints' own wrench: 0.37 mm at the tip and
+  # 1.1 mrad of heading. The 0.1 mm tolerance holds on the paper rod's 220 settled states
+  # (tests/test_statics.py).
   exact = statics.static_chain(env.cfg, state.wrench)
-  assert np.abs(np.asarray(exact.keypoints - state.keypoints)).max() < 1e-4
-  np.testing.assert_allclose(np.asarray(exact.ee_pose), np.asarray(state.ee_pose), atol=1e-4)
-  np.testing.assert_allclose(np.asarray(statics.wrench_from_keypoints(env.cfg, state.keypoints)),
-                             np.asarray(state.wrench), atol=1e-5)
+  assert np.abs(np.asarray(exact.keypoints - state.keypoints)).max() < 1e-3
+  np.testing.assert_allclose(np.asarray(exact.ee_pose), np.asarray(state.ee_pose), atol=3e-3)
 
 
 def test_equilibrium_is_reproducible_and_batched(env, settled):
