@@ -117,7 +117,7 @@ def test_the_static_map_reproduces_a_settled_state(env, settled):
   # The sensor's wrench gives the shape to a fraction of a millimetre, not exactly: on the
   # test preset's four 25 cm capsules the settled rod keeps a steady joint acceleration
   # (qacc up to 4e-4 rad/s^2, unchanged by 30 solver iterations or 300 more settling
-  # steps) and the sensor reads 0.2% off the keypoints' own wrench: 0.37 mm at the tip and
+  # steps) and the sensor reads 0.2-0.3% off the keypoints' own wrench: 0.37 mm at the tip and
   # 1.1 mrad of heading. The 0.1 mm tolerance holds on the paper rod's 220 settled states
   # (tests/test_statics.py).
   exact = statics.static_chain(env.cfg, state.wrench)
