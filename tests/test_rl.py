@@ -160,6 +160,16 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset(tmp_pa
   act = lambda dx: np.asarray(policy(jnp.asarray(obs + np.pad(dx, ((0, 0), (0, k2 + 3))))))
   assert (np.abs(act(on_clamp)) >= 0.999 * u_max).mean() > 0.9
   assert (np.abs(act(elsewhere) - u) / u_max).mean() < 0.1
+  # With the clamped end's known position in its place (ppo.known_clamped_keypoint), the
+  # same noise on every keypoint moves the commands no more than the noise elsewhere does.
+  from types import SimpleNamespace
+  from dlom_jax.control.strategies import policy_observation
+  noisy = (here + noise).reshape(n, -1, 2)
+  known = np.stack([policy_observation(SimpleNamespace(keypoints=noisy[i],
+                                                       wrench=suite.start_wrench[i]),
+                                       suite.target_keypoints[i], known_clamp=True)
+                    for i in range(n)])
+  assert (np.abs(np.asarray(policy(jnp.asarray(known))) - u) / u_max).mean() < 0.1
   with pytest.raises(ValueError, match=r"another kind: ppo.hidden \(actor\) \(512, 512, 512\)"):
     ppo.load_policy(root, get_preset("quick"))
   without = dataclasses.replace(paper, ppo=dataclasses.replace(

@@ -856,6 +856,12 @@ class PPOConfig:
   # because the committed policy was trained with it; a policy trained without it has not
   # been measured.
   observe_clamped_keypoint: bool = True
+  # True: the observation's keypoint 0 is the clamped end's known position (the target's
+  # keypoint 0, which every shape of the rod shares), not the measured one. Without noise
+  # the two are the same point, so a policy trained either way sees the same input; under
+  # keypoint noise the input its normaliser divides by 1e-6 m stays clean. An evaluation
+  # choice as much as a training one: the committed policy was trained with it False.
+  known_clamped_keypoint: bool = False
   # Training tasks come from the task suites' generator under another seed, so the
   # evaluation tasks stay held out.
   task_seed: int = 1_000
@@ -880,6 +886,10 @@ class PPOConfig:
            "must be positive")
     _check(len(self.hidden) >= 1 and all(w >= 1 for w in self.hidden), "ppo.hidden",
            self.hidden, "need at least one hidden layer, each width positive")
+    _check(self.observe_clamped_keypoint or not self.known_clamped_keypoint,
+           "ppo.known_clamped_keypoint", self.known_clamped_keypoint,
+           "needs ppo.observe_clamped_keypoint=true (it sets the keypoint that false leaves "
+           "out)")
 
 
 @dataclasses.dataclass(frozen=True)

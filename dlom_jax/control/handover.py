@@ -37,8 +37,8 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import episodes_fingerprint, load_study_inputs
 from dlom_jax.control.robustness import suite_outcomes
-from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
-                                         run_policy_steps, strategy_setting,
+from dlom_jax.control.strategies import (Models, Setting, episodes_program, policy_inputs,
+                                         run_episodes, run_policy_steps, strategy_setting,
                                          to_numpy)
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import State
@@ -113,7 +113,7 @@ def policy_program(env: DLOEnv, policy: Policy, cfg: config_lib.Config, n_steps:
   """The policy's ``n_steps`` control steps over a batch, jitted: (starts (B,), targets (B,
   K, 2)) -> (final states, per-step arrays), with ``ppo``'s observation."""
   return jax.jit(jax.vmap(lambda s, t: run_policy_steps(
-      env, policy, s, t, n_steps, cfg.ppo.include_wrench, cfg.ppo.observe_clamped_keypoint)))
+      env, policy, s, t, n_steps, **policy_inputs(cfg.ppo))))
 
 
 def handover_setting(cfg: config_lib.Config) -> Setting:

@@ -38,9 +38,9 @@ from dlom_jax.config.schema import ESTIMATES
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import ABSENT_DEFAULTS, episodes_fingerprint, load_study_inputs
 from dlom_jax.control.perturbations import middle_run_start, stack_perturbations
-from dlom_jax.control.strategies import (Models, episodes_program, run_episodes,
-                                         run_policy_episode, stack_settings, strategy_setting,
-                                         to_numpy)
+from dlom_jax.control.strategies import (Models, episodes_program, policy_inputs,
+                                         run_episodes, run_policy_episode, stack_settings,
+                                         strategy_setting, to_numpy)
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import provenance, save_figure, write_json
 
@@ -184,10 +184,9 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   if policy is not None:  # one vmapped program: every level, every task
     levels_only = stack_perturbations([lv.config(k, rc.seed) for lv in levels], k)
     episode = lambda lv, s, t, i: run_policy_episode(env, policy, s, t, cc.n_steps,
-                                                     cfg.ppo.include_wrench,
-                                                     cfg.ppo.observe_clamped_keypoint,
                                                      perturb=lv, task=i,
-                                                     learned_shape=models.learned_shape)
+                                                     learned_shape=models.learned_shape,
+                                                     **policy_inputs(cfg.ppo))
     t1 = time.perf_counter()
     rl = to_numpy(jax.jit(jax.vmap(lambda lv: jax.vmap(episode, (None, 0, 0, 0))(
         lv, joined.start_states(env), jnp.asarray(joined.target_keypoints),

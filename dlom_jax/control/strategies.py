@@ -640,25 +640,43 @@ def check_models(models: Models, n_keypoints: int) -> None:
 
 
 def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True,
-                       clamped_keypoint: bool = True) -> jax.Array:
+                       clamped_keypoint: bool = True, known_clamp: bool = False) -> jax.Array:
   """A goal-conditioned policy's input: [keypoints (2K), target (2K), wrench (3, optional)]
   of ``sim``, a simulator State or a closed-loop Observation (what the policy measured).
   ``clamped_keypoint`` false leaves out keypoint 0 of both shapes, the clamped end, which
-  never moves (2K - 2 each; ``ppo.observe_clamped_keypoint``)."""
+  never moves (2K - 2 each; ``ppo.observe_clamped_keypoint``). ``known_clamp`` puts the
+  target's keypoint 0 in place of the measured one: the clamped end is the same point in
+  every shape of the rod, so only the sensing noise on it changes
+  (``ppo.known_clamped_keypoint``)."""
+  keypoints = sim.keypoints
+  if known_clamp:
+    if not clamped_keypoint:
+      raise ValueError("known_clamp=True with clamped_keypoint=False: the known clamped "
+                       "keypoint replaces one that the observation leaves out")
+    keypoints = jnp.asarray(keypoints).at[..., 0, :].set(target[..., 0, :])
   first = 0 if clamped_keypoint else 1
-  parts = [sim.keypoints[first:].reshape(-1), target[first:].reshape(-1)]
+  parts = [keypoints[first:].reshape(-1), target[first:].reshape(-1)]
   return jnp.concatenate(parts + ([sim.wrench] if include_wrench else []))
+
+
+def policy_inputs(ppo: Any) -> dict:
+  """``ppo``'s (a :class:`~dlom_jax.config.PPOConfig`) choice of observation, as the keyword
+  arguments of :func:`policy_observation` and of the policy's episodes."""
+  return {"include_wrench": ppo.include_wrench, "clamped_keypoint": ppo.observe_clamped_keypoint,
+          "known_clamp": ppo.known_clamped_keypoint}
 
 
 def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], start: State,
                        target: jax.Array, n_steps: int, include_wrench: bool = True,
                        clamped_keypoint: bool = True,
                        perturb: Perturbation | None = None, task: jax.Array | int = 0,
-                       learned_shape: Callable[[jax.Array], jax.Array] | None = None) -> dict:
+                       learned_shape: Callable[[jax.Array], jax.Array] | None = None,
+                       known_clamp: bool = False) -> dict:
   """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
 
   ``policy(observation) -> u`` (3,) in m/s and rad/s, clipped to u_max by the simulator;
-  the observation is :func:`policy_observation`. ``perturb`` (one row of levels,
+  the observation is :func:`policy_observation` (``include_wrench``, ``clamped_keypoint``
+  and ``known_clamp`` are its options: :func:`policy_inputs`). ``perturb`` (one row of levels,
   :mod:`dlom_jax.control.perturbations`) perturbs it as it does the MPC's closed loop: the
   test rod, delayed commands, and the policy's keypoints and wrench measured through the
   noise, occlusion and the estimate of missing keypoints; ``task`` indexes the draws
@@ -666,7 +684,7 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
   ``f2pt`` estimate (:meth:`Models.learned_shape`). The outputs are the true rod's.
   """
   final, out = run_policy_steps(env, policy, start, target, n_steps, include_wrench,
-                                clamped_keypoint, perturb, task, learned_shape)
+                                clamped_keypoint, perturb, task, learned_shape, known_clamp)
   out["unstable"] = final.unstable
   return out
 
@@ -675,8 +693,8 @@ def run_policy_steps(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], star
                      target: jax.Array, n_steps: int, include_wrench: bool = True,
                      clamped_keypoint: bool = True, perturb: Perturbation | None = None,
                      task: jax.Array | int = 0,
-                     learned_shape: Callable[[jax.Array], jax.Array] | None = None
-                     ) -> tuple[State, dict]:
+                     learned_shape: Callable[[jax.Array], jax.Array] | None = None,
+                     known_clamp: bool = False) -> tuple[State, dict]:
   """:func:`run_policy_episode`'s ``n_steps`` control steps: (the simulator's state after
   the last, the per-step arrays without ``unstable``), so that another controller can go
   on from where the policy left the rod (:mod:`dlom_jax.control.handover`)."""
@@ -685,7 +703,7 @@ def run_policy_steps(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], star
 
   def step(carry, _):
     sim, obs, sensing = carry
-    u = policy(policy_observation(obs, target, include_wrench, clamped_keypoint))
+    u = policy(policy_observation(obs, target, include_wrench, clamped_keypoint, known_clamp))
     sim, _, obs, sensing = perturbed_step(plant, sim, u, sensing)
     out = {"rmse": shape_rmse(sim.keypoints, target), "keypoints": sim.keypoints,
            "actions": sim.applied_u, "wrench": sim.wrench}

@@ -37,7 +37,8 @@ class ShapeControlEnv(Env):
   """
 
   def __init__(self, sim: DLOEnv, pool: dict, *, include_wrench: bool = True,
-               clamped_keypoint: bool = True, success_tol: float = 0.01,
+               clamped_keypoint: bool = True, known_clamp: bool = False,
+               success_tol: float = 0.01,
                pairs: np.ndarray | None = None):
     ok = np.asarray(pool["ok"], bool)
     n = int(ok.sum())
@@ -56,11 +57,13 @@ class ShapeControlEnv(Env):
     self.pairs = jnp.asarray(pairs, jnp.int32)
     self.include_wrench = include_wrench
     self.clamped_keypoint = clamped_keypoint
+    self.known_clamp = known_clamp
     self.success_tol = success_tol
     self.u_max = jnp.asarray(sim.cfg.u_max, jnp.float32)
 
   def _obs(self, sim_state, target):
-    return policy_observation(sim_state, target, self.include_wrench, self.clamped_keypoint)
+    return policy_observation(sim_state, target, self.include_wrench, self.clamped_keypoint,
+                              self.known_clamp)
 
   def reset(self, rng: jax.Array) -> State:
     i, j = self.pairs[jax.random.randint(rng, (), 0, self.pairs.shape[0])]

@@ -23,7 +23,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import PAPER_TABLE, merge_rl_row
-from dlom_jax.control.strategies import run_policy_episode, to_numpy
+from dlom_jax.control.strategies import policy_inputs, run_policy_episode, to_numpy
 from dlom_jax.sim import DLOEnv
 from dlom_jax.utils import display_path, provenance, save_figure, write_json
 
@@ -35,8 +35,7 @@ def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -
   simulator, not one per suite size).
   """
   run = jax.jit(jax.vmap(lambda s, t: run_policy_episode(
-      sim, policy, s, t, cfg.control.n_steps, cfg.ppo.include_wrench,
-      cfg.ppo.observe_clamped_keypoint)))
+      sim, policy, s, t, cfg.control.n_steps, **policy_inputs(cfg.ppo))))
   joined = tasks_lib.join_suites(suites)
   every = to_numpy(run(joined.start_states(sim), jnp.asarray(joined.target_keypoints)))
   results = {}

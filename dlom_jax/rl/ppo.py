@@ -40,6 +40,7 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
                      f"control.tasks.max_travel_steps={cfg.control.tasks.max_travel_steps}")
   return ShapeControlEnv(sim, pool, include_wrench=cfg.ppo.include_wrench,
                          clamped_keypoint=cfg.ppo.observe_clamped_keypoint,
+                         known_clamp=cfg.ppo.known_clamped_keypoint,
                          success_tol=cfg.control.success_tol, pairs=np.argwhere(fits))
 
 
