@@ -823,7 +823,7 @@ def test_a_policy_with_the_known_clamped_keypoint_reads_it_clean_under_noise(
   """``ppo.known_clamped_keypoint``: the policy's keypoint 0 is the target's, the clamped
   end, which every shape of the rod shares (so nothing changes without noise); under
   keypoint noise a policy that steers by that keypoint alone then sees none of it and holds
-  still, where the measured one moves it."""
+  still, where the measured one would move it."""
   from dlom_jax.control import run_policy_episode
   from dlom_jax.control.strategies import policy_inputs, policy_observation
   _, starts, targets = tasks
@@ -835,18 +835,19 @@ def test_a_policy_with_the_known_clamped_keypoint_reads_it_clean_under_noise(
   k = test_cfg.sim.n_keypoints
   noise = pt.stack_perturbations([PerturbConfig(keypoint_sigma_mm=5.0)], k)
   lv = jax.tree_util.tree_map(lambda x: x[0], noise)
-  run = jax.jit(lambda s, t, known: run_policy_episode(
-      env, by_clamp, s, t, 3, perturb=lv, known_clamp=known), static_argnums=2)
   start = jax.tree_util.tree_map(lambda x: x[0], starts)
-  known, measured = run(start, targets[0], True), run(start, targets[0], False)
+  # One compile: the measured keypoint's contrast is the policy on a noisy observation.
+  known = jax.jit(lambda s, t: run_policy_episode(
+      env, by_clamp, s, t, 3, perturb=lv, known_clamp=True))(start, targets[0])
   np.testing.assert_allclose(known["actions"], 0.0, atol=1e-4)
-  assert np.abs(measured["actions"]).max() > 1e-3
 
-  obs = Observation(keypoints=start.keypoints + 0.01, ee_pose=start.ee_pose,
+  obs = Observation(keypoints=start.keypoints + 0.005, ee_pose=start.ee_pose,
                     wrench=start.wrench, applied_u=jnp.zeros(3))
+  assert (np.abs(by_clamp(policy_observation(obs, targets[0]))[:2]) > 0.1).all()  # it moves
   row = policy_observation(obs, targets[0], known_clamp=True)
+  np.testing.assert_array_equal(by_clamp(row), 0.0)
   np.testing.assert_array_equal(row[:2], targets[0, 0])
-  np.testing.assert_array_equal(row[2:2 * k], (start.keypoints + 0.01)[1:].reshape(-1))
+  np.testing.assert_array_equal(row[2:2 * k], (start.keypoints + 0.005)[1:].reshape(-1))
   with pytest.raises(ValueError, match="known_clamp=True with clamped_keypoint=False"):
     policy_observation(obs, targets[0], clamped_keypoint=False, known_clamp=True)
   ppo = dataclasses.replace(test_cfg.ppo, known_clamped_keypoint=True)
