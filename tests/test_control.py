@@ -724,6 +724,27 @@ def test_a_policy_hands_the_rod_over_to_the_mpc_in_motion(env, controllers, test
                  past_actions=np.asarray(first["actions"])[:, -(h - 1):])
 
 
+def test_a_resumed_handover_must_match_the_policy_and_what_it_reads(test_cfg, tmp_path):
+  """The handover's saved MPC part follows where the policy left the rod, so its
+  fingerprint names the policy's checkpoint, its steps and its observation."""
+  import dataclasses
+  from dlom_jax.control.handover import handover_fingerprint
+  ckpt = tmp_path / "000000000001"
+  ckpt.mkdir()
+  (ckpt / "params").write_bytes(b"one")
+  ppo = test_cfg.ppo
+  first = handover_fingerprint("base", 3, ckpt, ppo)
+  assert handover_fingerprint("base", 3, ckpt, ppo) == first
+  others = [handover_fingerprint("other", 3, ckpt, ppo),
+            handover_fingerprint("base", 4, ckpt, ppo),
+            handover_fingerprint("base", 3, ckpt,
+                                 dataclasses.replace(ppo, known_clamped_keypoint=True)),
+            handover_fingerprint("base", 3, ckpt, dataclasses.replace(ppo, include_wrench=False))]
+  (ckpt / "params").write_bytes(b"two")
+  others.append(handover_fingerprint("base", 3, ckpt, ppo))
+  assert len({first, *others}) == 6
+
+
 def test_the_report_shows_each_handover_run(test_cfg, tmp_path):
   from dlom_jax.report import report
   large = {"n": 8, "success_rate": 0.875, "held_success_rate": 0.75,

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import statistics
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -171,6 +172,17 @@ def checkpoint_digest(path: str | Path) -> str:
   return h.hexdigest()
 
 
+def handover_fingerprint(base: str, steps: int, checkpoint: str | Path, ppo_cfg: Any) -> str:
+  """What a resumed handover's saved MPC part must match: ``base`` (the MPC episodes'
+  :func:`~dlom_jax.control.benchmark.episodes_fingerprint`), the policy's ``steps``, its
+  checkpoint's files and what it reads (``ppo_cfg``'s observation, :func:`policy_inputs`),
+  which together decide where the policy leaves the rod."""
+  h = hashlib.sha256(f"{base}|handover|{steps}|".encode())
+  h.update(checkpoint_digest(checkpoint).encode())
+  h.update(json.dumps(policy_inputs(ppo_cfg), sort_keys=True).encode())
+  return h.hexdigest()
+
+
 def policy_alone(env: DLOEnv, run: HandoverRun, policy: Policy, starts: State,
                  targets: jax.Array, cfg: config_lib.Config) -> dict:
   """The policy over the whole episode, as numpy per-step arrays (:func:`handover_episodes`'
@@ -212,12 +224,11 @@ def handover_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str 
   joined = tasks_lib.join_suites(suites)
   starts, targets = joined.start_states(env), jnp.asarray(joined.target_keypoints)
   base = episodes_fingerprint([setting], joined, cfg, models)
-  h = hashlib.sha256(f"{base}|handover|{hc.steps}|".encode())
-  h.update(checkpoint_digest(ppo.latest_checkpoint(policy_dir)).encode())
+  fingerprint = handover_fingerprint(base, hc.steps, ppo.latest_checkpoint(policy_dir), cfg.ppo)
   label = f"rl>{hc.strategy}"
   outs, timing = {}, {}
   outs[label], timing[label] = handover_episodes(
-      run, starts, targets, resume=workdir / "handover.resume.npz", fingerprint=h.hexdigest(),
+      run, starts, targets, resume=workdir / "handover.resume.npz", fingerprint=fingerprint,
       log=log)
   if hc.baselines:
     t0 = time.perf_counter()
