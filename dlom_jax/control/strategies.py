@@ -653,7 +653,7 @@ def policy_observation(sim: Any, target: jax.Array, include_wrench: bool = True,
     if not clamped_keypoint:
       raise ValueError("known_clamp=True with clamped_keypoint=False: the known clamped "
                        "keypoint replaces one that the observation leaves out")
-    keypoints = jnp.asarray(keypoints).at[..., 0, :].set(target[..., 0, :])
+    keypoints = jnp.asarray(keypoints).at[0].set(target[0])
   first = 0 if clamped_keypoint else 1
   parts = [keypoints[first:].reshape(-1), target[first:].reshape(-1)]
   return jnp.concatenate(parts + ([sim.wrench] if include_wrench else []))

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import Config
+from dlom_jax.control.strategies import policy_inputs
 from dlom_jax.control.tasks import draw_equilibria, feasible
 from dlom_jax.rl import brax_compat
 from dlom_jax.rl.env import ShapeControlEnv, observation_size
@@ -38,9 +39,7 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
   if not fits.any():
     raise ValueError(f"no pair of the PPO task pool (ppo.task_pool={cfg.ppo.task_pool}) fits "
                      f"control.tasks.max_travel_steps={cfg.control.tasks.max_travel_steps}")
-  return ShapeControlEnv(sim, pool, include_wrench=cfg.ppo.include_wrench,
-                         clamped_keypoint=cfg.ppo.observe_clamped_keypoint,
-                         known_clamp=cfg.ppo.known_clamped_keypoint,
+  return ShapeControlEnv(sim, pool, **policy_inputs(cfg.ppo),
                          success_tol=cfg.control.success_tol, pairs=np.argwhere(fits))
 
 
