@@ -461,16 +461,19 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   from dlom_jax.control.benchmark import _setting_key, episodes_fingerprint
   from dlom_jax.control.sweep import grid
   earlier = types.SimpleNamespace(**{k: v for k, v in vars(settings[0]).items()
-                                     if k not in ("max_tension", "hold_tol")})
+                                     if k not in ("max_tension", "hold_tol", "fallback_horizon")})
   guarded = dataclasses.replace(settings[0], max_tension=1.0)
   holding = dataclasses.replace(settings[0], hold_tol=0.005)
+  falling = dataclasses.replace(settings[0], fallback_horizon=cc.p_mpc_horizon)
   suite = types.SimpleNamespace(**{f: np.zeros(2) for f in tasks_lib.ARRAYS})
   fingerprint = lambda s: episodes_fingerprint([s], suite, test_cfg, controllers)
   assert fingerprint(settings[0]) == fingerprint(earlier) != fingerprint(guarded)
   assert fingerprint(holding) not in (fingerprint(settings[0]), fingerprint(guarded))
+  assert fingerprint(falling) != fingerprint(settings[0])
   key = lambda s: _setting_key(s.label, vars(s))
   assert key(settings[0]) == key(earlier) != key(guarded)
   assert key(holding) not in (key(settings[0]), key(guarded))
+  assert key(falling) != key(settings[0])
   # The sweep's grid runs under the guard and the hold, and again under each swept guard.
   g = grid(dataclasses.replace(cc, max_tension=0.5, max_tension_sweep=(1.0,), hold_tol=0.004))
   assert [s.max_tension for s in g] == [0.5] * (len(g) // 2) + [1.0] * (len(g) // 2)
@@ -627,6 +630,41 @@ def test_one_program_serves_a_grid_of_solvers_and_budgets(env, controllers, test
   text = "\n".join(_solver_lines(part, ""))
   assert "Written from a stopped run's finished points" in text
   assert "| sgd:0.5 | 1 | not run: the run stopped before this point |" in text
+
+
+def test_a_path_the_exact_map_finds_infeasible_falls_back_to_position_only_mpc(
+    env, controllers, test_cfg):
+  """From the reset arc, a target bent the other way puts the linear force path's midpoint
+  near the straight rod, whose grasped end lies outside the workspace; a target bent the
+  same way does not. A setting with a fallback runs p_mpc's episode on the first and its
+  own force-space path on the second, in one program."""
+  from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
+  from dlom_jax.control.benchmark import path_fallbacks
+  cc = test_cfg.control
+  start = jax.jit(env.reset)()
+  targets = jnp.stack([jax.jit(lambda b=b: env.reset(bend=b))().keypoints for b in (1.2, -1.5)])
+  starts = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), start)
+  plain = strategy_setting("hybrid_exact", cc)
+  fallback = dataclasses.replace(plain, label="fallback", fallback_horizon=cc.p_mpc_horizon)
+  assert fallback.plan_buffer == cc.p_mpc_horizon > cc.steps_per_waypoint
+  settings = [fallback, plain, strategy_setting("p_mpc", cc)]
+  program = episodes_program(env, controllers, settings, n_steps=cc.n_steps)
+  out, _ = run_episodes(program, starts, targets, stack_settings(settings))
+  last = cc.n_waypoints - 1
+  np.testing.assert_array_equal(path_fallbacks(out["waypoint"][0], fallback), [False, True])
+  np.testing.assert_array_equal(out["waypoint"][0, 1], last)  # on the target throughout
+  np.testing.assert_array_equal(out["waypoints"][0, 1],
+                                np.broadcast_to(np.asarray(targets[1]),
+                                                out["waypoints"][0, 1].shape))
+  for k in ("actions", "rmse"):
+    np.testing.assert_allclose(out[k][0, 0], out[k][1, 0], atol=1e-6)  # its own path
+    np.testing.assert_allclose(out[k][0, 1], out[k][2, 1], atol=1e-6)  # p_mpc's episode
+  assert np.abs(out["actions"][1, 1] - out["actions"][2, 1]).max() > 1e-3  # the two differ
+  with pytest.raises(ValueError, match="fallback_horizon=0 where the program's setting "
+                                       "'fallback' has 6"):
+    program.hyper([plain, plain, settings[2]])
+  with pytest.raises(ValueError, match="fallback_horizon=-1 must be >= 0"):
+    dataclasses.replace(plain, fallback_horizon=-1)
 
 
 def test_a_program_refuses_settings_its_static_sizes_cannot_hold(env, controllers, test_cfg):

@@ -317,9 +317,11 @@ STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
 # position-only MPC over Hybrid's per-waypoint horizon (started again when it runs out);
 # hybrid_static, Hybrid with P2FT/F2PT trained on static equilibria; hybrid_exact, Hybrid
 # planning with the exact static map (an oracle), and hybrid_exact_linear, the same
-# without the planner's feasibility repair.
+# without the planner's feasibility repair; hybrid_static_fallback, hybrid_static that runs
+# position-only MPC over p_mpc_horizon instead of a force-space path on which the exact map
+# finds an infeasible wrench.
 STRATEGY_NAMES = STRATEGIES + ("p_mpc_short", "hybrid_static", "hybrid_exact",
-                               "hybrid_exact_linear")
+                               "hybrid_exact_linear", "hybrid_static_fallback")
 # dlom_jax.control.mpc.OPTIMIZERS (kept here so that the config imports no JAX code).
 OPTIMIZER_NAMES = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
                    "levenberg_marquardt", "mppi")

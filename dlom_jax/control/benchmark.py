@@ -30,7 +30,7 @@ from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.mpc import optimise_actions
 from dlom_jax.control.perturbations import stack_perturbations
-from dlom_jax.control.strategies import (OPTIONAL_FIELDS, Models, RepresentationPair, Setting,
+from dlom_jax.control.strategies import (OFF_AT_ZERO, Models, RepresentationPair, Setting,
                                          episodes_program, resume_devices, run_episodes,
                                          stack_settings, strategy_settings)
 from dlom_jax.control.strategies import check_models as check_model_keypoints
@@ -84,6 +84,10 @@ DEFINITIONS = {
                     "episode's last tenth; failed_*_median: medians over the failed episodes, "
                     "where a plan RMSE near the measured one means the plans themselves fall "
                     "short (dlom_jax.control.metrics.plan_rmse_mm)",
+    "path_fallback": "per task, for a setting with a fallback (hybrid_static_fallback): the "
+                     "exact map found an interior wrench of its force-space path infeasible, "
+                     "and the episode ran position-only MPC over fallback_horizon steps "
+                     "instead; path_fallbacks: how many tasks of the suite did",
     "mpc_step_ms": "median wall time of one jitted, vmapped MPC solve (grad_steps gradient "
                    "steps through a rollout of the horizon) for the given number of tasks "
                    "(key suffix _b<tasks>); _no_remat: without rematerialising the rollout "
@@ -200,7 +204,8 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
                    suite: tasks_lib.TaskSuite, cfg: config_lib.Config,
                    resume_stem: Path | None = None, one_program: bool = False
                    ) -> tuple[dict, dict]:
-  """:func:`run_settings` once per horizon (``steps_per_waypoint``), merged in the order of
+  """:func:`run_settings` once per plan buffer (``Setting.plan_buffer``, the longest
+  horizon), merged in the order of
   ``settings``; returns (out, timing). ``one_program``: once, over the longest horizon
   (``control.one_program``).
 
@@ -213,7 +218,7 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   """
   groups: dict[int, list[int]] = {}
   for i, setting in enumerate(settings):
-    groups.setdefault(setting.steps_per_waypoint, []).append(i)
+    groups.setdefault(setting.plan_buffer, []).append(i)
   if one_program:
     groups = {max(groups): list(range(len(settings)))}
   outs, run_order, timing = [], [], {"wall_s": 0.0, "episodes": 0, "programs": {}}
@@ -283,11 +288,18 @@ def merge_rl_row(table: dict, ppo_results: dict) -> dict:
   return table
 
 
+def path_fallbacks(waypoint: np.ndarray, setting: Setting) -> np.ndarray:
+  """(B,) whether each episode gave up its force-space path for position-only MPC, from its
+  per-step ``waypoint`` (B, T): such an episode is on the target from its first step
+  (:func:`dlom_jax.control.strategies.fall_back`), which a path of several waypoints is not."""
+  return (np.asarray(waypoint)[:, 0] == setting.n_waypoints - 1) & (setting.n_waypoints > 1)
+
+
 def _setting_fields(setting: dict) -> dict:
-  """A setting's fields as its fingerprint and merge key read them: its guard and its hold
-  only when on, so that resume files and results from before the fields still match their
-  twins."""
-  return {k: v for k, v in setting.items() if k not in OPTIONAL_FIELDS or v}
+  """A setting's fields as its fingerprint and merge key read them: its guard, its hold and
+  its fallback only when on, so that resume files and results from before the fields still
+  match their twins."""
+  return {k: v for k, v in setting.items() if k not in OFF_AT_ZERO or v}
 
 
 def _setting_key(label: str, setting: dict) -> str:
@@ -615,6 +627,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
     every = curve_every(cfg.control.n_steps)
     for s, label in enumerate(labels):
       ms = {k: v[s, sl] for k, v in m.items()}
+      fell = (path_fallbacks(out["waypoint"][s, sl], settings[s])
+              if settings[s].fallback_horizon else None)
       entry["strategies"][label] = metrics.summarise(ms, suite.large)
       # Per task, for every suite: later analyses need no rerun.
       entry["strategies"][label]["tasks"] = [
@@ -622,8 +636,11 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
            "travel_steps": int(travel[b]),
            **{k: (None if np.isnan(v[b]) else float(v[b])) if v.dtype.kind == "f"
               else v[b].item() for k, v in ms.items()},
-           "rmse_mm_curve": (1e3 * out["rmse"][s, sl][b, every - 1::every]).round(2).tolist()}
+           "rmse_mm_curve": (1e3 * out["rmse"][s, sl][b, every - 1::every]).round(2).tolist(),
+           **({"path_fallback": bool(fell[b])} if fell is not None else {})}
           for b in range(n)]
+      if fell is not None:
+        entry["strategies"][label]["path_fallbacks"] = int(fell.sum())
     results["suites"][name] = entry
   paper = results["suites"].get("paper", {}).get("strategies", {})
   for label in labels:
@@ -653,6 +670,6 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
                     workdir / f"shape_control_{label}.gif", start=paper_suite.start_keypoints[b],
                     waypoints=part["waypoints"][s, b], waypoint_index=part["waypoint"][s, b],
                     rmse=part["rmse"][s, b], title=f"{label}, task {b}")
-  for h in {s.steps_per_waypoint for s in settings}:  # everything is written: not needed
+  for h in {s.plan_buffer for s in settings}:  # everything is written: not needed
     resume_file(workdir / "episodes", h).unlink(missing_ok=True)
   return results

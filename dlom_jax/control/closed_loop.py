@@ -68,6 +68,10 @@ class Hyper:
   # is below this (0: off), so a shape already reached is kept rather than optimised
   # past; traced and left out of the program when a concrete 0, as the guard.
   hold_tol: jax.Array | float = 0.0
+  # () int32: the position-only horizon that replaces a force-space path on which the
+  # exact map finds an infeasible wrench (0: off); read when the waypoints are planned
+  # (strategies.episodes_program), not by the loop.
+  fallback_horizon: jax.Array | int = 0
 
 
 @struct.dataclass

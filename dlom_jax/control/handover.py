@@ -102,8 +102,7 @@ def handover_programs(env: DLOEnv, models: Models, setting: Setting, policy: Pol
     raise ValueError(f"setting {setting.label!r}: its {setting.n_waypoints} waypoint(s) of "
                      f"{setting.steps_per_waypoint} steps take {budget} control steps, more "
                      f"than the {cc.n_steps - steps} left after the policy's {steps}")
-  sizes = setting if alone is None or alone.steps_per_waypoint <= setting.steps_per_waypoint \
-      else alone
+  sizes = setting if alone is None or alone.plan_buffer <= setting.plan_buffer else alone
   program = episodes_program(env, models, [sizes], n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps, remat=cc.remat, unroll=cc.unroll)
   return HandoverRun(policy_program(env, policy, cfg, steps), program, setting, steps,
@@ -127,6 +126,9 @@ def handover_setting(cfg: config_lib.Config) -> Setting:
   if setting.n_waypoints == 1:
     setting = dataclasses.replace(
         setting, steps_per_waypoint=min(setting.steps_per_waypoint, cc.n_steps - hc.steps))
+  if setting.fallback_horizon:  # its position-only horizon, likewise
+    setting = dataclasses.replace(
+        setting, fallback_horizon=min(setting.fallback_horizon, cc.n_steps - hc.steps))
   return setting
 
 

@@ -22,6 +22,13 @@ its place (and its time) goes to the next feasible one, ultimately the target. D
 keeps every remaining waypoint on the same force-space path, and needs no search for a
 replacement that a learned map could not verify (:func:`waypoint_feasibility` says what
 each planner can check).
+
+``fallback`` (ours, off in the paper's planner) gives up a path instead of repairing it:
+when the exact map finds one of its interior wrenches infeasible (:func:`path_infeasible`),
+the path leaves the equilibria the gripper can hold, so no chain of held shapes leads
+along it. The rod must then pass through shapes that only motion reaches, which is what
+position-only MPC over a long horizon plans with the dynamics model; the episode runs that
+instead (:func:`dlom_jax.control.strategies.episodes_program`).
 """
 
 from __future__ import annotations
@@ -64,6 +71,16 @@ def force_waypoints(wrench: jax.Array, target_wrench: jax.Array, n: int | jax.Ar
   """
   size = n if max_waypoints is None else max_waypoints
   return wrench + _fractions(n, size, wrench.dtype) * (target_wrench - wrench)
+
+
+def path_infeasible(sim: SimConfig, wrench: jax.Array, target_wrench: jax.Array,
+                    n: int | jax.Array, max_waypoints: int | None = None) -> jax.Array:
+  """() bool: whether the exact map finds an interior wrench of the linear force path from
+  ``wrench`` (3,) to ``target_wrench`` (3,) in ``n`` waypoints infeasible
+  (:func:`dlom_jax.sim.statics.check_wrench`); the target itself is not checked."""
+  forces = force_waypoints(wrench, target_wrench, n, max_waypoints)
+  interior = jnp.arange(forces.shape[0]) < n - 1
+  return jnp.any(interior & ~statics.check_wrench(sim, forces).feasible)
 
 
 def waypoint_feasibility(sim: SimConfig, planner: str, wrenches: jax.Array,

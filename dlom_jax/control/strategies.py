@@ -13,6 +13,9 @@
   (:mod:`dlom_jax.sim.statics`) and the repair: an oracle that isolates the idea of
   force-space planning from the learned maps' error. ``hybrid_exact_linear`` is the same
   without the repair, the paper's plain linear interpolation.
+* ``hybrid_static_fallback`` (ours): ``hybrid_static`` that gives up a force-space path on
+  which the exact map finds an infeasible wrench and runs ``p_mpc`` instead, over
+  ``p_mpc_horizon`` (:func:`dlom_jax.control.planner.path_infeasible`, :func:`fall_back`).
 * ``p_mpc``: position-only MPC. The target is the only waypoint and the horizon is
   ``p_mpc_horizon`` (200 steps) from the start, shrinking. ``p_mpc_short``: the same over
   Hybrid's ``steps_per_waypoint``, started again when it runs out.
@@ -45,7 +48,8 @@ from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_in
                                           shape_rmse)
 from dlom_jax.control.mpc import solver_names
 from dlom_jax.control.perturbations import Perturbation, check_computed, stack_perturbations
-from dlom_jax.control.planner import PLANNERS, plan_waypoints, waypoint_feasibility
+from dlom_jax.control.planner import (PLANNERS, path_infeasible, plan_waypoints,
+                                      waypoint_feasibility)
 from dlom_jax.models.dynamics import DynamicsModel
 from dlom_jax.models.representation import RepresentationModel
 from dlom_jax.sim import DLOEnv, SimulationError, derived_data_mask
@@ -75,6 +79,9 @@ class Setting:
   repair: bool = False
   max_tension: float = 0.0  # the closed loop's tension guard (N; 0: off)
   hold_tol: float = 0.0  # m: hold still on the target below this shape error (0: off)
+  # Control steps of the position-only horizon that replaces a force-space path holding a
+  # wrench the exact map finds infeasible (0: off; planner.path_infeasible).
+  fallback_horizon: int = 0
 
   def __post_init__(self):
     for name in ("grad_steps", "n_waypoints", "steps_per_waypoint"):
@@ -91,19 +98,34 @@ class Setting:
     if self.planner not in PLANNERS:
       raise ValueError(f"setting {self.label!r}: planner {self.planner!r}, choose one of "
                        f"{PLANNERS}")
+    if self.fallback_horizon < 0:
+      raise ValueError(f"setting {self.label!r}: fallback_horizon={self.fallback_horizon} must "
+                       "be >= 0 (0: no fallback)")
+
+  @property
+  def plan_buffer(self) -> int:
+    """The longest MPC horizon the setting plans over: the length of its plan buffer."""
+    return max(self.steps_per_waypoint, self.fallback_horizon)
 
 
 # The closed loop's options that are off at 0 (Setting and Hyper fields of that name):
 # field -> (a setting that has it on is ..., what the loop then has).
 OPTIONAL_FIELDS = {"max_tension": ("guarded", "tension guard"),
                    "hold_tol": ("holding", "hold on the target")}
+# Setting fields that are off at 0 and that fingerprints and merge keys leave out when off,
+# so that resume files and results from before them still match their twins.
+OFF_AT_ZERO = tuple(OPTIONAL_FIELDS) + ("fallback_horizon",)
 
 
 # name -> (waypoints from the config?, planner, repair, anchor); the position-only ones
 # have a single waypoint.
 _HYBRIDS = {"hybrid": ("moving", False, 0.0), "hybrid_anchored": ("moving", False, 1.0),
             "hybrid_static": ("static", True, 0.0), "hybrid_exact": ("exact", True, 0.0),
-            "hybrid_exact_linear": ("exact", False, 0.0)}
+            "hybrid_exact_linear": ("exact", False, 0.0),
+            "hybrid_static_fallback": ("static", True, 0.0)}
+# The hybrids that give up a path the exact map finds infeasible for position-only MPC
+# over control.p_mpc_horizon (planner.path_infeasible).
+_FALLBACKS = ("hybrid_static_fallback",)
 
 
 def parse_solver(text: str) -> tuple[str, float]:
@@ -128,7 +150,8 @@ def strategy_setting(name: str, cc: ControlConfig, solver: str | None = None) ->
     planner, repair, anchor = _HYBRIDS[name]
     return Setting(name, lr, cc.grad_steps, cc.n_waypoints, cc.steps_per_waypoint,
                    cc.switch_tol, opt, anchor=anchor, planner=planner, repair=repair,
-                   max_tension=cc.max_tension, hold_tol=cc.hold_tol)
+                   max_tension=cc.max_tension, hold_tol=cc.hold_tol,
+                   fallback_horizon=cc.p_mpc_horizon if name in _FALLBACKS else 0)
   if name == "p_mpc":
     return Setting(name, lr, cc.grad_steps, 1, cc.p_mpc_horizon, 0.0, opt,
                    max_tension=cc.max_tension, hold_tol=cc.hold_tol)
@@ -200,7 +223,20 @@ def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None =
       anchor=jnp.asarray([s.anchor for s in settings], jnp.float32),
       optimizer=jnp.asarray(shape(index), jnp.int32),
       max_tension=jnp.asarray([s.max_tension for s in settings], jnp.float32),
-      hold_tol=jnp.asarray([s.hold_tol for s in settings], jnp.float32))
+      hold_tol=jnp.asarray([s.hold_tol for s in settings], jnp.float32),
+      fallback_horizon=jnp.asarray([s.fallback_horizon for s in settings], jnp.int32))
+
+
+def fall_back(carry: LoopCarry, gave_up: jax.Array, hyper: Hyper) -> LoopCarry:
+  """``carry`` (S, B) with the episodes ``gave_up`` (S, B) on their target from the start,
+  under one first horizon of ``hyper.fallback_horizon`` (S,) control steps: position-only
+  MPC, as ``p_mpc`` over that horizon (the loop's horizon is ``steps_per_waypoint`` less
+  the steps spent on the waypoint, so the count starts that much below 0)."""
+  column = lambda x: jnp.broadcast_to(jnp.asarray(x), gave_up.shape[:1])[:, None]
+  last = column(hyper.n_waypoints) - 1
+  head = column(hyper.steps_per_waypoint) - column(hyper.fallback_horizon)
+  return carry.replace(waypoint=jnp.where(gave_up, last, carry.waypoint).astype(jnp.int32),
+                       on_waypoint=jnp.where(gave_up, head, carry.on_waypoint).astype(jnp.int32))
 
 
 def hyper_row(hyper: Hyper, i: int) -> Hyper:
@@ -300,8 +336,13 @@ class EpisodesProgram:
       if (s.planner, s.repair) != (mine.planner, mine.repair):
         raise ValueError(f"setting {s.label!r}: planner {s.planner!r} (repair={s.repair}) where "
                          f"the program plans with {mine.planner!r} (repair={mine.repair})")
+      if (s.fallback_horizon > 0) != (mine.fallback_horizon > 0):
+        raise ValueError(f"setting {s.label!r}: fallback_horizon={s.fallback_horizon} where the "
+                         f"program's setting {mine.label!r} has {mine.fallback_horizon}: a "
+                         "fallback is on or off when the program is built")
       for name, have, most in (("grad_steps", s.grad_steps, self.max_grad_steps),
                                ("steps_per_waypoint", s.steps_per_waypoint, self.max_horizon),
+                               ("fallback_horizon", s.fallback_horizon, self.max_horizon),
                                ("n_waypoints", s.n_waypoints, self.max_waypoints)):
         if have > most:
           raise ValueError(f"setting {s.label!r}: {name}={have} exceeds the program's {most}")
@@ -324,7 +365,7 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
   settings = tuple(settings)
-  max_horizon = max(s.steps_per_waypoint for s in settings)
+  max_horizon = max(s.plan_buffer for s in settings)
   max_steps = max([s.grad_steps for s in settings] + [max_grad_steps or 0])
   max_way = max(s.n_waypoints for s in settings)
   optimizers = tuple(dict.fromkeys(optimizer_names(list(settings)) + tuple(optimizers or ())))
@@ -333,14 +374,21 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   model = dataclasses.replace(models.dynamics.for_plant(env.workspace), unroll=unroll)
 
   @functools.lru_cache(maxsize=None)
-  def planning(planner: str, repair: bool):
+  def planning(planner: str, repair: bool, fallback: bool):
     maps = models.planner(planner, env)
     feasible = (functools.partial(waypoint_feasibility, env.cfg, planner) if repair else None)
 
     def plan(start: State, target: jax.Array, hyper: Hyper):
-      return plan_waypoints(maps.p2ft, maps.p2ft_params, maps.f2pt, maps.f2pt_params, target,
+      ways = plan_waypoints(maps.p2ft, maps.p2ft_params, maps.f2pt, maps.f2pt_params, target,
                             start.wrench, hyper.n_waypoints, max_way, start=start.keypoints,
                             anchor=hyper.anchor, feasible=feasible)
+      if not fallback:
+        return ways, jnp.zeros((), bool)
+      target_wrench = maps.p2ft.predict(maps.p2ft_params, target.reshape(-1))
+      give_up = path_infeasible(env.cfg, start.wrench, target_wrench, hyper.n_waypoints,
+                                max_way)
+      # Given up, the path is the target alone (what the episode's figures then show).
+      return jnp.where(give_up, jnp.broadcast_to(target, ways.shape), ways), give_up
     return jax.jit(jax.vmap(plan, in_axes=(0, 0, None)))
 
   n_settings = len(settings)
@@ -395,8 +443,10 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
       # The planner starts from the wrench and shape the controller measured.
       seen = [starts.replace(keypoints=carry.obs.keypoints[i], wrench=carry.obs.wrench[i])
               for i in range(n_settings)]
-    ways = [planning(s.planner, s.repair)(seen[i], targets, hyper_row(hyper, i))
-            for i, s in enumerate(settings)]
+    ways, gave_up = zip(*[planning(s.planner, s.repair, s.fallback_horizon > 0)(
+        seen[i], targets, hyper_row(hyper, i)) for i, s in enumerate(settings)])
+    if any(s.fallback_horizon > 0 for s in settings):
+      carry = fall_back(carry, jnp.stack(gave_up), hyper)
     return carry, jnp.stack(ways)
 
   def segment(carry, way: jax.Array, hyper: Hyper):
