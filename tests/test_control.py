@@ -636,19 +636,28 @@ def test_a_path_the_exact_map_finds_infeasible_falls_back_to_position_only_mpc(
     env, controllers, test_cfg):
   """From the reset arc, a target bent the other way puts the linear force path's midpoint
   near the straight rod, whose grasped end lies outside the workspace; a target bent the
-  same way does not. A setting with a fallback runs p_mpc's episode on the first and its
-  own force-space path on the second, in one program."""
+  same way does not. ``hybrid_static_fallback`` runs p_mpc's episode on the first, its
+  long horizon renewed when it runs out, and ``hybrid_static``'s on the second, in one
+  program. The static pair here is the exact map (the test has no trained one)."""
   from dlom_jax.control import episodes_program, run_episodes, stack_settings, strategy_setting
   from dlom_jax.control.benchmark import path_fallbacks
-  cc = test_cfg.control
+  from dlom_jax.control.strategies import RepresentationPair
+  from dlom_jax.sim.statics import ExactRepresentation
+  # Two of p_mpc's horizons per episode, so that the second one starts inside it.
+  cc = dataclasses.replace(test_cfg.control, n_steps=2 * test_cfg.control.p_mpc_horizon)
+  models = dataclasses.replace(controllers, static=RepresentationPair(
+      ExactRepresentation("exact_p2ft", env.cfg), None,
+      ExactRepresentation("exact_f2pt", env.cfg), None))
   start = jax.jit(env.reset)()
   targets = jnp.stack([jax.jit(lambda b=b: env.reset(bend=b))().keypoints for b in (1.2, -1.5)])
   starts = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), start)
-  plain = strategy_setting("hybrid_exact", cc)
-  fallback = dataclasses.replace(plain, label="fallback", fallback_horizon=cc.p_mpc_horizon)
-  assert fallback.plan_buffer == cc.p_mpc_horizon > cc.steps_per_waypoint
+  fallback = strategy_setting("hybrid_static_fallback", cc)
+  plain = strategy_setting("hybrid_static", cc)
+  assert fallback.plan_buffer == fallback.fallback_horizon == cc.p_mpc_horizon
+  assert cc.p_mpc_horizon > cc.steps_per_waypoint
+  assert dataclasses.replace(fallback, label=plain.label, fallback_horizon=0) == plain
   settings = [fallback, plain, strategy_setting("p_mpc", cc)]
-  program = episodes_program(env, controllers, settings, n_steps=cc.n_steps)
+  program = episodes_program(env, models, settings, n_steps=cc.n_steps)
   out, _ = run_episodes(program, starts, targets, stack_settings(settings))
   last = cc.n_waypoints - 1
   np.testing.assert_array_equal(path_fallbacks(out["waypoint"][0], fallback), [False, True])
@@ -661,7 +670,7 @@ def test_a_path_the_exact_map_finds_infeasible_falls_back_to_position_only_mpc(
     np.testing.assert_allclose(out[k][0, 1], out[k][2, 1], atol=1e-6)  # p_mpc's episode
   assert np.abs(out["actions"][1, 1] - out["actions"][2, 1]).max() > 1e-3  # the two differ
   with pytest.raises(ValueError, match="fallback_horizon=0 where the program's setting "
-                                       "'fallback' has 6"):
+                                       "'hybrid_static_fallback' has 6"):
     program.hyper([plain, plain, settings[2]])
   with pytest.raises(ValueError, match="fallback_horizon=-1 must be >= 0"):
     dataclasses.replace(plain, fallback_horizon=-1)

@@ -454,7 +454,8 @@ def load_study_inputs(cfg: config_lib.Config, tasks_path: str | Path, suite_name
 def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSuite,
                 setting: Setting, batch: int, remat: bool = True, unroll: int = 1) -> float:
   """Median ms of one MPC solve (the controller's work per control step) for ``batch`` tasks,
-  with ``setting``'s optimizer, learning rate, gradient steps and horizon.
+  with ``setting``'s optimizer, learning rate, gradient steps and horizon, in its plan
+  buffer (``Setting.plan_buffer``: a fallback's horizon lengthens it).
 
   ``remat=False`` keeps the rollout's activations for the backward pass instead of
   recomputing them (affordable for a few tasks; see ``DynamicsModel.rollout``);
@@ -473,7 +474,7 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
                             setting.optimizer, remat=remat)[0]
 
   fn = jax.jit(jax.vmap(solve))
-  actions = jnp.zeros((batch, horizon, 3))
+  actions = jnp.zeros((batch, setting.plan_buffer, 3))
   return statistics.median(call_times_ms(fn, history, past, pose, targets, actions,
                                          calls=cc.bench_calls, budget_s=30.0, min_calls=3))
 

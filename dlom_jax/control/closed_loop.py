@@ -193,6 +193,10 @@ class LoopCarry:
   solver: tuple  # the solvers' state (mpc.init_solver_state), one entry per optimizer
   # The perturbations' levels, key, held keypoints and pending commands; None: unperturbed.
   perturb: PerturbState | None = None
+  # () int32: the ``on_waypoint`` a new horizon on the target starts from (None: 0). Below
+  # 0 it lengthens that horizon: a path given up for position-only MPC
+  # (strategies.fall_back) renews its long horizon as ``p_mpc`` does.
+  restart: jax.Array | None = None
 
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
@@ -349,12 +353,14 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
     switch = ((shape_rmse(measured.keypoints, goal) < hyper.switch_tol) | timed_out) & (
         c.waypoint < last)
     renew = timed_out & (c.waypoint >= last)  # the target's horizon ran out: start another
+    restart = 0 if c.restart is None else c.restart
     # A new waypoint starts from a fresh sequence; otherwise warm-start the rest.
     solver = next_solver_state(optimizer, solver, actions, switch)
     actions = jnp.where(switch, jnp.zeros_like(actions), warm_start(actions))
     nxt = LoopCarry(state, measured, history, past, actions,
                     jnp.where(switch, c.waypoint + 1, c.waypoint),
-                    jnp.where(switch | renew, 0, c.on_waypoint + 1), solver, p)
+                    jnp.where(switch, 0, jnp.where(renew, restart, c.on_waypoint + 1)),
+                    solver, p, c.restart)
     out = {"rmse": shape_rmse(obs.keypoints, target), "keypoints": obs.keypoints,
            "actions": obs.applied_u, "waypoint": c.waypoint, "predicted": predicted,
            "wrench": obs.wrench}  # the plant's true wrench (a ModelPlant's: zeros)

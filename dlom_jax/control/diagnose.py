@@ -48,6 +48,9 @@ DEFINITIONS = {
                              "the models extrapolate there unchecked",
     "reference_success": "whether the position-only reference setting (same solver) "
                          "succeeded on the task",
+    "path_fallback": "for a setting with a fallback: the task gave its force-space path up "
+                     "and ran position-only MPC (shape_control.json's path_fallback), so its "
+                     "waypoints played no part; fell_back: how many failed tasks did",
 }
 PLAN_SHARE = 0.5
 
@@ -139,7 +142,9 @@ def hybrid_failures(results: dict, suites: dict[str, tasks_lib.TaskSuite],
                        "infeasible_waypoints": int(way["infeasible"][b]),
                        "outside_trained_range": bool(way["outside_range"][b]),
                        "reference_success": (None if ref_tasks is None
-                                             else bool(ref_tasks[b]["success"]))})
+                                             else bool(ref_tasks[b]["success"])),
+                       **({"path_fallback": task["path_fallback"]}
+                          if "path_fallback" in task else {})})
       large = suite.large
       rows[label] = {
           "planner": s["planner"], "reference": ref, "large_tasks": int(large.sum()),
@@ -154,6 +159,8 @@ def hybrid_failures(results: dict, suites: dict[str, tasks_lib.TaskSuite],
                                                                 for f in failed]))
                                               if failed else None),
           "waypoint_error_mm_median_large": float(np.median(way["error_mm"][large])),
+          **({"fell_back": sum(f["path_fallback"] for f in failed)}
+             if s.get("fallback_horizon") else {}),
           "tasks": failed}
     out["suites"][name] = rows
   return out

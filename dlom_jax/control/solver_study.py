@@ -275,7 +275,7 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
   base = point_settings(cc, points[0])
   joined = tasks_lib.join_suites(suites)
   n_episodes = len(base) * len(joined)
-  horizon = max(s.steps_per_waypoint for s in base)
+  horizon = max(s.plan_buffer for s in base)
 
   if finished_only:
     path = workdir / "latency.json"

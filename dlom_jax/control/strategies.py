@@ -229,14 +229,16 @@ def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None =
 
 def fall_back(carry: LoopCarry, gave_up: jax.Array, hyper: Hyper) -> LoopCarry:
   """``carry`` (S, B) with the episodes ``gave_up`` (S, B) on their target from the start,
-  under one first horizon of ``hyper.fallback_horizon`` (S,) control steps: position-only
-  MPC, as ``p_mpc`` over that horizon (the loop's horizon is ``steps_per_waypoint`` less
-  the steps spent on the waypoint, so the count starts that much below 0)."""
+  under horizons of ``hyper.fallback_horizon`` (S,) control steps: position-only MPC, as
+  ``p_mpc`` over that horizon. The loop's horizon is ``steps_per_waypoint`` less the steps
+  spent on the waypoint, so the count starts, and restarts, that much below 0."""
   column = lambda x: jnp.broadcast_to(jnp.asarray(x), gave_up.shape[:1])[:, None]
   last = column(hyper.n_waypoints) - 1
-  head = column(hyper.steps_per_waypoint) - column(hyper.fallback_horizon)
+  head = jnp.where(gave_up, column(hyper.steps_per_waypoint) - column(hyper.fallback_horizon),
+                   0).astype(jnp.int32)
   return carry.replace(waypoint=jnp.where(gave_up, last, carry.waypoint).astype(jnp.int32),
-                       on_waypoint=jnp.where(gave_up, head, carry.on_waypoint).astype(jnp.int32))
+                       on_waypoint=jnp.where(gave_up, head, carry.on_waypoint).astype(jnp.int32),
+                       restart=head)
 
 
 def hyper_row(hyper: Hyper, i: int) -> Hyper:
