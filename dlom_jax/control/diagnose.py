@@ -48,6 +48,9 @@ DEFINITIONS = {
                              "the models extrapolate there unchecked",
     "reference_success": "whether the position-only reference setting (same solver) "
                          "succeeded on the task",
+    "infeasible_path_tasks": "the suite's tasks (large and small) whose force path holds an "
+                             "interior wrench the exact map finds infeasible: those that a "
+                             "setting with a fallback gives up (planner.path_infeasible)",
     "path_fallback": "for a setting with a fallback: the task gave its force-space path up "
                      "and ran position-only MPC (shape_control.json's path_fallback), so its "
                      "waypoints played no part; fell_back: how many failed tasks did",
@@ -159,6 +162,8 @@ def hybrid_failures(results: dict, suites: dict[str, tasks_lib.TaskSuite],
                                                                 for f in failed]))
                                               if failed else None),
           "waypoint_error_mm_median_large": float(np.median(way["error_mm"][large])),
+          # Every task's, failed or not: those a fallback setting gives up.
+          "infeasible_path_tasks": np.flatnonzero(way["infeasible"] > 0).tolist(),
           **({"fell_back": sum(f["path_fallback"] for f in failed)}
              if s.get("fallback_horizon") else {}),
           "tasks": failed}
