@@ -77,11 +77,13 @@ def test_failures_are_told_apart_by_the_plans_own_prediction_and_the_reference()
   assert [t["reference_success"] for t in row["tasks"]] == [True, False]
   assert (row["failed_large"], row["cause_plan"], row["cause_model"], row["reference_solved"],
           row["with_infeasible_waypoint"]) == (2, 1, 1, 1, 1)
-  # A success is no failure.
-  hybrid[0] = {**hybrid[0], "success": True}
+  assert row["infeasible_path_tasks"] == [1]  # task 1's path has 2 infeasible waypoints
+  # A success is no failure, but its path is still listed.
+  hybrid[1] = {**hybrid[1], "success": True}
   row = hybrid_failures(_results(hybrid, reference), {"paper": _suite()}, SIM,
                         load_planners(SIM))["suites"]["paper"]["hybrid_exact@adam:0.01"]
-  assert [t["task"] for t in row["tasks"]] == [1]
+  assert [t["task"] for t in row["tasks"]] == [0]
+  assert row["infeasible_path_tasks"] == [1] and "fell_back" not in row
 
 
 def test_bad_input_is_named():
