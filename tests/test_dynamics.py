@@ -219,17 +219,21 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   assert (tmp_path / "dynamics_rmse.png").exists() and (tmp_path / "dynamics_time.png").exists()
 
 
+def _untrained_model(cfg):
+  """(the plant's workspace, a fresh EA-PE-GAT, its parameters) for the test preset."""
+  from dlom_jax.sim.env import Workspace
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  model = dynamics.build("ea_pe_gat", cfg.dynamics, stats, cfg.sim.n_keypoints,
+                         cfg.sim.control_dt)
+  return Workspace.of(cfg.sim), model, model.init(jax.random.PRNGKey(0))
+
+
 def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg):
   """With the plant's workspace the model's predicted poses follow the simulator's command
   projection (the MPC plans with what the robot executes); without it they leave the disc."""
   from dlom_jax.sim.env import Workspace, project_command
-  sim = test_cfg.sim
-  ws = Workspace.of(sim)
-  k = sim.n_keypoints
-  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
-  model = dynamics.build("ea_pe_gat", test_cfg.dynamics, stats, k, sim.control_dt)
-  params = model.init(jax.random.PRNGKey(0))
-  h = model.history
+  ws, model, params = _untrained_model(test_cfg)
+  k, h = test_cfg.sim.n_keypoints, model.history
   pose = jnp.array([ws.radius * 0.999, 0.0, 0.0])
   history = jnp.repeat(jnp.stack([jnp.linspace(0, ws.radius, k), jnp.zeros(k)], -1)[None], h, 0)
   actions = jnp.tile(jnp.array([0.05, 0.05, 0.0]), (6, 1))  # outward and along the rim
@@ -248,6 +252,45 @@ def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg
   assert float(jnp.linalg.norm(free[2][:2])) > ws.radius + 0.01  # recorded-action mode
   with pytest.raises(ValueError, match="control step"):
     model.for_plant(Workspace(ws.u_max, 2 * ws.control_dt, ws.radius, ws.max_angle))
+
+
+def test_the_straight_through_projection_predicts_the_same_and_passes_a_gradient_at_the_bound(
+    test_cfg):
+  """control.projection_gradient="straight_through" changes the derivative, not the
+  prediction: where theta sits at its clip the exact derivative of the predicted pose in
+  the turn command is zero (the stall it exists to remove), the straight-through one dt."""
+  from dlom_jax.config import ConfigError, apply_overrides
+  from dlom_jax.config.schema import PROJECTION_GRADIENTS
+  assert PROJECTION_GRADIENTS == dynamics.PROJECTION_GRADIENTS
+  sim = test_cfg.sim
+  ws, model, params = _untrained_model(test_cfg)
+  k, h = sim.n_keypoints, model.history
+  history = jnp.repeat(jnp.stack([jnp.linspace(0, 0.5, k), jnp.zeros(k)], -1)[None], h, 0)
+  # theta at its bound, turned further; x at the rim, pushed outward.
+  pose = jnp.array([ws.radius, 0.0, ws.max_angle])
+  u = jnp.array([0.03, 0.01, 0.2])
+  exact, through = (model.for_plant(ws, g) for g in ("exact", "straight_through"))
+
+  def predicted(m, u):
+    state, kp = m.advance(params, (history, jnp.zeros((h - 1, 3)), pose), u)
+    return state, kp
+
+  (s_e, kp_e), (s_t, kp_t) = predicted(exact, u), predicted(through, u)
+  for a, b in zip(jax.tree_util.tree_leaves((s_e, kp_e)), jax.tree_util.tree_leaves((s_t, kp_t))):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert float(s_e[2][2]) == pytest.approx(ws.max_angle)  # the clip held
+  jac_e, jac_t = (np.asarray(jax.jacobian(lambda u: predicted(m, u)[0][2])(u))
+                  for m in (exact, through))
+  assert jac_e[2, 2] == 0.0
+  assert jac_t[2, 2] == pytest.approx(sim.control_dt)
+  np.testing.assert_allclose(jac_t, np.eye(3) * sim.control_dt, atol=1e-7)
+  # The gradient reaches the keypoints too: the applied u is what the model sees.
+  g_t = jax.grad(lambda u: jnp.sum(predicted(through, u)[1]))(u)
+  assert np.all(np.isfinite(np.asarray(g_t)))
+  with pytest.raises(ValueError, match="projection_gradient='straight'"):
+    model.for_plant(ws, "straight")
+  with pytest.raises(ConfigError, match="control.projection_gradient"):
+    apply_overrides(test_cfg, ["--control.projection_gradient=straight"]).validate()
 
 
 def test_rigid_neighbours_out_of_range_are_refused(test_cfg):

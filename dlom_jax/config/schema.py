@@ -323,6 +323,8 @@ STRATEGIES = ("hybrid", "p_mpc", "hybrid_anchored")
 STRATEGY_NAMES = STRATEGIES + ("p_mpc_short", "hybrid_static", "hybrid_exact",
                                "hybrid_exact_linear", "hybrid_static_fallback")
 # dlom_jax.control.mpc.OPTIMIZERS (kept here so that the config imports no JAX code).
+# dlom_jax.models.dynamics.PROJECTION_GRADIENTS, likewise.
+PROJECTION_GRADIENTS = ("exact", "straight_through")
 OPTIMIZER_NAMES = ("sgd", "adam", "momentum", "adam_carried", "momentum_carried",
                    "levenberg_marquardt", "mppi")
 
@@ -669,6 +671,12 @@ class ControlConfig:
   # lax.scan that many steps (fewer loop iterations per solve, a longer compile).
   remat: bool = True
   unroll: int = 1
+  # The derivative the MPC's model rollout takes through the workspace projection of its
+  # commands (dlom_jax.models.dynamics.PROJECTION_GRADIENTS): "exact" is zero for whatever
+  # the projection clips, so a solve whose intermediate plan reaches theta = ±max_angle or
+  # the rim gets no signal back from it; "straight_through" passes the unprojected
+  # pose's derivative, with the same prediction (docs/control.md).
+  projection_gradient: str = "exact"
   # experiments.shape_control runs one program per MPC horizon, so that Hybrid's short
   # horizon does not pay for P-MPC's long one; true runs every strategy in one program over
   # the longest, one compile instead of several (on a CPU the compiles are the larger cost).
@@ -721,6 +729,8 @@ class ControlConfig:
     _check(all(k >= 1 for k in self.bench_unrolls), "control.bench_unrolls", self.bench_unrolls,
            "must be positive")
     _check(self.unroll >= 1, "control.unroll", self.unroll, "must be positive")
+    _check(self.projection_gradient in PROJECTION_GRADIENTS, "control.projection_gradient",
+           self.projection_gradient, f"choose one of {PROJECTION_GRADIENTS}")
     _check(self.learning_rate > 0, "control.learning_rate", self.learning_rate, "must be positive")
     _check(self.max_tension >= 0, "control.max_tension", self.max_tension,
            "must be >= 0 (0 turns the tension guard off)")

@@ -160,7 +160,8 @@ def run_settings(env: DLOEnv, models: Models, settings: list[Setting],
   devices = jax.local_devices() if devices is None else list(devices)
   program = episodes_program(env, models, settings, n_steps=cc.n_steps,
                              segment_steps=cc.segment_steps,
-                             remat=cc.remat, unroll=cc.unroll)
+                             remat=cc.remat, unroll=cc.unroll,
+                             projection_gradient=cc.projection_gradient)
   starts = suite.start_states(env)
   targets = jnp.asarray(suite.target_keypoints)
   hyper = stack_settings(settings)
@@ -252,7 +253,9 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   # The guard joins only when on, so files from before it still resume.
   h.update(json.dumps([cc.n_steps, cc.segment_steps]
                       + ([cc.max_tension] if cc.max_tension else [])
-                      + ([] if cc.remat and cc.unroll == 1 else [cc.remat, cc.unroll])).encode())
+                      + ([] if cc.remat and cc.unroll == 1 else [cc.remat, cc.unroll])
+                      + ([] if cc.projection_gradient == "exact"
+                         else [cc.projection_gradient])).encode())
   if cc.perturb.active:  # likewise
     h.update(config_lib.to_json(cc.perturb).encode())
   for f in tasks_lib.ARRAYS:
@@ -463,7 +466,8 @@ def mpc_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskSui
   """
   cc = cfg.control
   horizon = setting.steps_per_waypoint
-  model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=unroll)
+  model = dataclasses.replace(
+      models.dynamics.for_plant(Workspace.of(cfg.sim), cc.projection_gradient), unroll=unroll)
   history, past, pose, targets = solve_inputs(suite, batch, models.dynamics.history)
   u_max = jnp.asarray(cfg.sim.u_max)
 

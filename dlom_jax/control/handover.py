@@ -104,7 +104,8 @@ def handover_programs(env: DLOEnv, models: Models, setting: Setting, policy: Pol
                      f"than the {cc.n_steps - steps} left after the policy's {steps}")
   sizes = setting if alone is None or alone.plan_buffer <= setting.plan_buffer else alone
   program = episodes_program(env, models, [sizes], n_steps=cc.n_steps,
-                             segment_steps=cc.segment_steps, remat=cc.remat, unroll=cc.unroll)
+                             segment_steps=cc.segment_steps, remat=cc.remat, unroll=cc.unroll,
+                             projection_gradient=cc.projection_gradient)
   return HandoverRun(policy_program(env, policy, cfg, steps), program, setting, steps,
                      models.dynamics.history)
 

@@ -52,7 +52,7 @@ def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None
 
   model, params = dynamics.load_model(
       Path(dynamics_dir or default_model_dirs(cfg.name)[1]) / "ea_pe_gat")
-  return model.for_plant(Workspace.of(cfg.sim)), params
+  return model.for_plant(Workspace.of(cfg.sim), cfg.control.projection_gradient), params
 
 
 def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,

@@ -162,7 +162,8 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
     perturb = stack_perturbations([lv.config(k, rc.seed) for _, lv in rows], k)
     program = episodes_program(env, models, settings, n_steps=cc.n_steps,
                                segment_steps=cc.segment_steps,
-                               remat=cc.remat, unroll=cc.unroll)
+                               remat=cc.remat, unroll=cc.unroll,
+                               projection_gradient=cc.projection_gradient)
     h = hashlib.sha256(episodes_fingerprint(settings, joined, cfg, models).encode())
     h.update(json.dumps([config_lib.to_dict(lv.config(k, rc.seed)) for _, lv in rows],
                         sort_keys=True).encode())

@@ -116,7 +116,8 @@ def solve_latency(models: Models, cfg: config_lib.Config, suite: tasks_lib.TaskS
   optimizers = tuple(dict.fromkeys(p.optimizer for p in points))
   max_steps = max(p.budget for p in points)
   remat = cc.remat if batch > 1 else False
-  model = dataclasses.replace(models.dynamics.for_plant(Workspace.of(cfg.sim)), unroll=cc.unroll)
+  model = dataclasses.replace(
+      models.dynamics.for_plant(Workspace.of(cfg.sim), cc.projection_gradient), unroll=cc.unroll)
   history, past, pose, targets = solve_inputs(suite, batch, model.history)
   actions = jnp.zeros((batch, buffer, 3))
   u_max = jnp.asarray(cfg.sim.u_max)
@@ -295,7 +296,8 @@ def run_study(cfg: config_lib.Config, workdir: str | Path, models: Models,
                              segment_steps=cc.segment_steps,
                              remat=cc.remat, unroll=cc.unroll,
                              optimizers=tuple(p.optimizer for p in points),
-                             max_grad_steps=max(p.budget for p in points))
+                             max_grad_steps=max(p.budget for p in points),
+                             projection_gradient=cc.projection_gradient)
   starts = joined.start_states(env)
   targets = jnp.asarray(joined.target_keypoints)
   (workdir / "points").mkdir(parents=True, exist_ok=True)

@@ -354,15 +354,18 @@ class EpisodesProgram:
 def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_steps: int,
                      segment_steps: int | None = None, remat: bool = True,
                      unroll: int = 1, optimizers: tuple[str, ...] | None = None,
-                     max_grad_steps: int | None = None) -> EpisodesProgram:
+                     max_grad_steps: int | None = None,
+                     projection_gradient: str = "exact") -> EpisodesProgram:
   """Builds the programs; the static sizes (longest horizon, most gradient steps and
   waypoints, the optimizers) come from ``settings``, or from ``optimizers`` and
   ``max_grad_steps`` where given (a program that later calls will run with other solvers
   and budgets, :meth:`EpisodesProgram.hyper`). ``segment_steps`` must divide
   ``n_steps``; ``remat`` and ``unroll``: the MPC rollout's form (``control.remat``,
-  ``control.unroll``). The tension guard is each setting's own (``Setting.max_tension``);
-  a program none of whose settings is guarded leaves the guard out, and refuses a later
-  call that asks for it; the same holds for the hold on the target (``Setting.hold_tol``)."""
+  ``control.unroll``); ``projection_gradient``: its derivative through the workspace
+  projection (``control.projection_gradient``). The tension guard is each setting's own
+  (``Setting.max_tension``); a program none of whose settings is guarded leaves the guard
+  out, and refuses a later call that asks for it; the same holds for the hold on the
+  target (``Setting.hold_tol``)."""
   seg = n_steps if segment_steps is None else segment_steps
   if seg < 1 or n_steps % seg:
     raise ValueError(f"segment_steps={segment_steps} must divide n_steps={n_steps}")
@@ -373,7 +376,8 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
   optimizers = tuple(dict.fromkeys(optimizer_names(list(settings)) + tuple(optimizers or ())))
   solver_names(optimizers)
   plant = SimPlant(env, learned_shape=models.learned_shape)
-  model = dataclasses.replace(models.dynamics.for_plant(env.workspace), unroll=unroll)
+  model = dataclasses.replace(models.dynamics.for_plant(env.workspace, projection_gradient),
+                              unroll=unroll)
 
   @functools.lru_cache(maxsize=None)
   def planning(planner: str, repair: bool, fallback: bool):
@@ -662,7 +666,8 @@ def run_task(env: DLOEnv, models: Models, cc: ControlConfig, start: State, targe
     maps.f2pt.check_input(np.asarray(start.wrench))
     maps.p2ft.check_input(np.asarray(target).reshape(-1))
   program = episodes_program(env, models, [setting], n_steps=cc.n_steps,
-                             remat=cc.remat, unroll=cc.unroll)
+                             remat=cc.remat, unroll=cc.unroll,
+                             projection_gradient=cc.projection_gradient)
   starts = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start)
   perturb = (stack_perturbations([cc.perturb], env.cfg.n_keypoints) if cc.perturb.active
              else None)

@@ -41,6 +41,8 @@ from dlom_jax.models.layers import GRU, MLP, TransformerBlock
 from dlom_jax.sim.env import Workspace, project_command
 
 NAMES = ("ea_pe_gat", "ea_gat", "pe_gat", "ga_net", "mlp")
+# How a rollout differentiates through the plant's workspace projection (DynamicsModel).
+PROJECTION_GRADIENTS = ("exact", "straight_through")
 VARIANTS = {  # name -> (explicit action encoder, property extractor)
     "ea_pe_gat": (True, "gru"),
     "ea_gat": (True, "mlp"),
@@ -165,6 +167,12 @@ class DynamicsModel:
   # recorded actions, which the simulator already applied. A property of the plant, not of
   # the learned model, so it is not part of the card either (see :meth:`for_plant`).
   workspace: Workspace | None = None
+  # The derivative the rollout takes through the workspace projection (PROJECTION_GRADIENTS):
+  # "exact" that of the projection itself, zero for whatever it clips (theta at ±max_angle,
+  # the rim's outward direction); "straight_through" that of the unprojected pose + u·dt,
+  # with the forward pass still the projected one. Exact stalls some MPC solves whose
+  # intermediate plans touch a bound (docs/control.md).
+  projection_gradient: str = "exact"
 
   @property
   def history(self) -> int:
@@ -245,12 +253,18 @@ class DynamicsModel:
     pred = self.predict(params, kp, batch["actions"], batch["ee_pose"][:, self.history - 1])
     return jnp.mean(jnp.square((pred - target)[:, 1:] / self.stats.step_std))
 
-  def for_plant(self, workspace: Workspace) -> "DynamicsModel":
-    """This model with the plant's command limits applied in its rollouts."""
+  def for_plant(self, workspace: Workspace, projection_gradient: str = "exact"
+                ) -> "DynamicsModel":
+    """This model with the plant's command limits applied in its rollouts, differentiated
+    through them as ``projection_gradient`` says (``control.projection_gradient``)."""
     if abs(workspace.control_dt - self.dt) > 1e-9:
       raise ValueError(f"the plant's control step {workspace.control_dt} s is not the model's "
                        f"{self.dt} s: the model was trained on another sim.control_dt")
-    return dataclasses.replace(self, workspace=workspace)
+    if projection_gradient not in PROJECTION_GRADIENTS:
+      raise ValueError(f"projection_gradient={projection_gradient!r} is not one of "
+                       f"{PROJECTION_GRADIENTS}")
+    return dataclasses.replace(self, workspace=workspace,
+                               projection_gradient=projection_gradient)
 
   def advance(self, params: Any, state: tuple, u: jax.Array) -> tuple[tuple, jax.Array]:
     """One predicted control step: ``state`` (history (H, K, 2), past actions (H - 1, 3),
@@ -258,13 +272,19 @@ class DynamicsModel:
 
     With a ``workspace`` the command is first clipped and projected as the simulator
     does (:func:`dlom_jax.sim.env.project_command`), and the applied velocity is what the
-    model sees, as in the data.
+    model sees, as in the data. ``projection_gradient`` picks the derivative through that
+    projection; the prediction is the same either way.
     """
     kp, past, pose = state
     if self.workspace is None:
       next_pose = pose + u * self.dt
     else:
-      next_pose, u, _ = project_command(self.workspace, pose, u)
+      next_pose, applied, _ = project_command(self.workspace, pose, u)
+      if self.projection_gradient == "straight_through":
+        free = pose + u * self.dt
+        next_pose = free + jax.lax.stop_gradient(next_pose - free)
+        applied = u + jax.lax.stop_gradient(applied - u)
+      u = applied
     acts = jnp.concatenate([past, u[None]])
     nxt = self._apply_one(params, kp, acts, pose)
     return (jnp.concatenate([kp[1:], nxt[None]]), acts[1:], next_pose), nxt
