@@ -470,6 +470,10 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   assert fingerprint(settings[0]) == fingerprint(earlier) != fingerprint(guarded)
   assert fingerprint(holding) not in (fingerprint(settings[0]), fingerprint(guarded))
   assert fingerprint(falling) != fingerprint(settings[0])
+  through = dataclasses.replace(test_cfg, control=dataclasses.replace(
+      test_cfg.control, projection_gradient="straight_through"))
+  assert episodes_fingerprint([settings[0]], suite, through, controllers) != fingerprint(
+      settings[0])
   key = lambda s: _setting_key(s.label, vars(s))
   assert key(settings[0]) == key(earlier) != key(guarded)
   assert key(holding) not in (key(settings[0]), key(guarded))

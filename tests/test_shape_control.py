@@ -347,6 +347,13 @@ def test_runs_of_other_strategies_merge_into_one_table():
   with pytest.raises(ValueError, match="parts differ in hold_tol: 0.0 and 0.005"):
     merge_results([part(["p_mpc"]), held])
   assert merge_results([{**part(["p_mpc"]), "hold_tol": 0.0}, part(["hybrid"])])["hold_tol"] == 0
+  # Likewise parts whose MPC took another derivative through the workspace projection.
+  through = {**part(["hybrid"]), "projection_gradient": "straight_through"}
+  with pytest.raises(ValueError, match="parts differ in projection_gradient: 'exact' and "
+                                       "'straight_through'"):
+    merge_results([part(["p_mpc"]), through])
+  assert merge_results([through, {**part(["p_mpc"]), "projection_gradient": "straight_through"}]
+                       )["projection_gradient"] == "straight_through"
 
 
 def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):

@@ -63,6 +63,10 @@ DEFINITIONS = {
     "hold_tol": "the closed loop's hold on the target (m; 0: off): while the measured "
                 "shape error to the target is below it the command is zero; each setting's "
                 "own, under settings",
+    "projection_gradient": "the derivative the MPC's model rollout takes through the "
+                           "workspace projection of its commands: exact (zero for what it "
+                           "clips) or straight_through (that of the unprojected pose); the "
+                           "predictions are the same (control.projection_gradient)",
     "rmse_mm": "the paper's Table I RMSE, read as the mean over the suite's tasks of the final "
                "keypoint RMSE, in mm",
     "steps_to_success": "for a successful episode, the first control step after which the "
@@ -322,7 +326,7 @@ def _rename_latency(key: str, rename: dict[str, str]) -> str:
 
 
 # What a results file (shape_control.json, robustness.json) from before a field ran with.
-ABSENT_DEFAULTS = {"hold_tol": 0.0}
+ABSENT_DEFAULTS = {"hold_tol": 0.0, "projection_gradient": "exact"}
 # What a merged table takes from its first part (the others must agree where it matters).
 MERGED_FIELDS = ("preset", "definitions", "success_hold_steps", "max_tension", "models",
                  "control_period_ms")
@@ -339,14 +343,16 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
   ``hybrid@adam:0.01`` in another are one row, and a label that another part gives to other
   hyperparameters is renamed ``<strategy>@<optimizer>:<learning rate>``. Refuses parts of
   other tasks (suite sizes, and each suite's ``digest`` where both parts have one), presets,
-  success definitions, tension guards or holds, and a setting that ran one suite twice.
+  success definitions, tension guards, holds or projection gradients, and a setting that
+  ran one suite twice.
   ``rl`` (a ``ppo.json``) adds the RL row.
   """
   if not parts:
     raise ValueError("nothing to merge")
   first = parts[0]
   for p in parts[1:]:
-    for key in ("preset", "success_hold_steps", "max_tension", "hold_tol", "perturb"):
+    for key in ("preset", "success_hold_steps", "max_tension", "hold_tol", "perturb",
+                "projection_gradient"):
       a, b = first.get(key, ABSENT_DEFAULTS.get(key)), p.get(key, ABSENT_DEFAULTS.get(key))
       if a != b:
         raise ValueError(f"parts differ in {key}: {a!r} and {b!r}")
@@ -383,7 +389,8 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
       rename[label] = labels[key]
     renames.append(rename)
   merged = {k: first[k] for k in MERGED_FIELDS}
-  merged["hold_tol"] = first.get("hold_tol", ABSENT_DEFAULTS["hold_tol"])
+  for key in ("hold_tol", "projection_gradient"):
+    merged[key] = first.get(key, ABSENT_DEFAULTS[key])
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
   merged["provenance"] = {"merged": True, **{k: provenance()[k] for k in ("command", "date")},
@@ -614,6 +621,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
              "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,
              "max_tension": cfg.control.max_tension, "hold_tol": cfg.control.hold_tol,
+             "projection_gradient": cfg.control.projection_gradient,
              **({"perturb": config_lib.to_dict(cfg.control.perturb)}
                 if cfg.control.perturb.active else {}),
              "settings": {s.label: vars(s) for s in settings},

@@ -212,6 +212,7 @@ def run_curves(cfg: config_lib.Config, workdir: str | Path, models: Models,
   results = {
       "provenance": provenance(), "preset": cfg.name, "robustness": config_lib.to_dict(rc),
       "max_tension": cc.max_tension, "hold_tol": cc.hold_tol, "n_steps": cc.n_steps,
+      "projection_gradient": cc.projection_gradient,
       "success_tol": cc.success_tol, "success_hold_steps": cc.success_hold_steps,
       "suites": {n: {"n_tasks": len(s), "n_large": int(s.large.sum()), "digest": s.digest()}
                  for n, s in suites.items()},
@@ -302,7 +303,7 @@ def is_results(results) -> bool:
 
 # What every part of a merged file must share: the episodes' definitions and the levels.
 _SHARED = ("preset", "max_tension", "hold_tol", "n_steps", "success_tol", "success_hold_steps",
-           "suites")
+           "suites", "projection_gradient")
 _SHARED_LEVELS = ("levels", "seed", "suites", "large_only")
 
 
