@@ -183,7 +183,7 @@ def test_model_loop_executes_each_solve_in_the_learned_model(problem):
   assert errors[1] == pytest.approx(float(jnp.sum(jnp.square(nxt2 - target))), rel=1e-4)
 
 
-def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
+def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch):
   from dlom_jax.control.tasks import ARRAYS, TaskSuite, save_suites
   from dlom_jax.control.headroom import load_states, save_states, start_states
   k, rng = test_cfg.sim.n_keypoints, np.random.default_rng(0)
@@ -211,6 +211,18 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg):
   assert load_states(tmp_path / "starts.npz")[1] == {"from": "task starts"}
   with pytest.raises(ValueError, match="'extended'"):
     start_states(tmp_path / "tasks.npz", test_cfg, "extended")
+  # Plans solved from the starts report the start's distance as such: no closed loop ran.
+  from dlom_jax.control import headroom
+  from dlom_jax.models import dynamics
+  from dlom_jax.sim.env import Workspace
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  model = dynamics.build("ea_pe_gat", test_cfg.dynamics, stats, k, test_cfg.sim.control_dt)
+  untrained = model.for_plant(Workspace.of(test_cfg.sim)), model.init(jax.random.PRNGKey(0))
+  monkeypatch.setattr(headroom, "load_dynamics", lambda cfg, d=None: untrained)
+  result = headroom.write_headroom(test_cfg, tmp_path / "starts.npz", tmp_path / "plans",
+                                   [("adam", 0.01)], 1)
+  assert result["start_rmse_mm"] == pytest.approx(np.round(states["final_rmse_mm"], 2))
+  assert "closed_loop_final_rmse_mm" not in result
 
 
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,

@@ -259,7 +259,8 @@ def write_headroom(cfg: config_lib.Config, states_path, workdir, solvers: list[t
   cli.write_config(cfg, workdir)
   curves = headroom(cfg, states, solvers, n_steps, dynamics_dir)
   result = {"provenance": provenance(), "preset": cfg.name, "states": display_path(states_path),
-            "states_meta": meta, **summarise(curves, states, cfg)}
+            "states_meta": meta,
+            **summarise(curves, states, cfg, from_starts=meta.get("from") == "task starts")}
   write_json(workdir / "plan_headroom.json", result)
   plot(curves, 1e3 * cfg.control.success_tol, workdir / "plan_headroom.png")
   return result
