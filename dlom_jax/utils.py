@@ -116,13 +116,23 @@ def utc_now() -> str:
   return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+# The commit whose code this process imported: a long run writes its results at its end,
+# when the checkout may have moved on (a commit made while it ran).
+_COMMIT_AT_IMPORT = None if os.environ.get("DLOM_JAX_COMMIT") else git_commit()
+
+
 def provenance(command: str | None = None) -> dict[str, Any]:
-  """Command, commit, device and date to store beside every result."""
+  """Command, commit, device and date to store beside every result. The commit is the one
+  the process started from; where the checkout has changed since, ``commit_at_write``
+  names what it is at the write."""
   import mujoco
 
+  now = git_commit()
+  started = now if os.environ.get("DLOM_JAX_COMMIT") else (_COMMIT_AT_IMPORT or now)
   return {
       "command": command or _command_line(),
-      "commit": git_commit(),
+      "commit": started,
+      **({"commit_at_write": now} if now != started else {}),
       "date": utc_now(),
       "device": device_info(),
       "mujoco": mujoco.__version__,

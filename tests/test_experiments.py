@@ -31,6 +31,19 @@ def test_a_mistyped_flag_of_an_experiment_is_an_error_that_names_it():
   assert "unrecognized flag '--bench-onyl'" in out.stderr and "--bench-only" in out.stderr
 
 
+def test_provenance_names_the_commit_a_run_started_from(monkeypatch):
+  """A commit made while a long run works does not become the run's: its results name the
+  code it imported, and the checkout's new commit beside it."""
+  from dlom_jax import utils
+  monkeypatch.delenv("DLOM_JAX_COMMIT", raising=False)
+  monkeypatch.setattr(utils, "_COMMIT_AT_IMPORT", "aaa1111")
+  monkeypatch.setattr(utils, "git_commit", lambda: "bbb2222")
+  prov = utils.provenance()
+  assert prov["commit"] == "aaa1111" and prov["commit_at_write"] == "bbb2222"
+  monkeypatch.setattr(utils, "git_commit", lambda: "aaa1111")
+  assert "commit_at_write" not in utils.provenance()
+
+
 def test_a_saved_figure_names_the_run_that_drew_it(tmp_path, monkeypatch):
   import json
 
