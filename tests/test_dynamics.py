@@ -287,6 +287,9 @@ def test_the_straight_through_projection_predicts_the_same_and_passes_a_gradient
   # The gradient reaches the keypoints too: the applied u is what the model sees.
   g_t = jax.grad(lambda u: jnp.sum(predicted(through, u)[1]))(u)
   assert np.all(np.isfinite(np.asarray(g_t)))
+  # A plant's limits set again (as closed_loop.run_episode does) keep the chosen gradient.
+  assert through.for_plant(ws).projection_gradient == "straight_through"
+  assert model.for_plant(ws).projection_gradient == "exact"
   with pytest.raises(ValueError, match="projection_gradient='straight'"):
     model.for_plant(ws, "straight")
   with pytest.raises(ConfigError, match="control.projection_gradient"):

@@ -253,13 +253,16 @@ class DynamicsModel:
     pred = self.predict(params, kp, batch["actions"], batch["ee_pose"][:, self.history - 1])
     return jnp.mean(jnp.square((pred - target)[:, 1:] / self.stats.step_std))
 
-  def for_plant(self, workspace: Workspace, projection_gradient: str = "exact"
+  def for_plant(self, workspace: Workspace, projection_gradient: str | None = None
                 ) -> "DynamicsModel":
     """This model with the plant's command limits applied in its rollouts, differentiated
-    through them as ``projection_gradient`` says (``control.projection_gradient``)."""
+    through them as ``projection_gradient`` says (``control.projection_gradient``; None
+    keeps the model's own, "exact" unless set)."""
     if abs(workspace.control_dt - self.dt) > 1e-9:
       raise ValueError(f"the plant's control step {workspace.control_dt} s is not the model's "
                        f"{self.dt} s: the model was trained on another sim.control_dt")
+    if projection_gradient is None:
+      projection_gradient = self.projection_gradient
     if projection_gradient not in PROJECTION_GRADIENTS:
       raise ValueError(f"projection_gradient={projection_gradient!r} is not one of "
                        f"{PROJECTION_GRADIENTS}")
