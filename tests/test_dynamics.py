@@ -277,7 +277,7 @@ def test_the_straight_through_projection_predicts_the_same_and_passes_a_gradient
 
   (s_e, kp_e), (s_t, kp_t) = predicted(exact, u), predicted(through, u)
   for a, b in zip(jax.tree_util.tree_leaves((s_e, kp_e)), jax.tree_util.tree_leaves((s_t, kp_t))):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
   assert float(s_e[2][2]) == pytest.approx(ws.max_angle)  # the clip held
   jac_e, jac_t = (np.asarray(jax.jacobian(lambda u: predicted(m, u)[0][2])(u))
                   for m in (exact, through))

@@ -276,7 +276,7 @@ class DynamicsModel:
     With a ``workspace`` the command is first clipped and projected as the simulator
     does (:func:`dlom_jax.sim.env.project_command`), and the applied velocity is what the
     model sees, as in the data. ``projection_gradient`` picks the derivative through that
-    projection; the prediction is the same either way.
+    projection; the prediction is the same either way (up to rounding).
     """
     kp, past, pose = state
     if self.workspace is None:
