@@ -29,6 +29,17 @@ def test_cfg():
 
 
 @pytest.fixture(scope="session")
+def untrained_dynamics(test_cfg):
+  """(a fresh EA-PE-GAT of the test preset, its parameters): for tests of the rollout and
+  the MPC that need a model's shapes and derivatives, not its accuracy."""
+  from dlom_jax.models import dynamics
+  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
+  model = dynamics.build("ea_pe_gat", test_cfg.dynamics, stats, test_cfg.sim.n_keypoints,
+                         test_cfg.sim.control_dt)
+  return model, model.init(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="session")
 def env(test_cfg):
   from dlom_jax.sim import DLOEnv
   return DLOEnv(test_cfg.sim)

@@ -82,12 +82,10 @@ def test_anchored_planner_runs_from_the_measured_shape_to_the_target():
 
 
 @pytest.fixture(scope="module")
-def problem(test_cfg):
+def problem(test_cfg, untrained_dynamics):
   cfg = test_cfg.dynamics
   k = test_cfg.sim.n_keypoints
-  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
-  model = dynamics.build("ea_pe_gat", cfg, stats, k, test_cfg.sim.control_dt)
-  params = model.init(jax.random.PRNGKey(0))
+  model, params = untrained_dynamics
   line = jnp.stack([jnp.linspace(0, 0.8, k), jnp.zeros(k)], axis=-1)
   history = jnp.repeat(line[None], cfg.history, axis=0)
   past = jnp.zeros((cfg.history - 1, 3))
@@ -183,7 +181,8 @@ def test_model_loop_executes_each_solve_in_the_learned_model(problem):
   assert errors[1] == pytest.approx(float(jnp.sum(jnp.square(nxt2 - target))), rel=1e-4)
 
 
-def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch):
+def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch,
+                                                 untrained_dynamics):
   from dlom_jax.control.tasks import ARRAYS, TaskSuite, save_suites
   from dlom_jax.control.headroom import load_states, save_states, start_states
   k, rng = test_cfg.sim.n_keypoints, np.random.default_rng(0)
@@ -213,11 +212,9 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
     start_states(tmp_path / "tasks.npz", test_cfg, "extended")
   # Plans solved from the starts report the start's distance as such: no closed loop ran.
   from dlom_jax.control import headroom
-  from dlom_jax.models import dynamics
   from dlom_jax.sim.env import Workspace
-  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
-  model = dynamics.build("ea_pe_gat", test_cfg.dynamics, stats, k, test_cfg.sim.control_dt)
-  untrained = model.for_plant(Workspace.of(test_cfg.sim)), model.init(jax.random.PRNGKey(0))
+  model, params = untrained_dynamics
+  untrained = model.for_plant(Workspace.of(test_cfg.sim)), params
   monkeypatch.setattr(headroom, "load_dynamics", lambda cfg, d=None: untrained)
   result = headroom.write_headroom(test_cfg, tmp_path / "starts.npz", tmp_path / "plans",
                                    [("adam", 0.01)], 1)

@@ -219,21 +219,13 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   assert (tmp_path / "dynamics_rmse.png").exists() and (tmp_path / "dynamics_time.png").exists()
 
 
-def _untrained_model(cfg):
-  """(the plant's workspace, a fresh EA-PE-GAT, its parameters) for the test preset."""
-  from dlom_jax.sim.env import Workspace
-  stats = dynamics.DynamicsStats(0.003, (0.02, 0.02, 0.08))
-  model = dynamics.build("ea_pe_gat", cfg.dynamics, stats, cfg.sim.n_keypoints,
-                         cfg.sim.control_dt)
-  return Workspace.of(cfg.sim), model, model.init(jax.random.PRNGKey(0))
-
-
-def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg):
+def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg,
+                                                                        untrained_dynamics):
   """With the plant's workspace the model's predicted poses follow the simulator's command
   projection (the MPC plans with what the robot executes); without it they leave the disc."""
   from dlom_jax.sim.env import Workspace, project_command
-  ws, model, params = _untrained_model(test_cfg)
-  k, h = test_cfg.sim.n_keypoints, model.history
+  model, params = untrained_dynamics
+  ws, k, h = Workspace.of(test_cfg.sim), test_cfg.sim.n_keypoints, model.history
   pose = jnp.array([ws.radius * 0.999, 0.0, 0.0])
   history = jnp.repeat(jnp.stack([jnp.linspace(0, ws.radius, k), jnp.zeros(k)], -1)[None], h, 0)
   actions = jnp.tile(jnp.array([0.05, 0.05, 0.0]), (6, 1))  # outward and along the rim
@@ -255,25 +247,25 @@ def test_the_rollout_moves_the_gripper_as_the_simulator_does_at_the_rim(test_cfg
 
 
 def test_the_straight_through_projection_predicts_the_same_and_passes_a_gradient_at_the_bound(
-    test_cfg):
+    test_cfg, untrained_dynamics):
   """control.projection_gradient="straight_through" changes the derivative, not the
   prediction: where theta sits at its clip the exact derivative of the predicted pose in
   the turn command is zero (the stall it exists to remove), the straight-through one dt."""
   from dlom_jax.config import ConfigError, apply_overrides
   from dlom_jax.config.schema import PROJECTION_GRADIENTS
+  from dlom_jax.sim.env import Workspace
   assert PROJECTION_GRADIENTS == dynamics.PROJECTION_GRADIENTS
   sim = test_cfg.sim
-  ws, model, params = _untrained_model(test_cfg)
-  k, h = sim.n_keypoints, model.history
+  model, params = untrained_dynamics
+  ws, k, h = Workspace.of(sim), sim.n_keypoints, model.history
   history = jnp.repeat(jnp.stack([jnp.linspace(0, 0.5, k), jnp.zeros(k)], -1)[None], h, 0)
   # theta at its bound, turned further; x at the rim, pushed outward.
   pose = jnp.array([ws.radius, 0.0, ws.max_angle])
   u = jnp.array([0.03, 0.01, 0.2])
   exact, through = (model.for_plant(ws, g) for g in ("exact", "straight_through"))
 
-  def predicted(m, u):
-    state, kp = m.advance(params, (history, jnp.zeros((h - 1, 3)), pose), u)
-    return state, kp
+  def predicted(m, u):  # (the next state, its keypoints)
+    return m.advance(params, (history, jnp.zeros((h - 1, 3)), pose), u)
 
   (s_e, kp_e), (s_t, kp_t) = predicted(exact, u), predicted(through, u)
   for a, b in zip(jax.tree_util.tree_leaves((s_e, kp_e)), jax.tree_util.tree_leaves((s_t, kp_t))):

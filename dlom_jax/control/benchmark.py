@@ -389,8 +389,8 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
       rename[label] = labels[key]
     renames.append(rename)
   merged = {k: first[k] for k in MERGED_FIELDS}
-  for key in ("hold_tol", "projection_gradient"):
-    merged[key] = first.get(key, ABSENT_DEFAULTS[key])
+  for key, default in ABSENT_DEFAULTS.items():
+    merged[key] = first.get(key, default)
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
   merged["provenance"] = {"merged": True, **{k: provenance()[k] for k in ("command", "date")},
