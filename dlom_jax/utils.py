@@ -60,22 +60,33 @@ def concrete(x: Any, dtype: Any = None) -> Any:
 
 def git_commit() -> str:
   """The checkout's commit, with ``-dirty`` when there are uncommitted changes (outside
-  ``results/``).
+  ``results/``) or files git does not track in the code's folders (``CODE_DIRS``).
 
   ``DLOM_JAX_COMMIT`` overrides it, for copies of the tree without their git history.
   """
   if os.environ.get("DLOM_JAX_COMMIT"):
     return os.environ["DLOM_JAX_COMMIT"]
-  root = Path(__file__).resolve().parent.parent
+  return _commit_of(Path(__file__).resolve().parent.parent)
+
+
+# Where a file that git does not track still changes what a run computes: a new module, a
+# checkpoint. Untracked files elsewhere (notes, scratch runs) leave a run's commit clean.
+CODE_DIRS = ("dlom_jax", "experiments", "pretrained")
+
+
+def _commit_of(root: Path) -> str:
   try:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
                             text=True, check=True).stdout.strip()
     # Results written by earlier commands (results/) are not code: a run that reads the
     # results of another is still a run of this commit.
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                            ":!results"], cwd=root, capture_output=True, text=True,
-                           check=True).stdout.strip()
-    return commit + ("-dirty" if dirty else "")
+    changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                              ".", ":!results"], cwd=root, capture_output=True, text=True,
+                             check=True).stdout.strip()
+    untracked = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "--",
+                                *CODE_DIRS], cwd=root, capture_output=True, text=True,
+                               check=True).stdout.strip()
+    return commit + ("-dirty" if changed or untracked else "")
   except (OSError, subprocess.CalledProcessError):
     return "unknown"
 

@@ -44,6 +44,31 @@ def test_provenance_names_the_commit_a_run_started_from(monkeypatch):
   assert "commit_at_write" not in utils.provenance()
 
 
+def test_a_new_module_git_does_not_track_makes_the_commit_dirty(tmp_path):
+  """A module or checkpoint not yet added changes what a run computes, so the run's commit
+  says so; a results file or a stray note does not."""
+  from dlom_jax import utils
+
+  def git(*args):
+    subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+  git("init", "-q")
+  (tmp_path / "dlom_jax").mkdir()
+  (tmp_path / "dlom_jax" / "a.py").write_text("x = 1\n")
+  git("add", ".")
+  git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "a")
+  head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True,
+                        text=True, check=True).stdout.strip()
+  (tmp_path / "notes.txt").write_text("scratch\n")
+  (tmp_path / "results").mkdir()
+  (tmp_path / "results" / "r.json").write_text("{}\n")
+  assert utils._commit_of(tmp_path) == head
+  (tmp_path / "dlom_jax" / "b.py").write_text("y = 2\n")
+  assert utils._commit_of(tmp_path) == head + "-dirty"
+  (tmp_path / "dlom_jax" / "b.py").unlink()
+  (tmp_path / "dlom_jax" / "a.py").write_text("x = 2\n")
+  assert utils._commit_of(tmp_path) == head + "-dirty"
+
+
 def test_a_saved_figure_names_the_run_that_drew_it(tmp_path, monkeypatch):
   import json
 
