@@ -220,6 +220,21 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
                                    [("adam", 0.01)], 1)
   assert result["start_rmse_mm"] == pytest.approx(np.round(states["final_rmse_mm"], 2))
   assert "closed_loop_final_rmse_mm" not in result
+  # Which bounds the final plans run against, per bound and episode: one gradient step
+  # of Adam at 0.01 from plans inside u_max leaves every command inside it.
+  from dlom_jax.sim.env import COMMAND_BOUNDS
+  active = result["solvers"]["adam:0.01"]["bounds_active_fraction"]
+  assert list(active) == list(COMMAND_BOUNDS)
+  assert all(len(v) == len(states["task"]) for v in active.values())
+  assert all(f == 0.0 for b in ("u_max_x", "u_max_y", "u_max_theta") for f in active[b])
+  # A plan at u_max all along, left where it is (a learning rate of 0), runs at u_max.
+  states["actions"] = np.broadcast_to(np.asarray(test_cfg.sim.u_max, np.float32),
+                                      states["actions"].shape).copy()
+  save_states(tmp_path / "fast.npz", states, {"from": "task starts"})
+  fast = headroom.write_headroom(test_cfg, tmp_path / "fast.npz", tmp_path / "fast",
+                                 [("adam", 0.0)], 1)
+  assert fast["solvers"]["adam:0"]["bounds_active_fraction"]["u_max_x"] == [1.0] * len(
+      states["task"])
 
 
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,

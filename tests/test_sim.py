@@ -330,6 +330,28 @@ def test_commands_at_the_rim_stay_within_u_max_and_the_workspace(env, jit_step, 
   assert float(jnp.linalg.norm(s1.ee_pose[:2])) <= r + 1e-6
 
 
+def test_command_bounds_name_the_bound_each_step_of_a_plan_runs_against():
+  """The diagnosis of a stalled plan: each bound is reported where it acts and only there,
+  along the poses the plan reaches one after another."""
+  from dlom_jax.sim.env import COMMAND_BOUNDS, Workspace, command_bounds
+  ws = Workspace(u_max=(0.05, 0.05, 0.5), control_dt=0.1, radius=0.3, max_angle=1.0)
+  step = 0.05 * 0.1
+  cases = {  # pose, actions (T, 3), the bounds acting at each step
+      "interior": ((0.0, 0.0, 0.0), [(0.005, -0.005, 0.05)], [()]),
+      "rim": ((0.3 - step / 4, 0.0, 0.0), [(0.05, 0.0, 0.0)], [("disc", "u_max_x")]),
+      "theta": ((0.0, 0.0, 1.0), [(0.0, 0.0, 0.2)], [("theta_limit",)]),
+      "fast_y": ((0.0, 0.0, 0.0), [(0.0, -0.1, 0.0)], [("u_max_y",)]),
+      # The second step starts where the first ended, half a step from the rim.
+      "to_rim": ((0.3 - 1.5 * step, 0.0, 0.0), [(0.05, 0.0, 0.0)] * 2,
+                 [("u_max_x",), ("disc", "u_max_x")]),
+  }
+  for name, (pose, actions, expected) in cases.items():
+    active = np.asarray(command_bounds(ws, jnp.asarray(pose, jnp.float32),
+                                       jnp.asarray(actions, jnp.float32)))
+    want = np.array([[b in row for b in COMMAND_BOUNDS] for row in expected])
+    np.testing.assert_array_equal(active, want, err_msg=name)
+
+
 def test_actions_that_are_not_arrays_are_refused(env, jit_reset):
   s0 = jit_reset()
   with pytest.raises(TypeError, match=r"action u=\[0.01, 0.0, 0.0\] is a list"):

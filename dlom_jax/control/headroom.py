@@ -7,7 +7,8 @@ pose, the warm-started action sequence and the goal. The second form solves the 
 control step again from each of those, through the same learned model and a full
 horizon of ``control.steps_per_waypoint``, with each solver (optax optimizer and
 learning rate) for ``--steps`` gradient steps, and records the RMSE that the plan
-predicts after every step (``dlom_jax.control.mpc.plan_errors``). If more or better
+predicts after every step (``dlom_jax.control.mpc.plan_errors``), and which workspace
+bounds the final plan runs against (``dlom_jax.sim.env.command_bounds``). If more or better
 gradient steps bring the plans below the success threshold, the stall was the
 optimisation's; if no solver does, it is the model's or the task's. It writes
 ``DIR/plan_headroom.json`` and ``DIR/plan_headroom.png``. It runs on a CPU in minutes
@@ -34,7 +35,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
 from dlom_jax.control.benchmark import default_model_dirs
-from dlom_jax.sim.env import Workspace
+from dlom_jax.sim.env import COMMAND_BOUNDS, Workspace, command_bounds
 from dlom_jax.utils import atomic_file, display_path, provenance, save_figure, write_json
 
 
@@ -148,13 +149,23 @@ def parse_solvers(text: str) -> list[tuple[str, float]]:
 
 
 def headroom(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
-             n_steps: int, dynamics_dir: str | Path | None = None) -> dict:
-  """Per solver: the plans' predicted RMSE (mm) after each gradient step, per episode."""
-  def plan(model, params, horizon, name, lr):  # (E, n_steps + 1) m²
-    return lambda h, p, e, u, g: mpc.plan_errors(
-        model, params, h, p, e, u, g, jnp.asarray(horizon), lr, n_steps,
-        jnp.asarray(cfg.sim.u_max), name)
-  return _rmse_per_solver(cfg, states, solvers, dynamics_dir, plan)
+             n_steps: int, dynamics_dir: str | Path | None = None) -> tuple[dict, dict]:
+  """Per solver: the plans' predicted RMSE (mm) after each gradient step, per episode
+  (E, n_steps + 1); and, per bound of :data:`~dlom_jax.sim.env.COMMAND_BOUNDS`, the
+  fraction of the final plan's steps at which it acts, per episode (E,)."""
+  ws = Workspace.of(cfg.sim)
+
+  def plan(model, params, horizon, name, lr):  # (E, n_steps + 1) m², (E, 5)
+    def one(h, p, e, u, g):
+      errors, actions = mpc.plan_solve(model, params, h, p, e, u, g, jnp.asarray(horizon), lr,
+                                       n_steps, jnp.asarray(cfg.sim.u_max), name)
+      return errors, command_bounds(ws, e, actions[:horizon]).mean(axis=0)
+    return one
+  out = _per_solver(cfg, states, solvers, dynamics_dir, plan)
+  curves = {key: _rmse_mm(errors, cfg) for key, (errors, _) in out.items()}
+  bounds = {key: dict(zip(COMMAND_BOUNDS, np.asarray(active).T)) for key, (_, active)
+            in out.items()}
+  return curves, bounds
 
 
 def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
@@ -166,23 +177,27 @@ def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, f
     return lambda h, p, e, u, g: closed_loop.model_loop(
         model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
         jnp.asarray(cfg.sim.u_max), n_control, name)
-  return _rmse_per_solver(cfg, states, solvers, dynamics_dir, loop)
+  return {key: _rmse_mm(errors, cfg)
+          for key, errors in _per_solver(cfg, states, solvers, dynamics_dir, loop).items()}
 
 
-def _rmse_per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
-                     dynamics_dir, make) -> dict:
-  """{"name:lr": RMSE (mm) per episode} of the shape errors (m²) that
-  ``make(model, params, horizon, name, lr)``, a function of one episode's (history,
-  past actions, ee pose, actions, goal), computes, vmapped over the states' episodes."""
+def _rmse_mm(errors, cfg: config_lib.Config) -> np.ndarray:
+  """Shape errors (m², summed over the keypoints) as RMSE (mm)."""
+  return 1e3 * np.sqrt(np.asarray(errors) / cfg.sim.n_keypoints)
+
+
+def _per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, float]],
+                dynamics_dir, make) -> dict:
+  """{"name:lr": what ``make(model, params, horizon, name, lr)``, a function of one
+  episode's (history, past actions, ee pose, actions, goal), computes}, vmapped over the
+  states' episodes."""
   model, params = load_dynamics(cfg, dynamics_dir)
   horizon = min(cfg.control.steps_per_waypoint, states["actions"].shape[-2])
   args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
                                                "goal")]
-  out = {}
-  for name, lr in solvers:
-    errors = np.asarray(jax.jit(jax.vmap(make(model, params, horizon, name, lr)))(*args))
-    out[f"{name}:{lr:g}"] = 1e3 * np.sqrt(errors / cfg.sim.n_keypoints)
-  return out
+  return {f"{name}:{lr:g}": jax.tree_util.tree_map(
+      np.asarray, jax.jit(jax.vmap(make(model, params, horizon, name, lr)))(*args))
+      for name, lr in solvers}
 
 
 def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config,
@@ -257,10 +272,16 @@ def write_headroom(cfg: config_lib.Config, states_path, workdir, solvers: list[t
   states, meta = load_states(states_path)
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
-  curves = headroom(cfg, states, solvers, n_steps, dynamics_dir)
+  curves, bounds = headroom(cfg, states, solvers, n_steps, dynamics_dir)
   result = {"provenance": provenance(), "preset": cfg.name, "states": display_path(states_path),
             "states_meta": meta,
             **summarise(curves, states, cfg, from_starts=meta.get("from") == "task starts")}
+  result["bounds_note"] = ("solvers' bounds_active_fraction: per bound, per episode, the "
+                           "fraction of the final plan's steps (its horizon) at which the "
+                           "workspace projection applies it (dlom_jax.sim.env.command_bounds)")
+  for key, active in bounds.items():
+    result["solvers"][key]["bounds_active_fraction"] = {
+        name: frac.round(3).tolist() for name, frac in active.items()}
   write_json(workdir / "plan_headroom.json", result)
   plot(curves, 1e3 * cfg.control.success_tol, workdir / "plan_headroom.png")
   return result

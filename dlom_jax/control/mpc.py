@@ -308,6 +308,15 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   """The shape error (m²) of the plan before each of ``n_steps`` steps of
   :func:`optimise_actions`'s solve and after the last: (n_steps + 1,). Shows how far
   more gradient steps, or another optimizer, would take one control step's plan."""
+  return plan_solve(model, params, history, past_actions, ee_pose, actions, target, horizon,
+                    learning_rate, n_steps, u_max, optimizer, remat)[0]
+
+
+def plan_solve(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
+               ee_pose: jax.Array, actions: jax.Array, target: jax.Array, horizon: jax.Array,
+               learning_rate: jax.Array, n_steps: int, u_max: jax.Array,
+               optimizer: str = "sgd", remat: bool = True) -> tuple[jax.Array, jax.Array]:
+  """:func:`plan_errors` (n_steps + 1,) and the plan after the last step (T_max, 3)."""
   _, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
                                 horizon, learning_rate, u_max, optimizer, remat)
 
@@ -320,7 +329,7 @@ def plan_errors(model: DynamicsModel, params: Any, history: jax.Array, past_acti
   (actions, _), losses = jax.lax.scan(body, (actions, state), None, length=n_steps)
   final = shape_error(model, params, history, past_actions, ee_pose, actions, target, horizon,
                       remat)
-  return jnp.concatenate([losses, final[None]])
+  return jnp.concatenate([losses, final[None]]), actions
 
 
 def warm_start(actions: jax.Array) -> jax.Array:

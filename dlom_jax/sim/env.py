@@ -215,6 +215,31 @@ def project_command(ws: Workspace, pose: jax.Array, u: jax.Array
   return nxt, (nxt - pose) / dt, moved
 
 
+# The bounds project_command applies, in the order command_bounds reports them.
+COMMAND_BOUNDS = ("disc", "theta_limit", "u_max_x", "u_max_y", "u_max_theta")
+
+
+def command_bounds(ws: Workspace, pose: jax.Array, actions: jax.Array) -> jax.Array:
+  """Which of :data:`COMMAND_BOUNDS` acts at each step of a plan: (T, 5) bool.
+
+  ``actions`` (T, 3) applied one after another from ``pose`` (3,) through
+  :func:`project_command`. ``disc``: the step would leave the workspace's disc and is
+  projected back; ``theta_limit``: theta is clipped at ±``ws.max_angle``; ``u_max_*``: the
+  command is at or beyond ±u_max on that axis. Where a bound acts, the projection's exact
+  derivative loses the components it cuts off, which is what stalls a gradient solve.
+  """
+  u_max = jnp.asarray(ws.u_max, pose.dtype)
+  step_max = u_max * ws.control_dt
+
+  def step(pose, u):
+    nxt, _, _ = project_command(ws, pose, u)
+    want = pose + jnp.clip(u * ws.control_dt, -step_max, step_max)  # as project_command
+    disc = jnp.sum(jnp.square(want[:2])) > ws.radius ** 2
+    theta = nxt[2] != want[2]
+    return nxt, jnp.concatenate([jnp.stack([disc, theta]), jnp.abs(u) >= u_max])
+  return jax.lax.scan(step, pose, actions)[1]
+
+
 def _check_action(u: Any) -> jax.Array:
   if not hasattr(u, "shape"):
     raise TypeError(f"action u={u!r} is a {type(u).__name__}: pass an array of shape (3,) "
