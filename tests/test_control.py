@@ -235,6 +235,17 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
                                  [("adam", 0.0)], 1)
   assert fast["solvers"]["adam:0"]["bounds_active_fraction"]["u_max_x"] == [1.0] * len(
       states["task"])
+  # --loop from the starts: whole episodes of the MPC with the model as the plant. Its
+  # first column is the start distance, and it runs the control steps asked for.
+  loop = headroom.write_model_loop(test_cfg, tmp_path / "starts.npz", tmp_path / "loop",
+                                   [("adam", 0.01)], 2)
+  every = loop["solvers"]["adam:0.01"]["median_rmse_mm_every_step"]
+  assert len(every) == 3 and every[0] == pytest.approx(
+      float(np.median(states["final_rmse_mm"])), abs=0.01)
+  with pytest.raises(ValueError, match="u_max is traced"):
+    jax.jit(lambda u: model_loop(*untrained, states["history"][0], states["past_actions"][0],
+                                 states["ee_pose"][0], states["actions"][0], states["goal"][0],
+                                 2, 0.01, 1, u, 1, "adam"))(jnp.asarray(test_cfg.sim.u_max))
 
 
 def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env, problem,

@@ -401,9 +401,14 @@ def model_loop(model: DynamicsModel, params: Any, history: jax.Array, past_actio
   ``n_steps`` gradient steps per control step, the horizon shrinking from ``horizon`` to 1
   and starting again; ``actions`` (T, 3), T >= horizon, is the plan to warm-start from.
   The first control step has the full ``horizon``, wherever the given state was in its
-  own. With no model error left, whatever stalls here is the optimisation's.
+  own. With no model error left, whatever stalls here is the optimisation's. ``u_max``
+  (3,) must be concrete: it sets the model plant's static limits.
   """
-  plant = ModelPlant(model, params, tuple(float(v) for v in np.asarray(u_max)))
+  limits = concrete(u_max, np.float64)
+  if limits is None:
+    raise ValueError("u_max is traced: model_loop needs it concrete (the model plant's "
+                     "limits are static); make it outside the jitted function")
+  plant = ModelPlant(model, params, tuple(float(v) for v in limits))
   start = (history, past_actions, ee_pose)
   carry = episode_init(plant, start, model.history, actions.shape[-2], history=history,
                        past_actions=past_actions, actions=jnp.clip(actions, -u_max, u_max),

@@ -174,9 +174,11 @@ def model_loops(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, f
   the learned model as the plant (``closed_loop.model_loop``), at ``control.grad_steps``, per
   episode."""
   def loop(model, params, horizon, name, lr):  # (E, n_control) m²
+    # u_max concrete: the model plant's limits are static, so not made inside the trace.
     return lambda h, p, e, u, g: closed_loop.model_loop(
-        model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps,
-        jnp.asarray(cfg.sim.u_max), n_control, name)
+        model, params, h, p, e, u, g, horizon, lr, cfg.control.grad_steps, u_max, n_control,
+        name)
+  u_max = np.asarray(cfg.sim.u_max, np.float32)
   return {key: _rmse_mm(errors, cfg)
           for key, errors in _per_solver(cfg, states, solvers, dynamics_dir, loop).items()}
 
