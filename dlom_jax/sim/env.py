@@ -182,11 +182,10 @@ def project_command(ws: Workspace, pose: jax.Array, u: jax.Array
   the dynamics model's rollout applies the same function, so plant and model agree.
   """
   dt = ws.control_dt
-  step = jnp.asarray(ws.u_max, pose.dtype) * dt
-  d = jnp.clip(u * dt, -step, step)
-  start, want = pose[:2], pose[:2] + d[:2]
+  asked, outside = _asked(ws, pose, u)
+  start, want = pose[:2], asked[:2]
   r = ws.radius
-  box = step[:2]
+  box = jnp.asarray(ws.u_max[:2], pose.dtype) * dt
   # The nearest point of disc ∩ box to a point of the box outside the disc lies on the
   # circle: where the radial projection lands, if that is in the box, or else where the
   # circle crosses one of the box's four edges (up to eight points).
@@ -206,13 +205,19 @@ def project_command(ws: Workspace, pose: jax.Array, u: jax.Array
   valid = valid & jnp.all(jnp.abs(cands - start) <= box + tol, axis=-1)
   dist = jnp.where(valid, jnp.sum(jnp.square(cands - want), axis=-1), jnp.inf)
   nearest = cands[jnp.argmin(dist)]
-  outside = jnp.sum(jnp.square(want)) > r * r
   xy = jnp.where(outside & jnp.isfinite(jnp.min(dist)), nearest, want)
   xy = start + jnp.clip(xy - start, -box, box)  # exact bounds despite rounding
-  theta = jnp.clip(pose[2] + d[2], -ws.max_angle, ws.max_angle)
+  theta = jnp.clip(asked[2], -ws.max_angle, ws.max_angle)
   nxt = jnp.concatenate([xy, theta[None]])
-  moved = outside | (theta != pose[2] + d[2])
+  moved = outside | (theta != asked[2])
   return nxt, (nxt - pose) / dt, moved
+
+
+def _asked(ws: Workspace, pose: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(the pose (3,) that ``u`` clipped to ±u_max asks for, whether it leaves the disc ())."""
+  step = jnp.asarray(ws.u_max, pose.dtype) * ws.control_dt
+  asked = pose + jnp.clip(u * ws.control_dt, -step, step)
+  return asked, jnp.sum(jnp.square(asked[:2])) > ws.radius * ws.radius
 
 
 # The bounds project_command applies, in the order command_bounds reports them.
@@ -229,14 +234,12 @@ def command_bounds(ws: Workspace, pose: jax.Array, actions: jax.Array) -> jax.Ar
   derivative loses the components it cuts off, which is what stalls a gradient solve.
   """
   u_max = jnp.asarray(ws.u_max, pose.dtype)
-  step_max = u_max * ws.control_dt
 
   def step(pose, u):
     nxt, _, _ = project_command(ws, pose, u)
-    want = pose + jnp.clip(u * ws.control_dt, -step_max, step_max)  # as project_command
-    disc = jnp.sum(jnp.square(want[:2])) > ws.radius ** 2
-    theta = nxt[2] != want[2]
-    return nxt, jnp.concatenate([jnp.stack([disc, theta]), jnp.abs(u) >= u_max])
+    asked, outside = _asked(ws, pose, u)
+    return nxt, jnp.concatenate([jnp.stack([outside, nxt[2] != asked[2]]),
+                                 jnp.abs(u) >= u_max])
   return jax.lax.scan(step, pose, actions)[1]
 
 
