@@ -239,9 +239,14 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
   # first column is the start distance, and it runs the control steps asked for.
   loop = headroom.write_model_loop(test_cfg, tmp_path / "starts.npz", tmp_path / "loop",
                                    [("adam", 0.01)], 2)
-  every = loop["solvers"]["adam:0.01"]["median_rmse_mm_every_step"]
+  row = loop["solvers"]["adam:0.01"]
+  every = row["median_rmse_mm_every_step"]
   assert len(every) == 3 and every[0] == pytest.approx(
       float(np.median(states["final_rmse_mm"])), abs=0.01)
+  # Per episode, the RMSE after the last control step, and the best over all of them.
+  assert np.median(row["last_rmse_mm"]) == pytest.approx(every[-1], abs=0.01)
+  assert np.all(np.asarray(row["best_rmse_mm"]) <= np.minimum(row["last_rmse_mm"],
+                                                               states["final_rmse_mm"]) + 0.01)
   with pytest.raises(ValueError, match="u_max is traced"):
     jax.jit(lambda u: model_loop(*untrained, states["history"][0], states["past_actions"][0],
                                  states["ee_pose"][0], states["actions"][0], states["goal"][0],

@@ -204,10 +204,10 @@ def _per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, f
 
 def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Config,
               what: str = "plan_rmse_mm", from_starts: bool = False) -> dict:
-  """Medians and counts below the success threshold at a few steps of each (E, S) curve;
-  ``what`` names the curves' quantity in the keys. ``from_starts``: the states are task
-  starts, where no closed loop ran, so their RMSE is the start distance and there is no
-  plan."""
+  """Medians and counts below the success threshold at a few steps of each (E, S) curve, and
+  per episode its best and its last value; ``what`` names the curves' quantity in the keys.
+  ``from_starts``: the states are task starts, where no closed loop ran, so their RMSE is the
+  start distance and there is no plan."""
   tol = 1e3 * cfg.control.success_tol
   rows = {}
   for key, rmse in curves.items():
@@ -215,7 +215,8 @@ def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Confi
     rows[key] = {
         f"median_{what}": {str(s): float(np.median(rmse[:, s])) for s in steps},
         "episodes_below_success_tol": {str(s): int((rmse[:, s] < tol).sum()) for s in steps},
-        f"best_{what}": np.min(rmse, axis=1).round(2).tolist()}
+        f"best_{what}": np.min(rmse, axis=1).round(2).tolist(),
+        f"last_{what}": rmse[:, -1].round(2).tolist()}
   measured = ({"start_rmse_mm": states["final_rmse_mm"].round(2).tolist()} if from_starts else
               {"closed_loop_final_rmse_mm": states["final_rmse_mm"].round(2).tolist(),
                "closed_loop_plan_rmse_mm": states["plan_rmse_mm"].round(2).tolist()})
