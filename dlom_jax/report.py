@@ -250,6 +250,30 @@ def _handover_lines(ho: dict, title: str) -> list[str]:
   return lines + [""]
 
 
+def _headroom_lines(r: dict, rel: str, figure: str | None = None) -> list[str]:
+  """The report's section for one plan_headroom.json or model_loop.json
+  (experiments.plan_headroom): each solver's median RMSE at the recorded steps, and how many
+  episodes are below the success threshold at the last one."""
+  loop = "control_steps" in r
+  what = "rmse_mm" if loop else "plan_rmse_mm"
+  tol = r["success_tol_mm"]
+  rows = r["solvers"]
+  steps = list(next(iter(rows.values()))[f"median_{what}"])
+  lines = [f"### `{rel}`", "", _prov(r), "",
+           (f"{r['control_steps']} control steps of the MPC, {r['grad_steps']} gradient steps "
+            "each, with the learned model as the plant; the RMSE to the goal"
+            if loop else "Gradient steps on one control step's plan; the plan's RMSE to the "
+            "goal as the learned model predicts it")
+           + f", from `{r['states']}` ({r['episodes']} episodes, horizon {r['horizon']}).", "",
+           f"| solver | median (mm) at step {' / '.join(steps)} | below {tol:g} mm at step "
+           f"{steps[-1]} |", "| --- | --- | --- |"]
+  for key, row in rows.items():
+    lines.append(f"| {key} | " + " / ".join(_fmt(row[f'median_{what}'][s], '.3g')
+                                            for s in steps)
+                 + f" | {row['episodes_below_success_tol'][steps[-1]]} of {r['episodes']} |")
+  return lines + [""] + ([f"![{rel}]({figure})", ""] if figure else [])
+
+
 def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
   """What a preset smaller than the paper's can show, and which large tasks it solved."""
   if cfg.name == "paper":
@@ -409,6 +433,19 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   for path in sorted(workdir.glob("handover_*/handover.json")):  # runs kept in results/
     lines += _handover_lines(json.loads(path.read_text()),
                              f"### Policy first, MPC to finish: `{path.parent.name}`")
+  headroom = [p for pattern in ("plan_headroom*.json", "plan_headroom_*/*/plan_headroom.json",
+                                 "model_loop*.json", "model_loop_*/*/model_loop.json")
+              for p in sorted(workdir.glob(pattern))]
+  if headroom:  # experiments.plan_headroom's runs, kept in results/
+    lines += ["## How far the solver takes a plan (ours)", "",
+              "`plan_headroom.json`: what more gradient steps make of one control step's plan; "
+              "`model_loop.json`: the MPC's closed loop with the learned model as the plant, "
+              "so that no model error is left and whatever stalls is the solver's. "
+              "[docs/control.md](../docs/control.md) reads them.", ""]
+    for path in headroom:
+      figure = path.with_suffix(".png")
+      lines += _headroom_lines(json.loads(path.read_text()), path.relative_to(workdir).as_posix(),
+                               figure.relative_to(workdir).as_posix() if figure.exists() else None)
   pf, d = _load(workdir, "control", "perf.json")
   if pf:
     from dlom_jax.control.perf import perf_rows  # here: perf imports this module

@@ -836,6 +836,32 @@ def test_a_resumed_handover_must_match_the_policy_and_what_it_reads(test_cfg, tm
   assert len({first, *others}) == 6
 
 
+def test_the_report_shows_each_headroom_and_model_loop_run(test_cfg, tmp_path):
+  from dlom_jax.report import report
+  prov = {"command": "python -m experiments.plan_headroom", "commit": "abcdef0",
+          "device": {"devices": ["cpu"]}, "date": "2026-12-18"}
+  common = {"provenance": prov, "states": "runs/starts.npz", "episodes": 4, "horizon": 200,
+            "success_tol_mm": 10.0}
+  plan = {**common, "solvers": {"adam:0.01": {
+      "median_plan_rmse_mm": {"0": 266.0, "100": 4.91}, "episodes_below_success_tol":
+      {"0": 0, "100": 3}}}}
+  loop = {**common, "control_steps": 60, "grad_steps": 2, "solvers": {"sgd:0.1": {
+      "median_rmse_mm": {"0": 261.5, "1": 257.0, "60": 146.3}, "episodes_below_success_tol":
+      {"0": 0, "1": 0, "60": 1}}}}
+  (tmp_path / "plan_headroom_a" / "exact").mkdir(parents=True)
+  (tmp_path / "plan_headroom_a" / "exact" / "plan_headroom.json").write_text(json.dumps(plan))
+  (tmp_path / "model_loop.json").write_text(json.dumps(loop))
+  text = report(test_cfg, tmp_path).split("## How far the solver takes a plan (ours)")[1]
+  first, second = text.split("### `plan_headroom_a/exact/plan_headroom.json`")[1].split(
+      "### `model_loop.json`")
+  assert "Gradient steps on one control step's plan" in first and "(4 episodes, horizon 200)" \
+      in first
+  assert "| adam:0.01 | 266 / 4.91 | 3 of 4 |" in first
+  assert "60 control steps of the MPC, 2 gradient steps each" in second
+  assert "| solver | median (mm) at step 0 / 1 / 60 | below 10 mm at step 60 |" in second
+  assert "| sgd:0.1 | 262 / 257 / 146 | 1 of 4 |" in second
+
+
 def test_the_report_shows_each_handover_run(test_cfg, tmp_path):
   from dlom_jax.report import report
   large = {"n": 8, "success_rate": 0.875, "held_success_rate": 0.75,
