@@ -56,6 +56,14 @@ def test_planner_ends_on_the_target():
   tip0, tip1, tipw = (np.asarray(start.keypoints)[-1], np.asarray(goal.keypoints)[-1],
                       shapes[0, -1])
   assert np.linalg.norm(tipw - tip0) < np.linalg.norm(tip1 - tip0)
+  # The target's wrench, when the caller has it, is used in place of P2FT's.
+  target_wrench = p2ft.predict(p_params, goal.keypoints.reshape(-1))
+  given = jax.jit(lambda w: plan_waypoints(p2ft, p_params, f2pt, f_params, goal.keypoints,
+                                           start.wrench, 4, target_wrench=w))
+  np.testing.assert_allclose(np.asarray(given(target_wrench)), shapes, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(given(start.wrench))[:3],
+                             np.broadcast_to(f2pt.predict(f_params, start.wrench).reshape(11, 2),
+                                             (3, 11, 2)), atol=1e-5)
 
 
 def test_anchored_planner_runs_from_the_measured_shape_to_the_target():

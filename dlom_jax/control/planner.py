@@ -115,8 +115,8 @@ def plan_waypoints(p2ft: Any, p2ft_params: Any, f2pt: Any, f2pt_params: Any, tar
                    wrench: jax.Array, n_waypoints: int | jax.Array,
                    max_waypoints: int | None = None, start: jax.Array | None = None,
                    anchor: float | jax.Array = 0.0,
-                   feasible: Callable[[jax.Array, jax.Array], jax.Array] | None = None
-                   ) -> jax.Array:
+                   feasible: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+                   target_wrench: jax.Array | None = None) -> jax.Array:
   """(n_waypoints, K, 2) shape waypoints from the current wrench (3,) to ``target`` (K, 2).
 
   ``p2ft`` and ``f2pt`` are anything with ``predict(params, x)`` on flat keypoints and
@@ -126,11 +126,13 @@ def plan_waypoints(p2ft: Any, p2ft_params: Any, f2pt: Any, f2pt_params: Any, tar
   :func:`force_waypoints`). With the measured shape ``start`` (K, 2), ``anchor`` in
   [0, 1] (may be traced) blends in the end-point correction of F2PT's error described
   above; 0 is the paper's planner. ``feasible(wrenches (W, 3), shapes (W, K, 2)) -> (W,)``
-  turns on the repair (:func:`drop_infeasible`). Pure, so it jits and vmaps over tasks,
+  turns on the repair (:func:`drop_infeasible`). ``target_wrench`` (3,): P2FT's at
+  ``target``, for a caller that has it already. Pure, so it jits and vmaps over tasks,
   waypoint counts and anchors.
   """
   k = target.shape[-2]
-  target_wrench = p2ft.predict(p2ft_params, target.reshape(-1))
+  if target_wrench is None:
+    target_wrench = p2ft.predict(p2ft_params, target.reshape(-1))
   forces = force_waypoints(wrench, target_wrench, n_waypoints, max_waypoints)
   size = forces.shape[0]
   shapes = f2pt.predict(f2pt_params, forces).reshape(size, k, 2)

@@ -385,12 +385,13 @@ def episodes_program(env: DLOEnv, models: Models, settings: list[Setting], *, n_
     feasible = (functools.partial(waypoint_feasibility, env.cfg, planner) if repair else None)
 
     def plan(start: State, target: jax.Array, hyper: Hyper):
+      target_wrench = maps.p2ft.predict(maps.p2ft_params, target.reshape(-1))
       ways = plan_waypoints(maps.p2ft, maps.p2ft_params, maps.f2pt, maps.f2pt_params, target,
                             start.wrench, hyper.n_waypoints, max_way, start=start.keypoints,
-                            anchor=hyper.anchor, feasible=feasible)
+                            anchor=hyper.anchor, feasible=feasible,
+                            target_wrench=target_wrench)
       if not fallback:
         return ways, jnp.zeros((), bool)
-      target_wrench = maps.p2ft.predict(maps.p2ft_params, target.reshape(-1))
       give_up = path_infeasible(env.cfg, start.wrench, target_wrench, hyper.n_waypoints,
                                 max_way)
       # Given up, the path is the target alone (what the episode's figures then show).
