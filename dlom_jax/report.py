@@ -443,8 +443,13 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               "so that no model error is left and whatever stalls is the solver's. "
               "[docs/control.md](../docs/control.md) reads them.", ""]
     for path in headroom:
+      run, rel = json.loads(path.read_text()), path.relative_to(workdir).as_posix()
+      if not (isinstance(run, dict) and run.get("solvers") and "success_tol_mm" in run):
+        lines += [f"### `{rel}`", "", "Not a plan_headroom run's file (no `solvers`): left out.",
+                  ""]
+        continue
       figure = path.with_suffix(".png")
-      lines += _headroom_lines(json.loads(path.read_text()), path.relative_to(workdir).as_posix(),
+      lines += _headroom_lines(run, rel,
                                figure.relative_to(workdir).as_posix() if figure.exists() else None)
   pf, d = _load(workdir, "control", "perf.json")
   if pf:

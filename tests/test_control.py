@@ -859,7 +859,9 @@ def test_the_report_shows_each_headroom_and_model_loop_run(test_cfg, tmp_path):
   (tmp_path / "plan_headroom_a" / "exact").mkdir(parents=True)
   (tmp_path / "plan_headroom_a" / "exact" / "plan_headroom.json").write_text(json.dumps(plan))
   (tmp_path / "model_loop.json").write_text(json.dumps(loop))
+  (tmp_path / "model_loop_notes.json").write_text(json.dumps({"note": "not a run"}))
   text = report(test_cfg, tmp_path).split("## How far the solver takes a plan (ours)")[1]
+  assert "### `model_loop_notes.json`\n\nNot a plan_headroom run's file" in text
   first, second = text.split("### `plan_headroom_a/exact/plan_headroom.json`")[1].split(
       "### `model_loop.json`")
   assert "Gradient steps on one control step's plan" in first and "(4 episodes, horizon 200)" \
