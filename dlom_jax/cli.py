@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import typing
 from typing import Callable
 from pathlib import Path
 
 from dlom_jax import config as config_lib
-from dlom_jax.utils import atomic_write_text
+from dlom_jax.utils import atomic_write_text, read_json
 
 
 def parse(description: str, argv: list[str] | None = None, default_preset: str = "paper",
@@ -70,12 +69,9 @@ def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],
   """A results file named by a command's ``flag``, or an exit that names the flag, the
   file and what is wrong: unreadable, not JSON, or not ``kind`` (``is_kind`` is False)."""
   try:
-    results = json.loads(Path(path).read_text())
-  except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
-    raise SystemExit(f"{flag} {path}: cannot read it as JSON ({e})") from None
-  if not is_kind(results):
-    raise SystemExit(f"{flag} {path}: not {kind}")
-  return results
+    return read_json(path, is_kind, kind)
+  except ValueError as e:
+    raise SystemExit(f"{flag} {e}") from None
 
 
 def write_config(cfg: config_lib.Config, workdir: str | Path) -> Path:

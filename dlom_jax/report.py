@@ -6,14 +6,13 @@ of a folder that keeps separate runs' files side by side, such as ``results/``.
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 from dlom_jax import config as config_lib
 from dlom_jax.control import robustness
-from dlom_jax.control.benchmark import PAPER_TABLE
-from dlom_jax.utils import utc_now
+from dlom_jax.control.benchmark import PAPER_TABLE, SHAPE_CONTROL_KIND, is_shape_control
+from dlom_jax.utils import read_json, utc_now
 
 
 def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
@@ -25,7 +24,7 @@ def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
   for rel in (f"{stage_dir}/", ""):
     path = workdir / rel / name
     if path.exists():
-      return json.loads(path.read_text()), rel
+      return read_json(path), rel
   return None, ""
 
 
@@ -114,7 +113,7 @@ def _shape_control_lines(sc: dict, pp: dict | None, d: str, workdir: Path, hold:
                    f"| {_fmt(a['failed_plan_rmse_mm_median'], '.1f')} |")
   diagnosis = workdir / d / "hybrid_failures.json"
   if diagnosis.exists():
-    lines += _failure_lines(json.loads(diagnosis.read_text()), d)
+    lines += _failure_lines(read_json(diagnosis), d)
   gifs = [f"[{name}]({d}shape_control_{name}.gif)" for name in sc["settings"]
           if (workdir / d / f"shape_control_{name}.gif").exists()]
   parts = [""]
@@ -310,7 +309,7 @@ def _beside_lines(workdir: Path) -> list[str]:
   """Which stages a run with ``reproduce --jobs`` > 1 ran (the report left out): their
   timings, the latency bench's included, may have been taken on shared cores."""
   record = workdir / "stages.json"
-  done = timed_stages(json.loads(record.read_text())) if record.exists() else {}
+  done = timed_stages(read_json(record)) if record.exists() else {}
   shared = {s: v["jobs"] for s, v in done.items() if v.get("jobs", 1) > 1}
   if not shared:
     return []
@@ -403,14 +402,17 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   # results/ also keeps other runs of the experiment (another optimizer, another card), each
   # in its own folder, and other latency benches beside the first.
   for path in sorted(workdir.glob("shape_control_*/shape_control.json")):
-    rel = f"{path.parent.name}/"
-    lines += _shape_control_lines(json.loads(path.read_text()), None, rel, workdir, hold,
-                                  f"### Shape control, another run: `{rel}`")
+    rel, other = f"{path.parent.name}/", read_json(path)
+    title = f"### Shape control, another run: `{rel}`"
+    if not is_shape_control(other):
+      lines += [title, "", f"Not {SHAPE_CONTROL_KIND}: left out.", ""]
+      continue
+    lines += _shape_control_lines(other, None, rel, workdir, hold, title)
   lat, _ = _load(workdir, "control", "shape_control_latency.json")
   if lat:
     lines += _latency_lines(lat, "## MPC latency per control step")
   for path in sorted(workdir.glob("shape_control_latency_*.json")):
-    lines += _latency_lines(json.loads(path.read_text()),
+    lines += _latency_lines(read_json(path),
                             f"### MPC latency, another run: `{path.name}`")
   ms, d = _load(workdir, "control", "mpc_solvers.json")
   if ms:
@@ -419,7 +421,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   if rb:
     lines += _robustness_lines(rb, d)
   for path in sorted(workdir.glob("robustness_*.json")):  # other runs, in results/
-    other = json.loads(path.read_text())
+    other = read_json(path)
     title = f"### Robustness, another run: `{path.name}`"
     if not (robustness.is_results(other) and "soak" in other):
       lines += [title, "", "Not a robustness run's file (no `curves`, `soak` or `suites`): "
@@ -431,7 +433,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   if ho:
     lines += _handover_lines(ho, "## Policy first, MPC to finish (ours)")
   for path in sorted(workdir.glob("handover_*/handover.json")):  # runs kept in results/
-    lines += _handover_lines(json.loads(path.read_text()),
+    lines += _handover_lines(read_json(path),
                              f"### Policy first, MPC to finish: `{path.parent.name}`")
   headroom = [p for pattern in ("plan_headroom*.json", "plan_headroom_*/*/plan_headroom.json",
                                  "model_loop*.json", "model_loop_*/*/model_loop.json")
@@ -443,7 +445,7 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               "so that no model error is left and whatever stalls is the solver's. "
               "[docs/control.md](../docs/control.md) reads them.", ""]
     for path in headroom:
-      run, rel = json.loads(path.read_text()), path.relative_to(workdir).as_posix()
+      run, rel = read_json(path), path.relative_to(workdir).as_posix()
       if not (isinstance(run, dict) and run.get("solvers") and "success_tol_mm" in run):
         lines += [f"### `{rel}`", "", "Not a plan_headroom run's file (no `solvers`): left out.",
                   ""]
@@ -475,14 +477,14 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
               f"{paper['small']:.0%} small, {paper['rmse_mm']} mm.", ""]
     lines += [f"![sweep]({d}sweep_mpc.png)", ""]
   if pp:
-    tr = pp["training"]
-    steps = tr.get("checkpoint_env_steps") or tr.get("env_steps")
+    ppo_tr = pp["training"]
+    steps = ppo_tr.get("checkpoint_env_steps") or ppo_tr.get("env_steps")
     lines += ["## PPO baseline", "", _prov(pp), "",
               f"Policy trained for {_fmt(steps, ',')} environment steps"
-              f"{' in ' + str(tr['legs']) + ' legs' if tr.get('legs', 1) > 1 else ''}; "
-              f"training throughput {_fmt(tr.get('env_steps_per_s'), '.0f')} environment "
-              f"steps/s (evaluations included), brax's training-only rate "
-              f"{_fmt(tr.get('training_sps_median'), '.0f')}.", ""]
+              f"{' in ' + str(ppo_tr['legs']) + ' legs' if ppo_tr.get('legs', 1) > 1 else ''}; "
+              f"training throughput {_fmt(ppo_tr.get('env_steps_per_s'), '.0f')} "
+              f"environment steps/s (evaluations included), brax's training-only rate "
+              f"{_fmt(ppo_tr.get('training_sps_median'), '.0f')}.", ""]
     if pp.get("training_note"):
       lines += [f"Note: {pp['training_note']}.", ""]
     lines += [f"![curve]({d_pp}ppo_curve.png)", ""]

@@ -11,7 +11,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
@@ -252,6 +252,19 @@ def map_padded(fn, arrays, batch: int):
     idx = np.concatenate([idx, np.full(batch - count, idx[0])])
     out.append(np.asarray(fn(*(jnp.asarray(a[idx]) for a in arrays)))[:count])
   return np.concatenate(out)
+
+
+def read_json(path: str | os.PathLike, is_kind: Callable[[Any], bool] | None = None,
+              kind: str = "") -> Any:
+  """A JSON file's contents, or a ValueError that names the file and what is wrong:
+  unreadable, not JSON, or (``is_kind`` False) not ``kind``."""
+  try:
+    results = json.loads(Path(path).read_text())
+  except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
+    raise ValueError(f"{path}: cannot read it as JSON ({e})") from None
+  if is_kind is not None and not is_kind(results):
+    raise ValueError(f"{path}: not {kind}")
+  return results
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

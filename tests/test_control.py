@@ -255,6 +255,22 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
   assert np.median(row["last_rmse_mm"]) == pytest.approx(every[-1], abs=0.01)
   assert np.all(np.asarray(row["best_rmse_mm"]) <= np.minimum(row["last_rmse_mm"],
                                                                states["final_rmse_mm"]) + 0.01)
+  # A horizon longer than the states' plans is refused, not cut to them and recorded whole.
+  longer = dataclasses.replace(test_cfg, control=dataclasses.replace(
+      test_cfg.control, steps_per_waypoint=states["actions"].shape[-2] + 1))
+  with pytest.raises(ValueError, match=f"steps_per_waypoint={t + 1}: the states' plans hold "
+                     f"{t} steps"):
+    headroom.write_model_loop(longer, tmp_path / "starts.npz", tmp_path / "longer",
+                              [("adam", 0.01)], 2)
+  # A diverged rollout is named, not counted as a failure or written as NaN.
+  curve = np.array([[3.0, 2.0], [3.0, np.nan]])
+  with pytest.raises(ValueError, match=r"adam:0.01: rmse_mm is not finite in episodes \[1\] "
+                     rf"\(tasks \[{states['task'][1]}\]\)"):
+    headroom.summarise({"adam:0.01": curve}, states, test_cfg, "rmse_mm", from_starts=True)
+  # A file that is not a Table I program's resume file is named as such.
+  np.savez(tmp_path / "other.npz", done=np.asarray(3))
+  with pytest.raises(ValueError, match="other.npz: no carry/history in it; not a resume file"):
+    headroom.extract_stalled(tmp_path / "other.npz", tmp_path / "tasks.npz", test_cfg)
   with pytest.raises(ValueError, match="u_max is traced"):
     jax.jit(lambda u: model_loop(*untrained, states["history"][0], states["past_actions"][0],
                                  states["ee_pose"][0], states["actions"][0], states["goal"][0],
@@ -522,6 +538,11 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
       test_cfg.control, projection_gradient="straight_through"))
   assert episodes_fingerprint([settings[0]], suite, through, controllers) != fingerprint(
       settings[0])
+  # A resumed run plans its waypoints again, so other planner models are another run.
+  replanned = dataclasses.replace(controllers, f2pt_params=jax.tree_util.tree_map(
+      lambda x: x + 1, controllers.f2pt_params))
+  assert episodes_fingerprint([settings[0]], suite, test_cfg, replanned) != fingerprint(
+      settings[0])
   key = lambda s: _setting_key(s.label, vars(s))
   assert key(settings[0]) == key(earlier) != key(guarded)
   assert key(holding) not in (key(settings[0]), key(guarded))
@@ -539,6 +560,14 @@ def test_one_program_mixes_planners_and_optimizers(env, controllers, test_cfg):
   held = dataclasses.replace(settings[0], label="held", hold_tol=1.0)
   program = episodes_program(env, controllers, settings + [held], n_steps=cc.n_steps,
                              segment_steps=3)
+  # A Hyper with more waypoints than the program's plan holds would lose the target.
+  too_many = stack_settings(settings + [held])
+  too_many = too_many.replace(n_waypoints=too_many.n_waypoints + program.max_waypoints)
+  with pytest.raises(ValueError, match=r"n_waypoints=\[\d.*exceeds the program's "
+                     f"{program.max_waypoints}"):
+    run_episodes(program, starts, targets, too_many)
+  with pytest.raises(ValueError, match="holds 4 waypoints .* short of the target"):
+    force_waypoints(jnp.zeros(3), jnp.ones(3), 5, max_waypoints=4)
   out, _ = run_episodes(program, starts, targets, stack_settings(settings + [held]))
   assert out["rmse"].shape == (7, 2, cc.n_steps) and np.isfinite(out["rmse"]).all()
   on_target = out["waypoint"][6] == held.n_waypoints - 1
@@ -889,3 +918,24 @@ def test_the_report_shows_each_handover_run(test_cfg, tmp_path):
          "the target below 5 mm." in text
   assert "| rl>p_mpc_short | paper | 8 | 87.5% | 75.0% | 2.5 |" in text
   assert "| rl | paper | 8 | 75.0% | 75.0% | 2.5 |" in text
+
+
+def test_the_report_lists_each_missing_stage_and_names_a_corrupt_file(test_cfg, tmp_path):
+  from dlom_jax.report import report
+  prov = {"command": "python -m experiments.ppo", "commit": "abcdef0",
+          "device": {"devices": ["cpu"]}, "date": "2026-12-18"}
+  (tmp_path / "ppo.json").write_text(json.dumps({"provenance": prov,
+                                                 "training": {"env_steps": 1000}}))
+  text = report(test_cfg, tmp_path)
+  assert "Policy trained for 1,000 environment steps" in text
+  missing = text.split("No result file was found for: ")[1].split(". Run")[0]
+  assert missing == ("data (collect), transformers, dynamics models (prediction), "
+                     "shape control (Table I), MPC sweep")
+  (tmp_path / "shape_control_notes").mkdir()
+  (tmp_path / "shape_control_notes" / "shape_control.json").write_text(json.dumps({"a": 1}))
+  assert ("### Shape control, another run: `shape_control_notes/`\n\nNot a "
+          "shape_control.json: it holds no 'settings', 'suites' and 'table': left out."
+          in report(test_cfg, tmp_path))
+  (tmp_path / "transformers.json").write_text("{not json")
+  with pytest.raises(ValueError, match="transformers.json: cannot read it as JSON"):
+    report(test_cfg, tmp_path)

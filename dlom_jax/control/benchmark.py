@@ -38,7 +38,8 @@ from dlom_jax.models import dynamics, representation
 from dlom_jax.train.trainer import CheckpointError
 from dlom_jax.sim import DLOEnv
 from dlom_jax.sim.env import Workspace
-from dlom_jax.utils import call_times_ms, display_path, provenance, save_figure, write_json
+from dlom_jax.utils import (call_times_ms, display_path, provenance, read_json, save_figure,
+                            write_json)
 from dlom_jax.viz import animate_episode
 
 # The repository's committed models (pretrained/), the paper preset's defaults.
@@ -245,10 +246,21 @@ def run_by_horizon(env: DLOEnv, models: Models, settings: list[Setting],
   return merged, timing
 
 
+def planner_leaves(models: Models) -> list:
+  """The planners' parameters (the moving P2FT/F2PT, and the static pair if loaded) as
+  arrays: what a fingerprint of episodes that plan must cover."""
+  planners = [models.p2ft_params, models.f2pt_params]
+  if models.static is not None:
+    planners += [models.static.p2ft_params, models.static.f2pt_params]
+  return [np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(planners)]
+
+
 def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
-                         cfg: config_lib.Config, models: Models) -> str:
+                         cfg: config_lib.Config, models: Models,
+                         with_planners: bool = True) -> str:
   """What a resume file of these episodes must match: the settings, the simulator, the
-  loop's options, the tasks and the dynamics model's parameters."""
+  loop's options, the tasks, the dynamics model's parameters and (``with_planners``) the
+  planners' (:func:`planner_leaves`): a resumed run plans its waypoints again."""
   h = hashlib.sha256()
   h.update(json.dumps([_setting_fields(vars(s)) for s in settings], sort_keys=True).encode())
   # Only what the episodes depend on: a rerun with other benchmark settings still resumes.
@@ -266,6 +278,8 @@ def episodes_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
     h.update(np.ascontiguousarray(getattr(suite, f)).tobytes())
   for leaf in jax.tree_util.tree_leaves(models.dynamics_params):
     h.update(np.asarray(leaf).tobytes())
+  for leaf in planner_leaves(models) if with_planners else []:
+    h.update(leaf.tobytes())
   return h.hexdigest()
 
 
@@ -577,6 +591,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
                      "directory (--static-transformers DIR)")
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
   check_models(models, cfg)
+  if episodes and (workdir / "ppo.json").exists():  # a bad one is refused before, not after
+    read_json(workdir / "ppo.json", is_ppo_results, PPO_RESULTS_KIND)
   if episodes:
     suites = tasks_lib.select_suites(
         tasks_lib.load_suites(tasks_path, cfg) if tasks_path else
@@ -611,7 +627,9 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
     if not episodes:
       return {"mpc_step_ms": latency}
   elif (workdir / "shape_control_latency.json").exists():  # measured by an earlier call
-    latency = json.loads((workdir / "shape_control_latency.json").read_text())["mpc_step_ms"]
+    latency = read_json(workdir / "shape_control_latency.json",
+                        lambda r: isinstance(r, dict) and "mpc_step_ms" in r,
+                        "a shape_control_latency.json (no 'mpc_step_ms')")["mpc_step_ms"]
   out, timing = run_by_horizon(env, models, settings, joined, cfg, workdir / "episodes",
                                cfg.control.one_program)
   m = metrics.episode_metrics(out["rmse"], out["keypoints"], out["actions"],
@@ -668,7 +686,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   results["table"]["rl"] = {"ours": None, "paper": PAPER_TABLE["rl"],
                             "note": "no ppo.json here yet: run experiments.train_ppo"}
   if (workdir / "ppo.json").exists():  # PPO evaluated first (or in parallel): its row joins
-    merge_rl_row(results, json.loads((workdir / "ppo.json").read_text()))
+    merge_rl_row(results, read_json(workdir / "ppo.json", is_ppo_results, PPO_RESULTS_KIND))
   write_json(workdir / "shape_control.json", results)
   paper_idx = np.arange(len(suites["paper"])) if "paper" in suites else np.arange(len(joined))
   part = {k: out[k][:, paper_idx] for k in ("rmse", "keypoints", "waypoints", "waypoint")}

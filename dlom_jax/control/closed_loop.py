@@ -312,8 +312,9 @@ def episode_segment(plant: SimPlant | ModelPlant, model: DynamicsModel, params: 
   A carry perturbed by :func:`episode_init` runs the plant's test rod, delays the commands
   and measures through the perturbations: the controller (the MPC, the switching test, the
   tension guard and the hold) reads the measurement, while ``rmse``, ``keypoints`` and
-  ``actions`` stay the plant's true values. Its per-step arrays add ``measured_keypoints``
-  (T, K, 2), ``measured_wrench`` (T, 3), the true ``wrench`` (T, 3) and ``commands`` (T, 3),
+  ``actions`` stay the plant's true values, as does ``wrench`` (T, 3), which every
+  episode keeps. Its per-step arrays add ``measured_keypoints`` (T, K, 2),
+  ``measured_wrench`` (T, 3) and ``commands`` (T, 3),
   the commands as the controller sent them (after the tension guard and the hold);
   ``actions`` are those the plant executed, ``delay`` steps later.
   """

@@ -58,7 +58,9 @@ def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None
 
 def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,
                     setting: int = 0, suite: str = "paper") -> dict[str, np.ndarray]:
-  """The MPC's last state in each failed episode of ``setting`` on ``suite``.
+  """The MPC's last state in each failed episode of ``setting`` on ``suite`` whose loop had
+  reached the plan's last waypoint (the highest any of the setting's episodes reached: the
+  target), so that its next solve aims at the target.
 
   ``resume`` is a finished program's resume file and ``tasks_path`` the task file of
   its run. Returns arrays with a leading episode axis: history (E, H, K, 2),
@@ -71,17 +73,21 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   if suite not in suites:
     raise ValueError(f"--suite {suite!r}: the task file holds {sorted(suites)}")
   z = dict(np.load(resume))
-  if int(z["done"]) < cfg.control.n_steps:
-    raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
-                     f"{cfg.control.n_steps} control steps; extract from a finished one")
   # The carry's leaves are saved by name (strategies.carry_key): read the ones needed.
   names = {"history": "carry/history", "past": "carry/past_actions",
            "pose": "carry/obs.ee_pose", "keypoints": "carry/obs.keypoints",
            "actions": "carry/actions", "way": "carry/waypoint"}
-  missing = [key for key in names.values() if key not in z]
+  missing = [key for key in ["done", *names.values(), "out/rmse", "out/predicted"]
+             if key not in z]
   if missing:
-    raise ValueError(f"{resume}: no {missing[0]} in it; not a resume file of this closed loop "
-                     "(or one from before its carry was saved by name)")
+    raise ValueError(f"{resume}: no {missing[0]} in it; not a resume file of this closed "
+                     "loop's Table I program (or one from before its carry was saved by name)")
+  if int(z["done"]) < cfg.control.n_steps:
+    raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
+                     f"{cfg.control.n_steps} control steps; extract from a finished one")
+  n_settings = z["carry/history"].shape[0]
+  if not 0 <= setting < n_settings:
+    raise ValueError(f"--setting {setting}: the program ran settings 0..{n_settings - 1}")
   history, past, pose, keypoints, actions, way = (z[names[k]][setting] for k in (
       "history", "past", "pose", "keypoints", "actions", "way"))
   sl = tasks_lib.suite_slices(suites)[suite]
@@ -193,8 +199,12 @@ def _per_solver(cfg: config_lib.Config, states: dict, solvers: list[tuple[str, f
   """{"name:lr": what ``make(model, params, horizon, name, lr)``, a function of one
   episode's (history, past actions, ee pose, actions, goal), computes}, vmapped over the
   states' episodes."""
+  horizon, buffer = cfg.control.steps_per_waypoint, states["actions"].shape[-2]
+  if horizon > buffer:  # the plan would be cut to the buffer and recorded as the horizon
+    raise ValueError(f"control.steps_per_waypoint={horizon}: the states' plans hold {buffer} "
+                     f"steps; pass a horizon of at most {buffer}, or states saved with a "
+                     "longer one")
   model, params = load_dynamics(cfg, dynamics_dir)
-  horizon = min(cfg.control.steps_per_waypoint, states["actions"].shape[-2])
   args = [jnp.asarray(states[key]) for key in ("history", "past_actions", "ee_pose", "actions",
                                                "goal")]
   return {f"{name}:{lr:g}": jax.tree_util.tree_map(
@@ -211,6 +221,11 @@ def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Confi
   tol = 1e3 * cfg.control.success_tol
   rows = {}
   for key, rmse in curves.items():
+    bad = np.nonzero(~np.isfinite(rmse).all(axis=1))[0]
+    if bad.size:  # a diverged rollout, not a failure to count, nor NaN in the JSON
+      raise ValueError(f"{key}: {what} is not finite in episodes {bad.tolist()} (tasks "
+                       f"{np.asarray(states['task'])[bad].tolist()}); the learned model's "
+                       "rollout diverged")
     steps = sorted({s for s in RECORD_STEPS if s < rmse.shape[1]} | {rmse.shape[1] - 1})
     rows[key] = {
         f"median_{what}": {str(s): float(np.median(rmse[:, s])) for s in steps},

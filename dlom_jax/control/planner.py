@@ -46,19 +46,23 @@ from dlom_jax.sim import statics
 PLANNERS = ("moving", "static", "exact")
 
 
-def _check_count(n: int | jax.Array) -> None:
-  """Refuses a concrete waypoint count below 1 (it would divide by zero)."""
+def _check_count(n: int | jax.Array, size: int | None = None) -> None:
+  """Refuses a concrete waypoint count below 1 (it would divide by zero) or above ``size``,
+  the waypoints the path holds (the path would end short of the target)."""
   try:
-    bad = int(n) < 1
+    n = int(n)
   except (jax.errors.ConcretizationTypeError, TypeError):
     return  # traced: the settings that fill it are validated on the host
-  if bad:
-    raise ValueError(f"n_waypoints={int(n)}: need at least one waypoint (the target)")
+  if n < 1:
+    raise ValueError(f"n_waypoints={n}: need at least one waypoint (the target)")
+  if size is not None and n > size:
+    raise ValueError(f"n_waypoints={n}: the path holds {size} waypoints (max_waypoints), so "
+                     "it would end short of the target")
 
 
 def _fractions(n: int | jax.Array, size: int, dtype) -> jax.Array:
   """(size, 1): k/n for waypoint k = 1..size, held at 1 past the n-th."""
-  _check_count(n)
+  _check_count(n, size)
   return jnp.minimum(jnp.arange(1, size + 1), n).astype(dtype)[:, None] / n
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
 from dlom_jax.control.benchmark import (episodes_fingerprint, load_study_inputs,
-                                        solve_inputs)
+                                        planner_leaves, solve_inputs)
 from dlom_jax.control.mpc import SOLVER_REVISIONS, solve_actions
 from dlom_jax.control.strategies import (Models, Setting, episodes_program, run_episodes,
                                          strategy_setting)
@@ -199,7 +199,10 @@ def point_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
   the program's solver tuple and step bound (the carried solver state's layout), the
   planners' parameters, the success definitions its summaries used and its solvers'
   revisions (:data:`dlom_jax.control.mpc.SOLVER_REVISIONS`)."""
-  h = hashlib.sha256(episodes_fingerprint(settings, suite, cfg, models).encode())
+  # The planners join after the fields below, as before they joined the episodes'
+  # fingerprint, so that the points saved in results/ still match.
+  h = hashlib.sha256(episodes_fingerprint(settings, suite, cfg, models,
+                                          with_planners=False).encode())
   h.update(json.dumps([list(program.optimizers), program.max_grad_steps,
                        cfg.control.success_tol, cfg.control.success_hold_steps,
                        cfg.control.abrupt_factor]).encode())
@@ -208,11 +211,8 @@ def point_fingerprint(settings: list[Setting], suite: tasks_lib.TaskSuite,
                     if SOLVER_REVISIONS[s.optimizer] > 1})
   if revised:
     h.update(json.dumps(revised).encode())
-  planners = [models.p2ft_params, models.f2pt_params]
-  if models.static is not None:
-    planners += [models.static.p2ft_params, models.static.f2pt_params]
-  for leaf in jax.tree_util.tree_leaves(planners):
-    h.update(np.asarray(leaf).tobytes())
+  for leaf in planner_leaves(models):
+    h.update(leaf.tobytes())
   return h.hexdigest()
 
 

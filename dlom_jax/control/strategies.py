@@ -25,8 +25,8 @@ different :class:`Setting` rows, so :func:`episodes_program` runs any mix of str
 optimizers and hyperparameter settings over a batch of tasks as one jitted program,
 vmapped over settings and over tasks through ``in_axes``; each setting may run under its
 own perturbation levels (:mod:`dlom_jax.control.perturbations`). A learned policy (the PPO
-baseline) plugs in through :func:`run_policy_episode`, which returns the same per-step
-arrays.
+baseline) plugs in through :func:`run_policy_episode`, which returns the per-step arrays
+of the MPC's episodes that do not come from a plan.
 """
 
 from __future__ import annotations
@@ -117,8 +117,8 @@ OPTIONAL_FIELDS = {"max_tension": ("guarded", "tension guard"),
 OFF_AT_ZERO = tuple(OPTIONAL_FIELDS) + ("fallback_horizon",)
 
 
-# name -> (waypoints from the config?, planner, repair, anchor); the position-only ones
-# have a single waypoint.
+# name -> (planner, repair, anchor); the position-only strategies, not here, have a single
+# waypoint.
 _HYBRIDS = {"hybrid": ("moving", False, 0.0), "hybrid_anchored": ("moving", False, 1.0),
             "hybrid_static": ("static", True, 0.0), "hybrid_exact": ("exact", True, 0.0),
             "hybrid_exact_linear": ("exact", False, 0.0),
@@ -537,7 +537,16 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   same bit for bit.
   """
   from dlom_jax.control.mpc import check_horizon
+  from dlom_jax.utils import concrete
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
+  # A Hyper built by hand rather than by program.hyper: past these static sizes the plan
+  # would silently lose its target, or the fallback its horizon.
+  for name, most in (("n_waypoints", program.max_waypoints),
+                     ("fallback_horizon", program.max_horizon)):
+    values = concrete(getattr(hyper, name))
+    if values is not None and values.size and values.max() > most:
+      raise ValueError(f"{name}={values.tolist()} exceeds the program's {most}: build the "
+                       f"program with settings that need as many")
   starts, targets = shard_tasks((starts, targets), devices)
   carry, way = program.init(starts, targets, hyper, perturb, history=history,
                             past_actions=past_actions)
@@ -730,7 +739,9 @@ def run_policy_episode(env: DLOEnv, policy: Callable[[jax.Array], jax.Array], st
                        perturb: Perturbation | None = None, task: jax.Array | int = 0,
                        learned_shape: Callable[[jax.Array], jax.Array] | None = None,
                        known_clamp: bool = False) -> dict:
-  """A learned policy's episode with the same outputs as the MPC's ``run_episode``.
+  """A learned policy's episode with the MPC's ``run_episode`` outputs that a policy has:
+  per step (T, ...) ``rmse``, ``keypoints``, ``actions`` and ``wrench``, and ``unstable``;
+  it plans no waypoints, so there is no ``waypoint`` or ``predicted``.
 
   ``policy(observation) -> u`` (3,) in m/s and rad/s, clipped to u_max by the simulator;
   the observation is :func:`policy_observation` (``include_wrench``, ``clamped_keypoint``
