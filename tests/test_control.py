@@ -268,8 +268,8 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
                      rf"\(tasks \[{states['task'][1]}\]\)"):
     headroom.summarise({"adam:0.01": curve}, states, test_cfg, "rmse_mm", from_starts=True)
   # A file that is not a Table I program's resume file is named as such.
-  np.savez(tmp_path / "other.npz", done=np.asarray(3))
-  with pytest.raises(ValueError, match="other.npz: no carry/history in it; not a resume file"):
+  np.savez(tmp_path / "other.npz", steps=np.asarray(3))
+  with pytest.raises(ValueError, match="other.npz: no done in it; not a resume file"):
     headroom.extract_stalled(tmp_path / "other.npz", tmp_path / "tasks.npz", test_cfg)
   with pytest.raises(ValueError, match="u_max is traced"):
     jax.jit(lambda u: model_loop(*untrained, states["history"][0], states["past_actions"][0],
