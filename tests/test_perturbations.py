@@ -596,7 +596,8 @@ def test_the_benchmark_perturbs_its_episodes_only_when_a_level_is_on(monkeypatch
       segment_steps=3))
   monkeypatch.setattr(benchmark, "run_episodes", fake_run)
   settings = [strategy_setting(n, test_cfg.control) for n in ("hybrid", "p_mpc")]
-  models = SimpleNamespace(dynamics_params={"w": np.ones(2)})
+  models = SimpleNamespace(dynamics_params={"w": np.ones(2)}, p2ft_params={"w": np.ones(1)},
+                           f2pt_params={"w": np.ones(1)}, static=None)
   with_perturb = lambda **kw: dataclasses.replace(test_cfg, control=dataclasses.replace(
       test_cfg.control, perturb=PerturbConfig(**kw)))
   for cfg in (test_cfg, with_perturb(seed=4), with_perturb(delay=1)):
