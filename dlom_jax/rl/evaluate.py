@@ -13,7 +13,6 @@ it from ``ppo.json`` when that runs later). Needs the ``rl`` extra (brax).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -22,10 +21,11 @@ import numpy as np
 
 from dlom_jax import cli, config as config_lib
 from dlom_jax.control import metrics, tasks as tasks_lib
-from dlom_jax.control.benchmark import PAPER_TABLE, merge_rl_row
+from dlom_jax.control.benchmark import (PAPER_TABLE, SHAPE_CONTROL_KIND, is_shape_control,
+                                        merge_rl_row)
 from dlom_jax.control.strategies import policy_inputs, run_policy_episode, to_numpy
 from dlom_jax.sim import DLOEnv
-from dlom_jax.utils import display_path, provenance, save_figure, write_json
+from dlom_jax.utils import display_path, provenance, read_json, save_figure, write_json
 
 
 def evaluate_policy(cfg: config_lib.Config, sim: DLOEnv, policy, suites: dict) -> dict:
@@ -107,5 +107,6 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
   write_json(workdir / "ppo.json", results)
   table = workdir / "shape_control.json"
   if table.exists():
-    write_json(table, merge_rl_row(json.loads(table.read_text()), results))
+    write_json(table, merge_rl_row(read_json(table, is_shape_control, SHAPE_CONTROL_KIND),
+                                   results))
   return results
