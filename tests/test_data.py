@@ -242,6 +242,17 @@ def test_corrupt_truncated_and_mismatched_files_rejected(tmp_path, dataset_dir):
   with pytest.raises(DatasetError, match="no manifest.json"):
     load_dataset(tmp_path / "nowhere")
 
+  # A manifest that parses but lacks what the writer puts in it is named, not a KeyError.
+  for name, edit in (("no_fields", lambda m: m.pop("fields")),
+                     ("no_bytes", lambda m: m["chunks"][1].pop("bytes"))):
+    bad = _copy(dataset_dir, tmp_path / name)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    edit(manifest)
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="corrupt manifest, (no fields|chunk entry 1 has no "
+                                           "bytes)"):
+      load_dataset(bad)
+
 
 def test_other_schema_version_rejected(tmp_path, dataset_dir):
   bad = _copy(dataset_dir, tmp_path / "v0")
@@ -288,6 +299,10 @@ def test_rod_properties_randomised_and_recorded(tmp_path, data_cfg):
 
 @pytest.mark.parametrize("field,value,needle", [
     ("reset_bend_min", 0.5, "beyond the workspace radius"),
+    # The continuous arc's chord is 0.9486 * length here, but the 4-capsule chain's is 0.95.
+    ("reset_bend_min", 1.12, "ends 0.95"),
+    ("dest_angle_dev", math.inf, "must be finite"),
+    ("arrive_tol", -1.0, "must be positive"),
     ("dest_radius_max", 0.99, "1 - sim.workspace_margin"),
     ("split", (0.8, 0.1, 0.2), "sum to 1"),
     ("stiffness_scale", (2.0, 1.0), "0 < lo <= hi"),

@@ -1,6 +1,7 @@
 """The MJX rod against C MuJoCo, physics invariants, batching and bad input."""
 
 import dataclasses
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -136,6 +137,25 @@ def test_equilibrium_is_reproducible_and_batched(env, settled):
                                atol=1e-6)
 
 
+def test_the_batched_equilibrium_program_follows_a_replaced_model(test_cfg, monkeypatch):
+  """``equilibria`` keys its compiled program on the env's model, as the eager reset does:
+  an env whose model was replaced (another stiffness) must not reuse the old program."""
+  from dlom_jax.sim import env as env_lib
+  keys = []
+
+  def fake(env, model_id, n_steps):
+    keys.append((model_id, n_steps))
+    return lambda poses: (SimpleNamespace(unstable=np.zeros(len(poses), bool)),
+                          np.ones(len(poses), bool))
+  monkeypatch.setattr(env_lib, "_equilibrium_fn", fake)
+  env = DLOEnv(test_cfg.sim)
+  pose = np.asarray(env_lib.arc_tip_pose(test_cfg.sim, 1.2))
+  env.equilibria(pose[None], settle_steps=1)
+  env.model = env.with_params(stiffness=2 * test_cfg.sim.bending_stiffness)
+  env.equilibria(pose[None], settle_steps=1)
+  assert keys[0][1] == keys[1][1] and keys[0][0] != keys[1][0] == id(env.model)
+
+
 def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env, jit_step):
   """env.reset() places its state as the step places its outputs, so a step loop from
   it compiles once (with some leaves uncommitted it compiled twice). The session's step
@@ -238,6 +258,10 @@ def test_step_projects_commands_onto_workspace(env, jit_reset, jit_step):
     ("young_modulus", -1e7, "non-positive stiffness"),
     ("timestep", 0.03, "whole multiple"),
     ("integrator", "verlet", "choose euler"),
+    ("length", float("inf"), "must be finite"),
+    # The reset arc must be a pose the gripper may hold: a flat arc reaches past the rim.
+    ("reset_bend", 0.2, "beyond the workspace radius"),
+    ("reset_bend", 4.0, "exceeds sim.max_ee_angle"),
 ])
 def test_impossible_configs_rejected(test_cfg, field, value, needle):
   cfg = dataclasses.replace(test_cfg.sim, **{field: value})

@@ -1,6 +1,7 @@
 """The exact static map (the discrete elastica) against MJX's settled states, its inverse,
 and the checks that tell which equilibria the gripper can hold."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -136,3 +137,29 @@ def test_the_exact_map_as_a_transformer_jits_vmaps_and_differentiates():
     statics.static_chain(sim, jnp.zeros(2))
   with pytest.raises(ValueError, match="exact map 'p2ft'"):
     statics.ExactRepresentation("p2ft", sim)
+
+
+def test_bad_stiffness_counts_and_rods_are_named():
+  """A stiffness that is zero, negative, NaN or one per item, a count of steps or
+  iterations below one, and a rod too short for the stability margin are refused by name,
+  not turned into NaN shapes, a stable-looking margin or a shape that never moved."""
+  sim = get_preset("test").sim
+  k = sim.bending_stiffness
+  wrench = jnp.array([1e-3, 2e-3, -5e-4])
+  for bad in (0.0, -k, float("nan")):
+    with pytest.raises(ValueError, match=f"stiffness={bad!r}: need a positive, finite k"):
+      statics.static_chain(sim, wrench, stiffness=bad)
+  with pytest.raises(ValueError, match="stiffness of shape \\(2,\\): expected one scalar"):
+    statics.stability_margin(sim, jnp.stack([wrench, wrench]), stiffness=jnp.array([k, 2 * k]))
+  # Traced (under vmap) a scalar stiffness is taken as it is.
+  heads = jax.vmap(lambda s: statics.static_chain(sim, wrench, s).headings)(jnp.array([k, 2 * k]))
+  np.testing.assert_allclose(np.asarray(heads[1]),
+                             np.asarray(statics.static_chain(sim, wrench, 2 * k).headings),
+                             rtol=1e-5)
+  with pytest.raises(ValueError, match="n_steps=0: need a whole number >= 1"):
+    statics.follow_path(sim, np.pi / 2, jnp.array([0.5, 0.3, 1.0]), 0)
+  with pytest.raises(ValueError, match="iterations=0: need a whole number >= 1"):
+    statics.wrench_from_keypoints(sim, statics.keypoints_from_wrench(sim, wrench), iterations=0)
+  short = dataclasses.replace(sim, n_capsules=3, n_keypoints=3)
+  with pytest.raises(ValueError, match="sim.n_capsules=3: the stability margin needs at least 4"):
+    statics.check_wrench(short, wrench)

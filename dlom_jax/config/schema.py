@@ -79,8 +79,17 @@ class SimConfig:
     """Damping over stiffness: the creep time constant of every bending mode (s)."""
     return self.joint_damping / self.bending_stiffness
 
+  def arc_reach(self, bend: float) -> float:
+    """Distance (m) from the clamp of the grasped end of the settled arc that turns by
+    ``bend`` rad: the discrete chain's chord, whose hinges share the turn (the reset)."""
+    half = abs(bend) / (2 * self.n_capsules)
+    if half == 0:
+      return self.length
+    return self.segment_length * abs(math.sin(abs(bend) / 2) / math.sin(half))
+
   def validate(self) -> None:
     """Raises ConfigError naming the first impossible value."""
+    _walk_numbers(self, integers=False, where="sim.")  # also when validated alone (DLOEnv)
     _check(self.n_capsules >= 2, "sim.n_capsules", self.n_capsules, "need at least 2 capsules")
     _check(self.length > 0, "sim.length", self.length, "must be positive")
     _check(self.diameter > 0, "sim.diameter", self.diameter, "must be positive")
@@ -113,6 +122,13 @@ class SimConfig:
       _check(getattr(self, name) >= 1, f"sim.{name}", getattr(self, name), "must be positive")
     _check(self.max_weld_error > 0, "sim.max_weld_error", self.max_weld_error,
            "must be positive (m)")
+    # reset() starts every episode there: it must be a pose the gripper may hold.
+    _check(abs(self.reset_bend) <= self.max_ee_angle, "sim.reset_bend", self.reset_bend,
+           f"the reset arc's end angle exceeds sim.max_ee_angle={self.max_ee_angle}")
+    reach = self.arc_reach(self.reset_bend)
+    _check(reach <= (1.0 - self.workspace_margin) * self.length, "sim.reset_bend",
+           self.reset_bend, f"an arc this flat ends {reach:.4f} m from the clamp, beyond the "
+           "workspace radius (1 - sim.workspace_margin) * sim.length")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +170,7 @@ class DataConfig:
   damping_scale: tuple[float, float] = (1.0, 1.0)
 
   def validate(self, sim: "SimConfig") -> None:
+    _walk_numbers(self, integers=False, where="data.")
     _check(self.n_trajectories >= 1, "data.n_trajectories", self.n_trajectories,
            "need at least one trajectory")
     _check(self.n_steps >= 1, "data.n_steps", self.n_steps, "need at least one step")
@@ -166,9 +183,10 @@ class DataConfig:
            "data.reset_bend_max", self.reset_bend_max,
            f"need 0 < reset_bend_min={self.reset_bend_min} <= reset_bend_max <= "
            f"sim.max_ee_angle={sim.max_ee_angle}")
-    chord = 2.0 * math.sin(self.reset_bend_min / 2.0) / self.reset_bend_min
+    # The flattest arc reaches farthest (bends up to 2 pi).
+    chord = sim.arc_reach(self.reset_bend_min) / sim.length
     _check(chord <= 1.0 - sim.workspace_margin, "data.reset_bend_min", self.reset_bend_min,
-           f"an arc this flat ends {chord:.3f} * length from the clamp, beyond the workspace "
+           f"an arc this flat ends {chord:.5f} * length from the clamp, beyond the workspace "
            f"radius (1 - sim.workspace_margin) * length")
     _check(0 < self.dest_radius_min <= self.dest_radius_max <= 1.0 - sim.workspace_margin,
            "data.dest_radius_max", self.dest_radius_max,
@@ -183,6 +201,9 @@ class DataConfig:
            "must be non-negative")
     _check(self.force_limit > 0, "data.force_limit", self.force_limit, "must be positive")
     _check(self.timeout_steps >= 1, "data.timeout_steps", self.timeout_steps, "must be positive")
+    _check(self.arrive_tol > 0, "data.arrive_tol", self.arrive_tol, "must be positive (m)")
+    _check(self.arrive_angle_tol > 0, "data.arrive_angle_tol", self.arrive_angle_tol,
+           "must be positive (rad)")
     for name in ("stiffness_scale", "damping_scale"):
       lo_hi = getattr(self, name)
       _check(len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1], f"data.{name}", lo_hi,

@@ -130,7 +130,19 @@ def _read_manifest(path: Path) -> dict:
     raise DatasetError(
         f"{file}: schema version {version!r}, but this dlom_jax reads version "
         f"{SCHEMA_VERSION}; recollect it with python -m experiments.collect_data")
+  missing = [k for k in _MANIFEST_KEYS if k not in manifest]
+  if missing:
+    raise DatasetError(f"{file}: corrupt manifest, no {', '.join(missing)}")
+  for i, chunk in enumerate(manifest["chunks"]):
+    lacks = [k for k in _CHUNK_KEYS if not isinstance(chunk, dict) or k not in chunk]
+    if lacks:
+      raise DatasetError(f"{file}: corrupt manifest, chunk entry {i} has no {', '.join(lacks)}")
   return manifest
+
+
+# What a manifest and each of its chunk entries hold (DatasetWriter writes them all).
+_MANIFEST_KEYS = ("dataset_id", "config", "fields", "chunks", "complete")
+_CHUNK_KEYS = ("file", "index", "first", "count", "sha256", "bytes")
 
 
 class DatasetWriter:

@@ -531,7 +531,9 @@ class DLOEnv:
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
     if int(n_settle) != n_settle or n_settle < 1:
       raise ValueError(f"settle_steps={settle_steps!r}: need a whole number of control steps >= 1")
-    state, settled = _equilibrium_fn(self, n_move + n_settle)(jnp.asarray(flat, float))
+    # Keyed on the model object too, as the eager reset is: a replaced model compiles afresh.
+    state, settled = _equilibrium_fn(self, id(self.model), n_move + n_settle)(
+        jnp.asarray(flat, float))
     return state, np.asarray(settled) & ~np.asarray(state.unstable)
 
   def static_equilibria(self, ee_poses: Any) -> tuple[State, np.ndarray]:
@@ -542,7 +544,8 @@ class DLOEnv:
     simulated rod would snap to another branch) or the end is unstable. The states are at
     rest (zero velocity), like :meth:`state_from`'s; they match the simulator's settled
     ones to a fraction of a millimetre (tests/test_tasks.py). A state that is not ok has the
-    requested pose and NaN elsewhere.
+    requested pose; its other fields hold where the continuation stopped (finite or NaN)
+    and are not an equilibrium: drop it.
     """
     from dlom_jax.sim import statics
 
@@ -635,7 +638,8 @@ def _substeps(model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
 
 
 @functools.lru_cache(maxsize=32)
-def _equilibrium_fn(env: DLOEnv, n_steps: int):
+def _equilibrium_fn(env: DLOEnv, model_id: int, n_steps: int):
+  del model_id  # a cache key only: env.model is read when the program is traced
   damping = env.critical_damping()
 
   def one(pose):

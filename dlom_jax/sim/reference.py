@@ -44,7 +44,8 @@ def initial_state(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
 
 def rollout(model: mujoco.MjModel, state0: np.ndarray, controls: np.ndarray,
             nthread: int | None = None, datas=None) -> tuple[np.ndarray, np.ndarray]:
-  """Runs controls (B, S, 7) from states (B, nstate) on ``nthread`` threads.
+  """Runs controls (B, S, nu) (the velocity commands [dx, dy, dtheta], one row per physics
+  step) from states (B, nstate) on ``nthread`` threads.
 
   Returns (states (B, S, nstate), sensordata (B, S, nsensordata)) after every physics step.
   """

@@ -74,6 +74,35 @@ def _check_finite(x: jax.Array, what: str) -> None:
                        f"values, the first at index {first})")
 
 
+def _stiffness(cfg: SimConfig, stiffness) -> Any:
+  """The hinge stiffness k (N m / rad): ``cfg``'s rod when None, else one positive finite
+  number (a traced scalar is taken as it is)."""
+  if stiffness is None:
+    return cfg.bending_stiffness
+  k = jnp.asarray(stiffness)
+  if k.ndim != 0:
+    raise ValueError(f"stiffness of shape {k.shape}: expected one scalar k (N m / rad per "
+                     "hinge); map over rods with jax.vmap")
+  if not isinstance(k, jax.core.Tracer) and not (np.isfinite(k) and float(k) > 0):
+    value = stiffness if isinstance(stiffness, (int, float)) else np.asarray(stiffness).tolist()
+    raise ValueError(f"stiffness={value!r}: need a positive, finite k (N m / rad per hinge)")
+  return stiffness
+
+
+def _check_count(n: Any, what: str) -> int:
+  if isinstance(n, bool) or int(n) != n or n < 1:
+    raise ValueError(f"{what}={n!r}: need a whole number >= 1")
+  return int(n)
+
+
+def _check_margin_size(cfg: SimConfig) -> None:
+  # The margin lives on the hinge motions that keep the grasped end's three coordinates
+  # still: with three hinges or fewer there are none.
+  if cfg.n_capsules < 4:
+    raise ValueError(f"sim.n_capsules={cfg.n_capsules}: the stability margin needs at least "
+                     "4 capsules (hinge motions that keep the grasped end still)")
+
+
 def _chain_one(wrench: jax.Array, cfg: SimConfig, stiffness) -> tuple[jax.Array, jax.Array]:
   fx, fy, mz = wrench[0], wrench[1], wrench[2]
   seg = cfg.segment_length
@@ -96,7 +125,7 @@ def static_chain(cfg: SimConfig, wrench: Any, stiffness: Optional[Any] = None) -
   ``stiffness`` (N m / rad per hinge, may be traced) defaults to the rod of ``cfg``.
   """
   wrench = _check_last(wrench, 3, "wrench")
-  k = cfg.bending_stiffness if stiffness is None else stiffness
+  k = _stiffness(cfg, stiffness)
   ends, headings = _vectorize(lambda w: _chain_one(w, cfg, k), 1)(wrench)
   lo, hi, frac = keypoint_weights(cfg)
   frac = frac[:, None]
@@ -188,7 +217,8 @@ def wrench_from_keypoints(cfg: SimConfig, keypoints: Any, stiffness=None, iterat
   if not jnp.issubdtype(keypoints.dtype, jnp.floating):
     keypoints = keypoints.astype(float)
   _check_finite(keypoints, "keypoints")
-  k = cfg.bending_stiffness if stiffness is None else stiffness
+  k = _stiffness(cfg, stiffness)
+  iterations = _check_count(iterations, "iterations")
   wrench, rmse = _vectorize(lambda x: _inverse_one(x, cfg, k, iterations), 2)(keypoints)
   return (wrench, rmse) if return_residual else wrench
 
@@ -240,7 +270,8 @@ def stability_margin(cfg: SimConfig, wrench: Any, stiffness=None) -> jax.Array:
   unlike that test's determinants it stays well conditioned in float32 near a fold.
   """
   wrench = _check_last(wrench, 3, "wrench")
-  k = cfg.bending_stiffness if stiffness is None else stiffness
+  _check_margin_size(cfg)
+  k = _stiffness(cfg, stiffness)
   return _vectorize(lambda w: _margin_one(w, cfg, k), 1)(wrench)
 
 
@@ -323,7 +354,10 @@ def follow_path(cfg: SimConfig, start_bend: Any, ee_pose: Any, n_steps: int,
   when every step converged (pose residual below ``tol``, m and rad) and the end is stable.
   Batched over leading axes of ``start_bend`` (...) and ``ee_pose`` (..., 3).
   """
-  k = cfg.bending_stiffness if stiffness is None else stiffness
+  _check_margin_size(cfg)
+  k = _stiffness(cfg, stiffness)
+  n_steps = _check_count(n_steps, "n_steps")
+  iterations = _check_count(iterations, "iterations")
   scale = jnp.asarray(_WRENCH_SCALE)
 
   def one(bend, pose):
