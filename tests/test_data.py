@@ -158,6 +158,17 @@ def test_existing_dataset_of_another_config_is_not_overwritten(dataset_dir, data
     DatasetWriter(dataset_dir, dataclasses.replace(data_cfg, seed=7))
 
 
+def test_a_chunk_that_does_not_follow_on_is_refused(tmp_path, data_cfg):
+  """A chunk must start where the written ones end: a gap would pass every checksum and
+  fail only at load time, after the collection."""
+  from dlom_jax.data.dataset import field_specs
+  writer = DatasetWriter(tmp_path / "ds", data_cfg)
+  arrays = {k: np.zeros((2,) + shape, dtype) for k, (shape, dtype) in field_specs(data_cfg).items()}
+  writer.write_chunk(0, 0, arrays)
+  with pytest.raises(DatasetError, match="chunk 1 starts at item 3, but 2 are written"):
+    writer.write_chunk(1, 3, arrays)
+
+
 def test_splits_are_disjoint_and_stats_use_train_only(ds, data_cfg):
   splits = ds.splits()
   sets = {k: set(v.tolist()) for k, v in splits.items()}

@@ -187,6 +187,10 @@ class DatasetWriter:
     """Writes trajectories [first, first + count) atomically, then the manifest."""
     if index != self.chunks_done:
       raise DatasetError(f"chunk {index} written out of order (expected {self.chunks_done})")
+    written = sum(c["count"] for c in self.manifest["chunks"])
+    if first != written:
+      raise DatasetError(f"chunk {index} starts at item {first}, but {written} are written: "
+                         "the chunks must follow on without gaps or overlaps")
     count = None
     for name, (shape, dtype) in self.specs.items():
       a = arrays[name]

@@ -531,6 +531,7 @@ class DLOEnv:
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
     if int(n_settle) != n_settle or n_settle < 1:
       raise ValueError(f"settle_steps={settle_steps!r}: need a whole number of control steps >= 1")
+    n_settle = int(n_settle)  # a scan's length: 10.0 would not do
     # Keyed on the model object too, as the eager reset is: a replaced model compiles afresh.
     state, settled = _equilibrium_fn(self, id(self.model), n_move + n_settle)(
         jnp.asarray(flat, float))
