@@ -23,6 +23,8 @@ def test_the_equilibria_are_settled_states_of_the_simulator(collected):
   cfg, work, summary = collected
   ds = load_dataset(work / "equilibria")
   assert ds.kind == "equilibria" and ds.n_trajectories == cfg.equilibria.n_equilibria
+  with pytest.raises(DatasetError, match="a dataset of 'equilibria', whose items are single"):
+    ds.n_steps  # noqa: B018
   valid = ds.valid_trajectories()
   assert summary["n_valid"] == len(valid) >= cfg.equilibria.n_equilibria // 2
   assert np.all(ds["settled"][valid] & ~ds["unstable"][valid])

@@ -154,6 +154,8 @@ def test_the_batched_equilibrium_program_follows_a_replaced_model(test_cfg, monk
   env.model = env.with_params(stiffness=2 * test_cfg.sim.bending_stiffness)
   env.equilibria(pose[None], settle_steps=1)
   assert keys[0][1] == keys[1][1] and keys[0][0] != keys[1][0] == id(env.model)
+  with pytest.raises(WorkspaceError, match=r"ee_poses of shape \(0, 3\): no pose"):
+    env.equilibria(np.zeros((0, 3)))
 
 
 def test_a_jitted_step_compiles_once_for_the_reset_state_and_its_own_outputs(env, jit_step):

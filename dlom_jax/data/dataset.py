@@ -280,6 +280,10 @@ class Dataset:
 
   @property
   def n_steps(self) -> int:
+    """Control steps per trajectory (T)."""
+    if "actions" not in self.arrays:
+      raise DatasetError(f"{self.path}: a dataset of {self.kind!r}, whose items "
+                         "are single states: it has no control steps")
     return int(self.arrays["actions"].shape[1])
 
   def __getitem__(self, name: str) -> np.ndarray:

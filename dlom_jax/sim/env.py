@@ -110,6 +110,14 @@ def arc_tip_pose(cfg: SimConfig, bend: float) -> np.ndarray:
   return np.array([x, y, bend])
 
 
+def _check_poses(cfg: SimConfig, ee_poses: Any) -> np.ndarray:
+  """A batch of concrete poses (..., 3) as (B, 3), B >= 1."""
+  flat = check_pose(cfg, ee_poses).reshape(-1, 3)
+  if not len(flat):
+    raise WorkspaceError(f"ee_poses of shape {np.shape(ee_poses)}: no pose to settle at")
+  return flat
+
+
 def workspace_radius(cfg: SimConfig) -> float:
   """Largest reachable distance of the end-effector from the clamp (m)."""
   return (1.0 - cfg.workspace_margin) * cfg.length
@@ -525,7 +533,7 @@ class DLOEnv:
     Returns (states, settled (B,) bool); an unstable one has ``state.unstable`` set.
     For sampling many shapes, where a few that do not settle are simply dropped.
     """
-    flat = check_pose(self.cfg, ee_poses).reshape(-1, 3)
+    flat = _check_poses(self.cfg, ee_poses)
     start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
     n_move = int(travel_steps(start, flat, self.cfg).max()) + 1  # one more: arrive, then hold
     n_settle = self.cfg.equilibrium_settle_steps if settle_steps is None else settle_steps
@@ -550,7 +558,7 @@ class DLOEnv:
     """
     from dlom_jax.sim import statics
 
-    flat = check_pose(self.cfg, ee_poses).reshape(-1, 3)
+    flat = _check_poses(self.cfg, ee_poses)
     start = arc_tip_pose(self.cfg, self.cfg.reset_bend)
     n_move = int(travel_steps(start, flat, self.cfg).max()) + 1
     cfg = self.cfg
