@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from dlom_jax.config import get_preset
+from dlom_jax.config import apply_overrides, get_preset, to_dict
 
 
 def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, monkeypatch):
@@ -15,10 +15,14 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
     trained.append(run.name)
     raise RuntimeError("stop after the first rod to train")  # cut off mid-run
   monkeypatch.setattr(ab, "train_all", fake_train)
+  collected = []
+  monkeypatch.setattr(ab, "open_dataset", lambda cfg, path, collect_missing=False, **k:
+                      collected.append((path.parent.name, collect_missing)))
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   done = {"varied": {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 2.0}}}
   (tmp_path / "property_ablation.json").write_text(json.dumps(
-      {"preset": "test", "scale": [0.5, 2.0], "models": list(models), "datasets": done}))
+      {"preset": "test", "scale": [0.5, 2.0], "models": list(models), "config": to_dict(cfg),
+       "datasets": done}))
   out = ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False, datasets=("varied",))
   assert out["datasets"] == done and trained == []
   # Asking for both, repeated: the finished rod is kept and only the other one trains.
@@ -26,10 +30,16 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
     ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False,
               datasets=("varied", "nominal", "nominal"))
   assert trained == ["nominal"]
+  assert collected == [("nominal", True)]  # its dataset is collected before training
+  # Another training budget is another ablation: the finished rod is not kept.
+  with pytest.raises(RuntimeError, match="stop after"):
+    ab.ablate(apply_overrides(cfg, ["--dynamics.train.steps=500"]).validate(), tmp_path,
+              (0.5, 2.0), models, progress=False, datasets=("varied",))
+  assert trained == ["nominal", "varied"]
   # Another scale is another ablation: nothing is kept, and the first rod asked for trains.
   with pytest.raises(RuntimeError, match="stop after"):
     ab.ablate(cfg, tmp_path, (0.25, 4.0), models, progress=False, datasets=("varied",))
-  assert trained == ["nominal", "varied"]
+  assert trained == ["nominal", "varied", "varied"]
   with pytest.raises(ValueError, match="stiff"):
     ab.ablate(cfg, tmp_path, (0.5, 2.0), ("ea_pe_gat",), datasets=("stiff",))
 
@@ -37,12 +47,13 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
 def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):
   from dlom_jax.train import ablation as ab
   monkeypatch.setattr(ab, "train_all", lambda *a, **k: None)
+  monkeypatch.setattr(ab, "open_dataset", lambda *a, **k: None)
   monkeypatch.setattr(ab, "evaluate_prediction", lambda *a, **k: {
       "models": {"ea_pe_gat": {"rmse_mm": [1.0, 3.0]}, "ea_gat": {"rmse_mm": [2.0, 2.0]}}})
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   nominal = {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 1.0}}
   (tmp_path / "property_ablation.json").write_text(json.dumps(
-      {"preset": "test", "scale": [0.5, 2.0], "models": list(models),
+      {"preset": "test", "scale": [0.5, 2.0], "models": list(models), "config": to_dict(cfg),
        "datasets": {"nominal": nominal}}))
   out = ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False, datasets=("varied",))
   saved = json.loads((tmp_path / "property_ablation.json").read_text())
