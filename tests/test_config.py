@@ -71,6 +71,9 @@ def test_derived_physics():
     (["--ppo.discounting=nan"], "ppo.discounting=nan: must be finite"),
     (["--ppo.discounting=1.5"], r"ppo.discounting=1.5: must lie in \(0, 1\]"),
     (["--sim.iterations=0"], "sim.iterations=0: must be positive"),
+    (["--transformers.train.val_samples=0"],
+     "transformers.train.val_samples=0: need at least one validation sample"),
+    (["--sim.reset_bend=0.2"], "sim.reset_bend=0.2: an arc this flat"),
     (["--control.perturb.seed=-2"], "control.perturb.seed=-2: must be >= 0"),
 ])
 def test_impossible_settings_are_refused(args, needle):

@@ -40,6 +40,17 @@ def test_explicit_action_encoder_hand_computed():
   np.testing.assert_allclose(np.asarray(out[1]), expected, atol=1e-6)
 
 
+def test_a_rod_that_never_moves_gives_no_output_scale():
+  """The model's output is step_std times the net's: a training split with no motion is
+  refused by name, not a division by zero that surfaces as a NaN loss in training."""
+  still = {"keypoints": np.ones((3, 5, 4, 2), np.float32), "actions": np.ones((3, 4, 3))}
+  with pytest.raises(ValueError, match="displacement has std 0.0: the rod never moves"):
+    dynamics.DynamicsStats.from_dataset(still, np.arange(3))
+  moving = dict(still, keypoints=np.cumsum(np.ones((3, 5, 4, 2), np.float32), axis=1)
+                * np.linspace(1, 2, 4)[None, None, :, None])
+  assert dynamics.DynamicsStats.from_dataset(moving, np.arange(3)).step_std > 0
+
+
 def test_radius_graph_masks():
   x = jnp.stack([jnp.arange(6) * 0.1, jnp.zeros(6)], axis=-1)
   mask = np.asarray(radius_graph(x, 0.25))

@@ -39,6 +39,11 @@ def test_pretrained_p2ft_and_f2pt(arcs):
     np.testing.assert_allclose(predicted[:2], 0.0, atol=P2FT_FORCE_ATOL_N)
     shape = np.asarray(f2pt.predict(f_params, wrench)).reshape(-1, 2)
     assert np.linalg.norm(shape - keypoints, axis=-1).mean() < bound
+  # A wrong width is refused, not broadcast against the normaliser; a NaN is named.
+  with pytest.raises(ValueError, match=r"f2pt: input of shape \(4, 1\), expected \(\.\.\., 3\)"):
+    f2pt.predict(f_params, np.ones((4, 1)))
+  with pytest.raises(ValueError, match=r"p2ft: input row 1 = .* is not finite"):
+    p2ft.predict(p_params, np.stack([keypoints.reshape(-1), np.full(22, np.nan)]))
 
 
 # A held arc stays put: the pretrained EA-PE-GAT's one-step error on those was ~0.1 mm;
@@ -56,6 +61,17 @@ def test_pretrained_ea_pe_gat_predicts_a_held_rod(arcs):
     nxt = np.asarray(model.predict(params, history, jnp.zeros((model.history, 3)), s.ee_pose))
     assert nxt.shape == (11, 2)
     assert np.linalg.norm(nxt - np.asarray(s.keypoints), axis=-1).max() < HELD_ARC_STEP_M
+  # A history of another length, or too few actions, would run through vmap and the
+  # graph and predict nonsense: refused with the shapes named.
+  h = model.history
+  with pytest.raises(ValueError, match=rf"keypoints of shape \({h + 2}, 11, 2\), expected "
+                                       rf"\({h}, 11, 2\)"):
+    model.predict(params, jnp.repeat(s.keypoints[None], h + 2, axis=0), jnp.zeros((h + 2, 3)),
+                  s.ee_pose)
+  with pytest.raises(ValueError, match=rf"actions of shape \(1, 3\), expected \({h}, 3\)"):
+    model.predict(params, history, jnp.zeros((1, 3)), s.ee_pose)
+  with pytest.raises(ValueError, match=rf"past_actions of shape \({h}, 3\)"):
+    model.rollout(params, history, jnp.zeros((h, 3)), s.ee_pose, jnp.zeros((4, 3)))
 
 
 def test_pretrained_static_pair_maps_the_suites_equilibria():

@@ -237,6 +237,8 @@ class TrainConfig:
            f"need 0 < lr_final <= lr_init={self.lr_init}")
     _check(1 <= self.eval_every <= self.steps, f"{where}.eval_every", self.eval_every,
            f"need 1 <= eval_every <= steps={self.steps}")
+    _check(self.val_samples >= 1, f"{where}.val_samples", self.val_samples,
+           "need at least one validation sample (the best checkpoint is chosen on them)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -144,6 +144,10 @@ class DynamicsStats:
   def from_dataset(cls, ds, indices) -> "DynamicsStats":
     kp = ds["keypoints"][indices]
     step = np.diff(kp, axis=1)[:, :, 1:]  # the clamped keypoint never moves
+    if not (np.isfinite(step.std()) and step.std() > 0):
+      raise ValueError(f"the training split's one-step keypoint displacement has std "
+                       f"{float(step.std())!r}: the rod never moves (or holds NaN); the "
+                       "model's output scale would divide by it")
     return cls(float(step.std()), tuple(float(v) for v in ds["actions"][indices].reshape(-1, 3)
                                         .std(0).clip(1e-9)))
 
@@ -219,6 +223,14 @@ class DynamicsModel:
     delta = delta.at[0].set(0.0)
     return base + self.stats.step_std * delta
 
+  def _check_shapes(self, **given) -> None:
+    """Each ``name=(array, expected shape)``: a history of another length or a rod of
+    another keypoint count would run, through vmap and the graph, and predict nonsense."""
+    for name, (x, shape) in given.items():
+      if np.shape(x) != tuple(shape):
+        raise ValueError(f"{self.name}: {name} of shape {np.shape(x)}, expected {tuple(shape)} "
+                         f"(history H={self.history}, K={self.n_keypoints} keypoints)")
+
   def init(self, key: jax.Array) -> Any:
     """Fresh parameters."""
     # One program: flax's eager init compiles each of its ops apart (8 s against 2.5 s for
@@ -234,6 +246,10 @@ class DynamicsModel:
               ee_pose: jax.Array) -> jax.Array:
     """Next keypoints (..., K, 2) from keypoints (..., H, K, 2), actions (..., H, 3) and
     ee_pose (..., 3)."""
+    lead = np.shape(keypoints)[:-3]
+    self._check_shapes(keypoints=(keypoints, lead + (self.history, self.n_keypoints, 2)),
+                       actions=(actions, lead + (self.history, 3)),
+                       ee_pose=(ee_pose, lead + (3,)))
     fn = lambda k, a, p: self._apply_one(params, k, a, p)
     for _ in range(keypoints.ndim - 3):
       fn = jax.vmap(fn)
@@ -304,6 +320,9 @@ class DynamicsModel:
     otherwise take about 1.5 MB per step and task, 70 GB for 1000 tasks over a 50-step
     horizon. A single task can afford them and save the recomputed forward pass.
     """
+    self._check_shapes(keypoints=(keypoints, (self.history, self.n_keypoints, 2)),
+                       past_actions=(past_actions, (self.history - 1, 3)),
+                       ee_pose=(ee_pose, (3,)), actions=(actions, np.shape(actions)[:1] + (3,)))
     step = functools.partial(self.advance, params)
     step = jax.checkpoint(step) if remat else step
     _, traj = jax.lax.scan(step, (keypoints, past_actions, ee_pose), actions,

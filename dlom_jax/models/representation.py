@@ -139,17 +139,25 @@ class RepresentationModel:
     return (values < lo - margin) | (values > hi + margin)
 
   def check_input(self, x: Any) -> None:
-    """Raises ValueError if a concrete ``x`` (..., in) lies outside the trained range.
+    """Raises ValueError if ``x`` is not (..., in), or if a concrete ``x`` is not finite or
+    lies outside the trained range.
 
-    Traced inputs (inside ``jit``) cannot be read and pass; the planner's host-side
-    entry points call this on the wrenches they plan from.
+    Traced inputs (inside ``jit``) cannot be read and pass the value checks; the planner's
+    host-side entry points call this on the wrenches they plan from.
     """
-    if self.x_range is None:
-      return
+    shape = np.shape(x)
+    if len(shape) < 1 or shape[-1] != self.in_dim:
+      raise ValueError(f"{self.name}: input of shape {shape}, expected (..., {self.in_dim})")
     values = concrete(x, np.float64)
     if values is None:
       return
     values = values.reshape(-1, self.in_dim)
+    if not np.isfinite(values).all():
+      row = int(np.nonzero(~np.isfinite(values).all(-1))[0][0])
+      raise ValueError(f"{self.name}: input row {row} = {values[row].round(6).tolist()} is "
+                       "not finite")
+    if self.x_range is None:
+      return
     bad = np.nonzero(self._outside(values))
     if bad[0].size:
       lo, hi = (np.asarray(v, np.float64) for v in self.x_range)

@@ -335,6 +335,9 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
   n_train = _n_samples(train_data)
   train_data = jax.tree_util.tree_map(jnp.asarray, train_data)
   n_val = _n_samples(val_data)
+  if n_val < 1:
+    raise ValueError(f"{workdir}: the validation split is empty (0 samples); the best "
+                     "checkpoint is chosen on it: give data.split a validation fraction")
   pick = np.random.default_rng(tc.seed).permutation(n_val)[:min(tc.val_samples, n_val)]
   val_data = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[np.sort(pick)]),
                                     val_data)
