@@ -319,3 +319,14 @@ def test_loading_a_directory_of_another_model_kind_is_refused(tmp_path, test_cfg
   write_card(tmp_path, model.card())
   with pytest.raises(CheckpointError, match="holds a 'dynamics' model .*not a representation"):
     representation.load_model(tmp_path)
+  # Training another list of models, or evaluating further, reuses the directory; another
+  # network size does not.
+  for change, ok in (({"models": ("mlp",), "eval_horizon": 5}, True),
+                     ({"mlp_hidden": (8,)}, False)):
+    other = dynamics.build("mlp", dataclasses.replace(test_cfg.dynamics, **change), stats,
+                           test_cfg.sim.n_keypoints, 0.1)
+    if ok:
+      write_card(tmp_path, other.card())
+    else:
+      with pytest.raises(CheckpointError, match="first: cfg.mlp_hidden"):
+        write_card(tmp_path, other.card())

@@ -137,6 +137,11 @@ def test_interrupted_run_resumes_exactly(tmp_path, data, straight):
               progress=False)
   assert again.resumed_from == TC.steps
   _leaves_equal(again.state.params, straight.state.params)
+  # Another learning rate would splice two runs into one history: refused by name.
+  with pytest.raises(CheckpointError, match=r"another training config \(1 difference\(s\), "
+                                            r"first: lr_init"):
+    fit(model.loss, params, train, val, dataclasses.replace(TC, lr_init=10 * TC.lr_init),
+        tmp_path / "resumed", card=model.card(), progress=False)
 
 
 @pytest.mark.parametrize("n", [64, 1024, 1500, 2048])

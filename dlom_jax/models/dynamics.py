@@ -330,9 +330,13 @@ class DynamicsModel:
     return traj
 
   def card(self) -> dict:
+    # Which models a run trains, how far it evaluates and how long it benches say nothing
+    # of this model: a directory is reused when only they change.
     return {"kind": "dynamics", "name": self.name, "cfg": dataclasses.asdict(self.cfg),
             "stats": dataclasses.asdict(self.stats), "n_keypoints": self.n_keypoints,
-            "dt": self.dt}
+            "dt": self.dt,
+            "not_compared": ["cfg.models", "cfg.eval_horizon", "cfg.bench_calls",
+                             "cfg.train.data_parallel"]}
 
 
 def build(name: str, cfg: DynamicsConfig, stats: DynamicsStats, n_keypoints: int,

@@ -10,6 +10,7 @@ that was not.
 A work directory holds::
 
     card.json            what rebuilds the model (its config and normalisation)
+    train.json           the training config a resumed run must share
     checkpoints/latest/  the whole train state at the last evaluation (for resuming)
     checkpoints/best/    the parameters with the lowest validation loss so far
     metrics.jsonl        one line per evaluation: step, losses, learning rate, time
@@ -37,6 +38,10 @@ from dlom_jax.utils import atomic_write_text, differences
 
 LossFn = Callable[[Any, dict, jax.Array], jax.Array]
 CARD = "card.json"
+TRAIN = "train.json"
+# A card's key listing the (dotted) paths of its own entries that say how a model is run or
+# evaluated, not what it is: left out when a directory's card is compared on reuse.
+NOT_COMPARED = "not_compared"
 METRICS = "metrics.jsonl"
 # The best checkpoint's step and the SHA-256 of its files: orbax stores raw arrays with no
 # checksum, so flipped bytes would otherwise load as wrong weights without a word.
@@ -95,13 +100,39 @@ def write_card(workdir: Path, card: dict) -> None:
       old = json.loads(file.read_text())
     except json.JSONDecodeError as e:
       raise CheckpointError(f"{file}: corrupt model card ({e})") from None
-    diffs = differences(old, card)
+    skip = tuple(card.get(NOT_COMPARED, ())) + (NOT_COMPARED,)
+    diffs = [d for d in differences(old, card)
+             if not any(d.startswith((f"{p}:", f"{p}.")) for p in skip)]
     if diffs:
       raise CheckpointError(
           f"{workdir} holds a checkpoint of a different model or config ({len(diffs)} "
           f"difference(s), first: {diffs[0]}); use another work directory or delete it")
   else:
     atomic_write_text(file, json.dumps(card, indent=1) + "\n")
+
+
+def _check_train_config(workdir: Path, tc: TrainConfig, resuming: bool) -> None:
+  """A resumed run must train as the one it resumes: another learning rate, batch size,
+  seed or schedule would splice two runs into one history. ``data_parallel`` may differ
+  (the same steps, spread out). A directory from before the record gets it now."""
+  from dlom_jax import config as config_lib
+
+  record = json.loads(json.dumps(config_lib.to_dict(tc)))
+  record.pop("data_parallel", None)
+  file = workdir / TRAIN
+  if resuming and file.exists():
+    try:
+      old = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+      raise CheckpointError(f"{file}: corrupt training record ({e})") from None
+    diffs = differences(old, record)
+    if diffs:
+      raise CheckpointError(
+          f"{workdir} holds a run trained with another training config ({len(diffs)} "
+          f"difference(s), first: {diffs[0]}); resume it with the same one, or use another "
+          "work directory")
+  if not (resuming and file.exists()):
+    atomic_write_text(file, json.dumps(record, indent=1) + "\n")
 
 
 def read_card(workdir: str | Path) -> dict:
@@ -322,6 +353,7 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
   latest, best = _managers(workdir)
   resumed_from = None
   best_params = params
+  _check_train_config(workdir, tc, resuming=latest.latest_step() is not None)
   if latest.latest_step() is not None:
     state = _restore(latest, state, "latest", workdir / "checkpoints" / "latest")
     _check_tree(state.params, params, workdir)
