@@ -330,3 +330,7 @@ def test_loading_a_directory_of_another_model_kind_is_refused(tmp_path, test_cfg
     else:
       with pytest.raises(CheckpointError, match="first: cfg.mlp_hidden"):
         write_card(tmp_path, other.card())
+  # A card and no checkpoint: named, and loading leaves no empty checkpoint folders behind.
+  with pytest.raises(CheckpointError, match="no best checkpoint"):
+    dynamics.load_model(tmp_path)
+  assert not (tmp_path / "checkpoints").exists()

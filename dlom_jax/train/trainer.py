@@ -200,8 +200,11 @@ def _restore(manager, abstract: Any, what: str, path: Path) -> Any:
 def restore_best(workdir: str | Path, abstract_params: Any) -> Any:
   """The best parameters saved in ``workdir``, shaped like ``abstract_params``."""
   workdir = Path(workdir)
+  path = workdir / "checkpoints" / "best"
+  if not path.is_dir():  # refused before the managers, which would create it (and latest)
+    raise CheckpointError(f"{path}: no best checkpoint (the run never finished an evaluation)")
   _, best = _managers(workdir)
-  params = _restore(best, abstract_params, "best", workdir / "checkpoints" / "best")
+  params = _restore(best, abstract_params, "best", path)
   _check_tree(params, abstract_params, workdir)
   return params
 
