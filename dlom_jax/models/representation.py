@@ -39,7 +39,10 @@ class _KeypointTransformer(nn.Module):
   mlp_dim: int
 
   def tokens(self, x: jax.Array, extra: int = 0) -> jax.Array:
-    """Embeds flat keypoints (..., K*2) as (..., K, dim) with positions for extra + K tokens."""
+    """Embeds flat keypoints (..., K*2) as (..., extra + K, dim) with learned positions;
+    ``extra`` (0 or 1) puts a learned [CLS] token first."""
+    if extra not in (0, 1):
+      raise ValueError(f"extra={extra!r}: 0 or 1 [CLS] token")
     tokens = nn.Dense(self.dim)(x.reshape(x.shape[:-1] + (self.n_keypoints, 2)))
     if extra:
       cls = self.param("cls", nn.initializers.normal(0.02), (self.dim,))
