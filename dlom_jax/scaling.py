@@ -184,10 +184,12 @@ def sweep_segment_steps(n_steps: int, segment_steps: int, segments: int) -> int:
 
 
 def bench_sweep(cfg: config_lib.Config, devices: list, counts: list[int], transformers_dir,
-                dynamics_dir, tasks_path) -> dict:
-  """The MPC sweep's closed loop over the same (repeated) tasks on each count."""
+                dynamics_dir, tasks_path, default_tasks_path) -> dict:
+  """The MPC sweep's closed loop over the same (repeated) tasks on each count: those of a
+  named ``tasks_path`` (which must exist), else drawn once into ``default_tasks_path``."""
   env = DLOEnv(cfg.sim)
-  suite = tasks_lib.open_or_make_suites(env, cfg, tasks_path)[cfg.control.sweep_suite]
+  suite = tasks_lib.named_or_drawn_suites(env, cfg, tasks_path,
+                                          default_tasks_path)[cfg.control.sweep_suite]
   models = load_models(transformers_dir, dynamics_dir)
   check_models(models, cfg)
   settings = grid(cfg.control)
@@ -319,7 +321,7 @@ def bench_scaling(cfg: config_lib.Config, workdir: str | Path, parts=PARTS,
       result = bench_collect(cfg, devices, counts, progress)
     elif part == "sweep":
       result = bench_sweep(cfg, devices, counts, transformers_dir or t_dir, dynamics_dir or d_dir,
-                           tasks_path or workdir / "tasks.npz")
+                           tasks_path, workdir / "tasks.npz")
     else:
       result = bench_train(cfg, devices, counts, dataset_path or workdir / "dataset",
                            model_name, progress, collect_missing=dataset_path is None)

@@ -31,6 +31,10 @@ def main(argv=None) -> None:
   parser.add_argument("--rl", default=None, help="a ppo.json whose RL row joins the table")
   args = parser.parse_args(argv)
   paths = [Path(p) for p in args.parts]
+  target = (Path(args.workdir) / "shape_control.json").resolve()
+  if any(p.resolve() == target for p in paths):
+    raise SystemExit(f"--workdir {args.workdir}: the merged table would overwrite its part "
+                     f"{target}; merge into another directory")
   parts = [cli.read_results("part", p, is_shape_control, SHAPE_CONTROL_KIND) for p in paths]
   rl = (cli.read_results("--rl", args.rl, is_ppo_results, PPO_RESULTS_KIND)
         if args.rl else None)

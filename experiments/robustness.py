@@ -55,10 +55,13 @@ def main(argv=None) -> None:
   if args.merge:
     if not args.workdir:
       raise SystemExit("--merge: name the --workdir the merged robustness.json goes to")
+    out = Path(args.workdir)
+    if any(Path(p).resolve() == (out / "robustness.json").resolve() for p in args.merge):
+      raise SystemExit(f"--workdir {args.workdir}: the merged robustness.json would overwrite "
+                       "one of its --merge parts; merge into another directory")
     parts = [cli.read_results("--merge", Path(p), is_results,
                               "a robustness.json: it holds no 'curves' and 'suites'")
              for p in args.merge]
-    out = Path(args.workdir)
     try:
       merged = merge_runs(parts)
     except ValueError as e:

@@ -85,3 +85,19 @@ def test_a_saved_figure_names_the_run_that_drew_it(tmp_path, monkeypatch):
   meta = json.loads(Image.open(tmp_path / "f.png").text["Description"])
   assert meta["commit"] == "abc1234" and meta["command"].startswith("python")
   assert "backend" in meta["device"] and meta["date"]
+
+
+def test_a_merge_never_overwrites_one_of_its_parts(tmp_path):
+  """Merging into the directory of a part would replace that part's results with the
+  merge: refused, and the part is left as it was."""
+  from experiments import merge_shape_control, robustness
+  part = tmp_path / "shape_control.json"
+  part.write_text("{}")
+  with pytest.raises(SystemExit, match="would overwrite its part"):
+    merge_shape_control.main([str(part), str(tmp_path / "b.json"), "--workdir", str(tmp_path)])
+  part = tmp_path / "robustness.json"
+  part.write_text("{}")
+  with pytest.raises(SystemExit, match="would overwrite one of its --merge parts"):
+    robustness.main(["--preset=test", "--merge", str(part), str(tmp_path / "b.json"),
+                     "--workdir", str(tmp_path)])
+  assert part.read_text() == (tmp_path / "shape_control.json").read_text() == "{}"

@@ -88,6 +88,24 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   from dlom_jax.rl import evaluate
   with pytest.raises(ValueError, match="evaluated, not trained on"):
     evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", policy_dir=tmp_path)
+  # What the user named is refused before any work: a --policy with no checkpoint, a
+  # --tasks file that is not there (not drawn anew at that path), a workdir whose Table I
+  # is another preset's (the RL row would land in it).
+  from dlom_jax.control import TaskError
+  with pytest.raises(FileNotFoundError, match="--policy .*none: no PPO checkpoint"):
+    evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", train=False,
+                                policy_dir=tmp_path / "none")
+  with pytest.raises(TaskError, match="none.npz: no such task file"):
+    evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", train=False, policy_dir=tmp_path,
+                                tasks_path=tmp_path / "none.npz")
+  assert not (tmp_path / "none.npz").exists()
+  other = tmp_path / "other_preset"
+  other.mkdir()
+  (other / "shape_control.json").write_text(json.dumps(
+      {"preset": "paper", "settings": [], "suites": {}, "table": {}}))
+  with pytest.raises(ValueError, match="holds the 'paper' preset's Table I, and this run is "
+                                       "'test''s"):
+    evaluate.train_and_evaluate(test_cfg, other, train=False, policy_dir=tmp_path)
   # --policy RUN: RUN's newest policy and training are reported, and RUN is only read.
   before = sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
   seen = []

@@ -265,6 +265,7 @@ def test_named_strategies_map_to_settings_of_the_loop():
 
 def test_runs_of_other_strategies_merge_into_one_table():
   from dlom_jax.control.benchmark import PAPER_TABLE, merge_results
+  from dlom_jax.utils import provenance
 
   def setting(label):
     name, _, solver = label.partition("@")
@@ -296,6 +297,7 @@ def test_runs_of_other_strategies_merge_into_one_table():
   assert is_shape_control(part(["hybrid"])) and not is_ppo_results(part(["hybrid"]))
   assert list(merged["suites"]["paper"]["strategies"]) == ["hybrid", "hybrid_exact", "p_mpc", "rl"]
   assert len(merged["provenance"]["parts"]) == 2 and len(merged["timing"]["parts"]) == 2
+  assert merged["provenance"]["commit"] == provenance()["commit"]  # the merge's own
   # Every solver on the paper suite, then the extended suite with Adam alone, whose rows
   # are labelled by the strategy's name: matched to the paper part's rows by their settings.
   merged = merge_results([part(["hybrid", "hybrid@adam:0.01"]),

@@ -407,7 +407,9 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     merged[key] = first.get(key, default)
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
-  merged["provenance"] = {"merged": True, **{k: provenance()[k] for k in ("command", "date")},
+  # The merge's own commit (the code that joined the parts); each part keeps its device.
+  merged["provenance"] = {"merged": True,
+                          **{k: provenance()[k] for k in ("command", "commit", "date")},
                           "parts": [p["provenance"] for p in parts]}
   merged["solvers"] = sorted({s for p in parts for s in p.get("solvers", [])})
   merged["settings"] = settings
@@ -595,8 +597,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
     read_json(workdir / "ppo.json", is_ppo_results, PPO_RESULTS_KIND)
   if episodes:
     suites = tasks_lib.select_suites(
-        tasks_lib.load_suites(tasks_path, cfg) if tasks_path else
-        tasks_lib.open_or_make_suites(env, cfg, workdir / "tasks.npz"), cfg.control.suites)
+        tasks_lib.named_or_drawn_suites(env, cfg, tasks_path, workdir / "tasks.npz"),
+        cfg.control.suites)
     # Both suites in one batch: one compile, and the GPU sees all episodes at once.
     joined = tasks_lib.join_suites(suites)
   elif tasks_path:  # a saved suite needs no simulation at all

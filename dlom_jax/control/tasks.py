@@ -288,6 +288,15 @@ def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
   return suites
 
 
+def named_or_drawn_suites(env: DLOEnv, cfg: Config, tasks_path: str | Path | None,
+                          default_path: str | Path) -> dict[str, TaskSuite]:
+  """The suites of a ``--tasks`` file the user named, which must exist (:func:`load_suites`),
+  or with none named those at ``default_path`` (WORKDIR/tasks.npz), drawn there once."""
+  if tasks_path is not None:
+    return load_suites(tasks_path, cfg)
+  return open_or_make_suites(env, cfg, default_path)
+
+
 def open_or_make_suites(env: DLOEnv, cfg: Config, path: str | Path) -> dict[str, TaskSuite]:
   """Loads the suites at ``path``, or draws and saves them there first."""
   path = Path(path)

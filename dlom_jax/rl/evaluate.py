@@ -84,15 +84,25 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
     raise ValueError(f"policy_dir={policy_dir!s}: a committed policy is evaluated, not trained "
                      "on; pass train=False")
   run = Path(policy_dir) if policy_dir is not None else workdir / "ppo"
-  cli.write_config(cfg, workdir)
+  # What the user named, and the table the row goes into, are checked before any work.
+  if policy_dir is not None and ppo.latest_checkpoint(run) is None:
+    raise FileNotFoundError(f"--policy {run}: no PPO checkpoint under {run / 'checkpoints'}")
+  table = workdir / "shape_control.json"
+  if table.exists():
+    preset = read_json(table, is_shape_control, SHAPE_CONTROL_KIND).get("preset")
+    if preset != cfg.name:
+      raise ValueError(f"{table} holds the {preset!r} preset's Table I, and this run is "
+                       f"{cfg.name!r}'s: its RL row would go into another preset's table; "
+                       "use another --workdir")
   sim = DLOEnv(cfg.sim)
+  suites = tasks_lib.named_or_drawn_suites(sim, cfg, tasks_path, workdir / "tasks.npz")
+  cli.write_config(cfg, workdir)
   if train:  # goes on from an earlier, cut-off run's newest checkpoint
     summary = ppo.train(cfg, run, ppo.make_env(cfg, sim), log=lambda m: print(m, flush=True))
   else:  # evaluating only: the training an earlier run reported
     summary = ppo.training_summary(run)
   if summary.get("curve"):
     plot_curve(summary["curve"], workdir / "ppo_curve.png")
-  suites = tasks_lib.open_or_make_suites(sim, cfg, tasks_path or workdir / "tasks.npz")
   policy = ppo.load_policy(run, cfg)
   evaluation = evaluate_policy(cfg, sim, policy, suites)
   paper = evaluation.get("paper", {})
@@ -105,7 +115,6 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
              "table": {"rl": row},
              "suites": evaluation}
   write_json(workdir / "ppo.json", results)
-  table = workdir / "shape_control.json"
   if table.exists():
     write_json(table, merge_rl_row(read_json(table, is_shape_control, SHAPE_CONTROL_KIND),
                                    results))
