@@ -29,7 +29,8 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--states", required=True, help="states file (written by extract)")
   parser.add_argument("--solvers", default="sgd:0.1,sgd:1,adam:0.01",
                       help="optimizer:learning_rate, comma-separated")
-  parser.add_argument("--steps", type=int, default=100, help="gradient steps per solver")
+  parser.add_argument("--steps", type=int, default=None,
+                      help="gradient steps per solver (default 100; not with --loop)")
   parser.add_argument("--loop", type=int, default=0,
                       help="instead: this many control steps of the MPC (control.grad_steps "
                       "per step) with the learned model as the plant; writes model_loop.*")
@@ -56,12 +57,16 @@ def main(argv=None) -> None:
   if argv[:1] == ["starts"]:
     cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper", add_arguments=_starts_flags,
                           subcommand="starts")
+    if args.workdir is not None:  # the states file is its one output
+      raise SystemExit(f"starts: --workdir {args.workdir} is not used; --states names the output")
     states = headroom.write_start_states(cfg, args.tasks, args.states, args.suite)
     print(f"wrote {args.states}: the starts of {len(states['task'])} tasks")
     return
   if argv[:1] == ["extract"]:
     cfg, args = cli.parse(__doc__, argv[1:], default_preset="paper",
                           add_arguments=_extract_flags, subcommand="extract")
+    if args.workdir is not None:  # the states file is its one output
+      raise SystemExit(f"extract: --workdir {args.workdir} is not used; --states names the output")
     states = headroom.write_stalled_states(cfg, args.resume, args.tasks, args.states,
                                            args.setting, args.suite)
     print(f"wrote {args.states}: {len(states['task'])} failed episodes")
@@ -69,6 +74,10 @@ def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags,
                         usage="%(prog)s {extract,starts} ... | %(prog)s --states FILE "
                         "[--solvers S] [--steps N | --loop K] [flags]")
+  if args.loop and args.steps is not None:
+    raise SystemExit(f"--steps={args.steps} with --loop={args.loop}: the loop takes "
+                     "control.grad_steps per control step; give one of the two")
+  args.steps = 100 if args.steps is None else args.steps
   if args.steps < 1 or args.loop < 0:
     raise SystemExit(f"--steps={args.steps}, --loop={args.loop}: need steps >= 1, loop >= 0")
   workdir = Path(args.workdir or f"runs/plan_headroom_{cfg.name}")

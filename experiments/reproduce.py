@@ -43,6 +43,8 @@ def main(argv=None) -> None:
   if unknown:
     raise SystemExit(f"--stages: unknown {unknown}; choose from {','.join(STAGES)}")
   workdir = Path(args.workdir or f"runs/reproduce_{cfg.name}")
+  if stages == ("report",) and not workdir.is_dir():
+    raise SystemExit(f"--workdir {workdir}: no such directory of results to report on")
   if stages == ("report",) and not (workdir / "stages.json").exists():
     # A folder of results from separate runs (such as results/): only the report is drawn,
     # and no stage record or config is written there.

@@ -31,15 +31,16 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
               datasets=("varied", "nominal", "nominal"))
   assert trained == ["nominal"]
   assert collected == [("nominal", True)]  # its dataset is collected before training
-  # Another training budget is another ablation: the finished rod is not kept.
-  with pytest.raises(RuntimeError, match="stop after"):
+  # Another training budget or scale is another ablation, whose results would replace
+  # these: refused before any training, and the file is left as it was.
+  before = (tmp_path / "property_ablation.json").read_text()
+  with pytest.raises(ValueError, match=r"holds another ablation \(1 difference\(s\), first: "
+                                       r"config.dynamics.train.steps"):
     ab.ablate(apply_overrides(cfg, ["--dynamics.train.steps=500"]).validate(), tmp_path,
               (0.5, 2.0), models, progress=False, datasets=("varied",))
-  assert trained == ["nominal", "varied"]
-  # Another scale is another ablation: nothing is kept, and the first rod asked for trains.
-  with pytest.raises(RuntimeError, match="stop after"):
+  with pytest.raises(ValueError, match="first: scale"):
     ab.ablate(cfg, tmp_path, (0.25, 4.0), models, progress=False, datasets=("varied",))
-  assert trained == ["nominal", "varied", "varied"]
+  assert trained == ["nominal"] and (tmp_path / "property_ablation.json").read_text() == before
   with pytest.raises(ValueError, match="stiff"):
     ab.ablate(cfg, tmp_path, (0.5, 2.0), ("ea_pe_gat",), datasets=("stiff",))
 

@@ -101,3 +101,20 @@ def test_a_merge_never_overwrites_one_of_its_parts(tmp_path):
     robustness.main(["--preset=test", "--merge", str(part), str(tmp_path / "b.json"),
                      "--workdir", str(tmp_path)])
   assert part.read_text() == (tmp_path / "shape_control.json").read_text() == "{}"
+
+
+def test_flags_a_command_would_ignore_are_refused(tmp_path, monkeypatch):
+  """A flag that the command would parse and then not use is an error that names it:
+  --steps beside --loop, --workdir for the subcommands whose output is --states, and a
+  report asked of a results directory that does not exist (it was created, empty)."""
+  import os
+  from experiments import plan_headroom, reproduce
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # reproduce sets its own
+  with pytest.raises(SystemExit, match="--steps=7 with --loop=5"):
+    plan_headroom.main(["--states", "x.npz", "--loop", "5", "--steps", "7"])
+  with pytest.raises(SystemExit, match="starts: --workdir .* is not used; --states names"):
+    plan_headroom.main(["starts", "--tasks", "t.npz", "--states", "s.npz",
+                        "--workdir", str(tmp_path)])
+  with pytest.raises(SystemExit, match="no such directory of results to report on"):
+    reproduce.main(["--stages", "report", "--workdir", str(tmp_path / "none")])
+  assert not (tmp_path / "none").exists()

@@ -17,7 +17,7 @@ from pathlib import Path
 from dlom_jax import config as config_lib
 from dlom_jax.data import open_dataset
 from dlom_jax.train.dynamics import evaluate_prediction, train_all
-from dlom_jax.utils import provenance, write_json
+from dlom_jax.utils import differences, provenance, write_json
 
 
 DATASETS = ("nominal", "varied")
@@ -38,9 +38,14 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
              "models": list(models), "config": as_saved, "datasets": {}}
   if path.exists():  # a cut-off run of the same ablation keeps all its finished rods
     prev = json.loads(path.read_text())
-    # The whole config too: another training budget or model size is another ablation.
-    if all(prev.get(k) == results[k] for k in ("preset", "scale", "models", "config")):
-      results["datasets"] = dict(prev["datasets"])
+    # The whole config too: another training budget or model size is another ablation,
+    # whose results would replace these: refused, so nothing already written is lost.
+    keys = ("preset", "scale", "models", "config")
+    diffs = differences({k: prev.get(k) for k in keys}, {k: results[k] for k in keys})
+    if diffs:
+      raise ValueError(f"{path} holds another ablation ({len(diffs)} difference(s), first: "
+                       f"{diffs[0]}); use another workdir, or move that file away")
+    results["datasets"] = dict(prev["datasets"])
   ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
   for name in dict.fromkeys(datasets):  # in order, each once
     if name in results["datasets"]:
