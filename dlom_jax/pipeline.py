@@ -33,7 +33,10 @@ from typing import Callable
 
 from dlom_jax import cli, config as config_lib
 from dlom_jax.report import report
-from dlom_jax.utils import atomic_write_text, utc_now
+from dlom_jax.utils import atomic_write_text, provenance, utc_now
+
+# A stage's note that starts so: it did no work (brax missing, say) and runs again next time.
+SKIPPED = "skipped"
 
 # With jobs > 1 the stages that may start do so in this order: the dynamics models come
 # before the transformers because they head the run's longest path (collect, dynamics,
@@ -91,7 +94,7 @@ def _run_stage(stage: str, cfg: config_lib.Config, workdir: Path, progress: bool
     sweep.sweep(cfg, workdir / "control", workdir / "transformers", workdir / "dynamics")
   elif stage == "ppo":
     if importlib.util.find_spec("brax") is None:
-      return "skipped: brax is not installed (pip install -e '.[rl]')"
+      return f"{SKIPPED}: brax is not installed (pip install -e '.[rl]')"
     from dlom_jax.rl import evaluate
     evaluate.train_and_evaluate(cfg, workdir / "control")
   elif stage == "report":
@@ -151,7 +154,9 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
   cli.write_config(cfg, workdir)
   todo = []
   for stage in stages:
-    if stage in record["done"] and stage != "report":  # the report is redrawn every time
+    done = record["done"].get(stage)
+    # The report is redrawn every time, and a skipped stage is tried again.
+    if done and stage != "report" and not done.get("note", "").startswith(SKIPPED):
       print(f"[{stage}] done at {record['done'][stage]['at']}, skipped", flush=True)
     else:
       todo.append(stage)
@@ -160,8 +165,13 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
     record.pop("failed", None)
     # jobs: how many stages could run at once, so a report can say whose times were
     # taken beside another stage's work.
+    # With its command and commit: a run resumed after a commit mixes stages of two
+    # commits. No device: with jobs > 1 this process runs no stage (each stage's own
+    # results record theirs), and must not take a GPU's memory from the stages.
+    prov = provenance(with_device=False)
     record["done"][stage] = {"at": utc_now(), "wall_s": round(wall, 1), "jobs": jobs,
-                             **({"note": note} if note else {})}
+                             **({"note": note} if note else {}),
+                             "provenance": {k: prov[k] for k in ("command", "commit")}}
     atomic_write_text(record_path, json.dumps(record, indent=2) + "\n")
     print(f"[{stage}] {note}" if note else f"[{stage}] done in {wall:.0f} s", flush=True)
 

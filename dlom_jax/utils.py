@@ -132,10 +132,11 @@ def utc_now() -> str:
 _COMMIT_AT_IMPORT = None if os.environ.get("DLOM_JAX_COMMIT") else git_commit()
 
 
-def provenance(command: str | None = None) -> dict[str, Any]:
+def provenance(command: str | None = None, with_device: bool = True) -> dict[str, Any]:
   """Command, commit, device and date to store beside every result. The commit is the one
   the process started from; where the checkout has changed since, ``commit_at_write``
-  names what it is at the write."""
+  names what it is at the write. ``with_device`` False leaves the device (and so JAX's
+  backend, which on a GPU would take its memory) out: for a process that runs none."""
   import mujoco
 
   now = git_commit()
@@ -145,7 +146,7 @@ def provenance(command: str | None = None) -> dict[str, Any]:
       "commit": started,
       **({"commit_at_write": now} if now != started else {}),
       "date": utc_now(),
-      "device": device_info(),
+      **({"device": device_info()} if with_device else {}),
       "mujoco": mujoco.__version__,
   }
 

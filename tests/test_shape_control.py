@@ -136,6 +136,24 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
   assert "## Data" not in text and "data (collect), transformers" in text
 
 
+def test_a_skipped_stage_runs_again_and_each_stage_records_its_commit(tmp_path, monkeypatch):
+  """A stage that did no work (PPO without brax) is not counted as done: the next run tries
+  it again. Each done stage keeps the commit that ran it."""
+  from dlom_jax import pipeline
+  from dlom_jax.utils import provenance
+  calls = []
+
+  def stage(name, cfg, workdir, progress):
+    calls.append(name)
+    return f"{pipeline.SKIPPED}: brax is not installed" if name == "ppo" else None
+  monkeypatch.setattr(pipeline, "_run_stage", stage)
+  cfg = get_preset("test")
+  for _ in range(2):
+    record = pipeline.reproduce(cfg, tmp_path, ("tasks", "ppo"), progress=False)
+  assert calls == ["tasks", "ppo", "ppo"]
+  assert record["done"]["tasks"]["provenance"]["commit"] == provenance()["commit"]
+
+
 def test_parallel_stages_wait_for_what_they_read():
   from dlom_jax import pipeline
   # Sequential order never runs a stage before one it reads.
