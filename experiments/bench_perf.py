@@ -24,7 +24,7 @@ from pathlib import Path
 
 from dlom_jax import cli
 from dlom_jax.control.benchmark import load_study_inputs
-from dlom_jax.control.perf import perf, summarise_file
+from dlom_jax.control.perf import demo_seconds, perf, summarise_file
 from dlom_jax.utils import mjx_xla_flags
 
 
@@ -40,6 +40,13 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="paper", add_arguments=_flags)
+  # Read first: a bad record would otherwise surface only after every measurement.
+  for flag, record in (("--demo-before", args.demo_before), ("--demo-after", args.demo_after)):
+    if record is not None:
+      try:
+        demo_seconds(record)
+      except (OSError, ValueError) as e:
+        raise SystemExit(f"{flag} {record}: not a readable stage record ({e})") from None
   if args.summarise:
     _summarise(Path(args.summarise), args.demo_before, args.demo_after)
     return

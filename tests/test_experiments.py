@@ -105,8 +105,9 @@ def test_a_merge_never_overwrites_one_of_its_parts(tmp_path):
 
 def test_flags_a_command_would_ignore_are_refused(tmp_path, monkeypatch):
   """A flag that the command would parse and then not use is an error that names it:
-  --steps beside --loop, --workdir for the subcommands whose output is --states, and a
-  report asked of a results directory that does not exist (it was created, empty)."""
+  --steps beside --loop, --workdir for the subcommands whose output is --states, a bad
+  --demo-before record (read only after every measurement before), and a report asked of
+  a results directory that does not exist (it was created, empty)."""
   import os
   from experiments import plan_headroom, reproduce
   monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # reproduce sets its own
@@ -115,6 +116,10 @@ def test_flags_a_command_would_ignore_are_refused(tmp_path, monkeypatch):
   with pytest.raises(SystemExit, match="starts: --workdir .* is not used; --states names"):
     plan_headroom.main(["starts", "--tasks", "t.npz", "--states", "s.npz",
                         "--workdir", str(tmp_path)])
+  from experiments import bench_perf
+  with pytest.raises(SystemExit, match="--demo-before .*none.json: not a readable stage record"):
+    bench_perf.main(["--summarise", str(tmp_path / "perf.json"),
+                     "--demo-before", str(tmp_path / "none.json")])
   with pytest.raises(SystemExit, match="no such directory of results to report on"):
     reproduce.main(["--stages", "report", "--workdir", str(tmp_path / "none")])
   assert not (tmp_path / "none").exists()
