@@ -25,7 +25,8 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--results", required=True, help="a finished run's shape_control.json")
   cli.tasks_flag(parser)
   parser.add_argument("--transformers", default=None,
-                      help="the moving-data P2FT/F2PT (default: pretrained/transformers)")
+                      help="the moving-data P2FT/F2PT (default: the preset's, "
+                      "pretrained/transformers for paper, runs/PRESET/transformers otherwise)")
   parser.add_argument("--static-transformers", default=None,
                       help="the equilibrium-trained P2FT/F2PT, for hybrid_static rows")
 

@@ -62,6 +62,11 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   # Run again, it has nothing left to do; asked for more, it goes on from its checkpoint
   # and trains only the steps still to do, counting them on from the first run's.
   assert ppo.train(test_cfg, tmp_path, rl_env)["curve"] == summary["curve"]
+  # Another learning rate would splice two runs into one policy: refused before training.
+  faster = dataclasses.replace(test_cfg, ppo=dataclasses.replace(
+      test_cfg.ppo, learning_rate=10 * test_cfg.ppo.learning_rate))
+  with pytest.raises(ValueError, match="another config .*first: ppo.learning_rate"):
+    ppo.train(faster, tmp_path, rl_env)
   # ppo.num_evals=1: brax evaluates after training alone, not also before it.
   longer = dataclasses.replace(test_cfg.ppo, num_timesteps=2 * steps, num_evals=1)
   more = dataclasses.replace(test_cfg, ppo=longer)

@@ -73,6 +73,7 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   workdir = Path(workdir).absolute()
   workdir.mkdir(parents=True, exist_ok=True)
   restore = latest_checkpoint(workdir)
+  _check_training_record(cfg, workdir, resuming=restore is not None)
   done = int(restore.name) if restore else 0
   # Evaluations after the newest checkpoint belong to no saved policy.
   curve = [r for r in _read_curve(workdir) if r["env_steps"] <= done]
@@ -120,6 +121,31 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   # Kept beside the checkpoints, so an evaluation-only run still reports the training.
   atomic_write_text(workdir / "summary.json", json.dumps(summary, indent=1) + "\n")
   return summary
+
+
+TRAINING_RECORD = "train.json"
+
+
+def _check_training_record(cfg: Config, workdir: Path, resuming: bool) -> None:
+  """A leg must train as the legs before it: another learning rate, network, rod or task
+  pool would splice two runs into one policy. The total steps and the evaluations' count
+  may change (a longer run is more legs). A run from before the record gets it now."""
+  from dlom_jax import config as config_lib
+  from dlom_jax.utils import differences
+
+  as_saved = lambda x: json.loads(json.dumps(config_lib.to_dict(x)))  # noqa: E731
+  ppo = {k: v for k, v in as_saved(cfg.ppo).items() if k not in ("num_timesteps", "num_evals")}
+  record = {"ppo": ppo, "sim": as_saved(cfg.sim), "data": as_saved(cfg.data),
+            "tasks": as_saved(cfg.control.tasks), "success_tol": cfg.control.success_tol}
+  file = workdir / TRAINING_RECORD
+  if resuming and file.exists():
+    diffs = differences(json.loads(file.read_text()), record)
+    if diffs:
+      raise ValueError(f"{workdir} holds a PPO run trained with another config "
+                       f"({len(diffs)} difference(s), first: {diffs[0]}); resume it with the "
+                       "same one, or use another work directory")
+    return
+  atomic_write_text(file, json.dumps(record, indent=1) + "\n")
 
 
 def brax_num_evals(num_evals: int, remaining: int, num_timesteps: int) -> int:
