@@ -268,6 +268,17 @@ def read_json(path: str | os.PathLike, is_kind: Callable[[Any], bool] | None = N
   return results
 
 
+def run_record_differences(path: str | os.PathLike, record: dict, resuming: bool) -> list[str]:
+  """What a run must keep across its resumes (``record``, JSON-able, as stored) against
+  the record at ``path``: for a resumed run whose directory holds one, where the two
+  differ ([] if they match; a ValueError names an unreadable file); otherwise ``record``
+  is written there (a fresh run, or a directory from before the record)."""
+  if resuming and Path(path).exists():
+    return differences(read_json(path), record)
+  atomic_write_text(path, json.dumps(record, indent=1) + "\n")
+  return []
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
   atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
 

@@ -16,8 +16,7 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
     raise RuntimeError("stop after the first rod to train")  # cut off mid-run
   monkeypatch.setattr(ab, "train_all", fake_train)
   collected = []
-  monkeypatch.setattr(ab, "open_dataset", lambda cfg, path, collect_missing=False, **k:
-                      collected.append((path.parent.name, collect_missing)))
+  monkeypatch.setattr(ab, "collect", lambda cfg, path, **k: collected.append(path.parent.name))
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")
   done = {"varied": {"mean_rmse_mm": {"ea_pe_gat": 1.0, "ea_gat": 2.0}}}
   (tmp_path / "property_ablation.json").write_text(json.dumps(
@@ -30,7 +29,7 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
     ab.ablate(cfg, tmp_path, (0.5, 2.0), models, progress=False,
               datasets=("varied", "nominal", "nominal"))
   assert trained == ["nominal"]
-  assert collected == [("nominal", True)]  # its dataset is collected before training
+  assert collected == ["nominal"]  # its dataset is collected before training
   # Another training budget or scale is another ablation, whose results would replace
   # these: refused before any training, and the file is left as it was.
   before = (tmp_path / "property_ablation.json").read_text()
@@ -48,7 +47,7 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
 def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):
   from dlom_jax.train import ablation as ab
   monkeypatch.setattr(ab, "train_all", lambda *a, **k: None)
-  monkeypatch.setattr(ab, "open_dataset", lambda *a, **k: None)
+  monkeypatch.setattr(ab, "collect", lambda *a, **k: None)
   monkeypatch.setattr(ab, "evaluate_prediction", lambda *a, **k: {
       "models": {"ea_pe_gat": {"rmse_mm": [1.0, 3.0]}, "ea_gat": {"rmse_mm": [2.0, 2.0]}}})
   cfg, models = get_preset("test"), ("ea_pe_gat", "ea_gat")

@@ -131,21 +131,17 @@ def _check_training_record(cfg: Config, workdir: Path, resuming: bool) -> None:
   pool would splice two runs into one policy. The total steps and the evaluations' count
   may change (a longer run is more legs). A run from before the record gets it now."""
   from dlom_jax import config as config_lib
-  from dlom_jax.utils import differences
+  from dlom_jax.utils import run_record_differences
 
-  as_saved = lambda x: json.loads(json.dumps(config_lib.to_dict(x)))  # noqa: E731
+  as_saved = lambda x: json.loads(config_lib.to_json(x))  # noqa: E731
   ppo = {k: v for k, v in as_saved(cfg.ppo).items() if k not in ("num_timesteps", "num_evals")}
   record = {"ppo": ppo, "sim": as_saved(cfg.sim), "data": as_saved(cfg.data),
             "tasks": as_saved(cfg.control.tasks), "success_tol": cfg.control.success_tol}
-  file = workdir / TRAINING_RECORD
-  if resuming and file.exists():
-    diffs = differences(json.loads(file.read_text()), record)
-    if diffs:
-      raise ValueError(f"{workdir} holds a PPO run trained with another config "
-                       f"({len(diffs)} difference(s), first: {diffs[0]}); resume it with the "
-                       "same one, or use another work directory")
-    return
-  atomic_write_text(file, json.dumps(record, indent=1) + "\n")
+  diffs = run_record_differences(workdir / TRAINING_RECORD, record, resuming)
+  if diffs:
+    raise ValueError(f"{workdir} holds a PPO run trained with another config "
+                     f"({len(diffs)} difference(s), first: {diffs[0]}); resume it with the "
+                     "same one, or use another work directory")
 
 
 def brax_num_evals(num_evals: int, remaining: int, num_timesteps: int) -> int:

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from dlom_jax import config as config_lib
-from dlom_jax.data import open_dataset
+from dlom_jax.data import collect
 from dlom_jax.train.dynamics import evaluate_prediction, train_all
 from dlom_jax.utils import differences, provenance, write_json
 
@@ -33,7 +33,7 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
   if unknown:
     raise ValueError(f"datasets {sorted(unknown)}: choose from {DATASETS}")
   path = workdir / "property_ablation.json"
-  as_saved = json.loads(json.dumps(config_lib.to_dict(cfg)))  # lists, as the file holds them
+  as_saved = json.loads(config_lib.to_json(cfg))  # lists, as the file holds them
   results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
              "models": list(models), "config": as_saved, "datasets": {}}
   if path.exists():  # a cut-off run of the same ablation keeps all its finished rods
@@ -56,8 +56,9 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
         f"--data.damping_scale={lo_hi[0]},{lo_hi[1]}",
         f"--dynamics.models={','.join(models)}"]).validate()
     run = workdir / name
-    # Each rod's dataset is this ablation's own: collected (or resumed) here first.
-    open_dataset(c, run / "dataset", collect_missing=True, progress=progress)
+    # Each rod's dataset is this ablation's own: collected (or resumed) here first. collect
+    # returns at once for a complete one; train_all then loads it (once, not twice).
+    collect(c, run / "dataset", progress=progress)
     train_all(c, run, run / "dataset", progress=progress)
     ev = evaluate_prediction(c, run, run / "dataset", progress=progress)
     mean = {m: sum(r["rmse_mm"]) / len(r["rmse_mm"]) for m, r in ev["models"].items()}

@@ -34,7 +34,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 
 from dlom_jax.config import TrainConfig
-from dlom_jax.utils import atomic_write_text, differences
+from dlom_jax.utils import atomic_write_text, differences, run_record_differences
 
 LossFn = Callable[[Any, dict, jax.Array], jax.Array]
 CARD = "card.json"
@@ -117,22 +117,17 @@ def _check_train_config(workdir: Path, tc: TrainConfig, resuming: bool) -> None:
   (the same steps, spread out). A directory from before the record gets it now."""
   from dlom_jax import config as config_lib
 
-  record = json.loads(json.dumps(config_lib.to_dict(tc)))
+  record = json.loads(config_lib.to_json(tc))
   record.pop("data_parallel", None)
-  file = workdir / TRAIN
-  if resuming and file.exists():
-    try:
-      old = json.loads(file.read_text())
-    except json.JSONDecodeError as e:
-      raise CheckpointError(f"{file}: corrupt training record ({e})") from None
-    diffs = differences(old, record)
-    if diffs:
-      raise CheckpointError(
-          f"{workdir} holds a run trained with another training config ({len(diffs)} "
-          f"difference(s), first: {diffs[0]}); resume it with the same one, or use another "
-          "work directory")
-  if not (resuming and file.exists()):
-    atomic_write_text(file, json.dumps(record, indent=1) + "\n")
+  try:
+    diffs = run_record_differences(workdir / TRAIN, record, resuming)
+  except ValueError as e:
+    raise CheckpointError(f"corrupt training record: {e}") from None
+  if diffs:
+    raise CheckpointError(
+        f"{workdir} holds a run trained with another training config ({len(diffs)} "
+        f"difference(s), first: {diffs[0]}); resume it with the same one, or use another "
+        "work directory")
 
 
 def read_card(workdir: str | Path) -> dict:
