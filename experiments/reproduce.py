@@ -39,6 +39,8 @@ def main(argv=None) -> None:
   cfg, args = cli.parse(__doc__, argv, default_preset="quick", add_arguments=_flags)
   enable_compilation_cache()
   stages = tuple(s for s in args.stages.split(",") if s)
+  if not stages:
+    raise SystemExit(f"--stages={args.stages!r} names no stage; choose from {','.join(STAGES)}")
   unknown = [s for s in stages if s not in STAGES]
   if unknown:
     raise SystemExit(f"--stages: unknown {unknown}; choose from {','.join(STAGES)}")

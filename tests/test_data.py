@@ -15,6 +15,7 @@ from dlom_jax.config import ConfigError
 from dlom_jax.data import (DatasetError, DatasetWriter, collect, load_dataset,
                            sample_destination)
 from dlom_jax.data.coverage import self_intersects, turning_angle
+from dlom_jax.data.dataset import split_indices
 from dlom_jax.sim import workspace_radius
 
 # Sharded against unsharded collection: positions (m) and velocities, and the wrench
@@ -180,6 +181,10 @@ def test_splits_are_disjoint_and_stats_use_train_only(ds, data_cfg):
       k: v.tolist() for k, v in splits.items()}  # from the seed
   assert ds.splits(seed=5)["test"].tolist() != splits["test"].tolist() or \
       ds.splits(seed=6)["test"].tolist() != splits["test"].tolist()
+
+  for bad in ((0.8, 0.1), (0.8, 0.3, -0.1), (0.5, 0.1, 0.1), (0.8, float("nan"), 0.1)):
+    with pytest.raises(ValueError, match=r"fractions=.*need three non-negative fractions"):
+      split_indices(np.arange(10), bad, 0)
 
   stats = ds.stats(splits["train"])
   train_wrench = ds["wrench"][splits["train"]].reshape(-1, 3)

@@ -48,7 +48,15 @@ def test_a_rod_that_never_moves_gives_no_output_scale():
     dynamics.DynamicsStats.from_dataset(still, np.arange(3))
   moving = dict(still, keypoints=np.cumsum(np.ones((3, 5, 4, 2), np.float32), axis=1)
                 * np.linspace(1, 2, 4)[None, None, :, None])
-  assert dynamics.DynamicsStats.from_dataset(moving, np.arange(3)).step_std > 0
+  stats = dynamics.DynamicsStats.from_dataset(moving, np.arange(3))
+  np.testing.assert_allclose(stats.step_std, np.diff(moving["keypoints"], axis=1)[:, :, 1:].std(),
+                             rtol=1e-6)
+  # Constant actions (a policy that never turns) keep their scale 1, not 1e9.
+  assert stats.action_std == (1.0, 1.0, 1.0)
+  turning = dict(moving, actions=np.stack([np.ones((3, 4)), np.zeros((3, 4)),
+                                           np.arange(12.0).reshape(3, 4)], axis=-1))
+  np.testing.assert_allclose(dynamics.DynamicsStats.from_dataset(turning, np.arange(3)).action_std,
+                             (1.0, 1.0, np.arange(12.0).std()))
 
 
 def test_radius_graph_masks():

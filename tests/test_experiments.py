@@ -120,6 +120,8 @@ def test_flags_a_command_would_ignore_are_refused(tmp_path, monkeypatch):
   with pytest.raises(SystemExit, match="--demo-before .*none.json: not a readable stage record"):
     bench_perf.main(["--summarise", str(tmp_path / "perf.json"),
                      "--demo-before", str(tmp_path / "none.json")])
+  with pytest.raises(SystemExit, match="--stages=',' names no stage"):
+    reproduce.main(["--stages", ",", "--workdir", str(tmp_path / "none")])
   with pytest.raises(SystemExit, match="no such directory of results to report on"):
     reproduce.main(["--stages", "report", "--workdir", str(tmp_path / "none")])
   assert not (tmp_path / "none").exists()

@@ -352,6 +352,10 @@ class Dataset:
 
 def split_indices(indices: np.ndarray, fractions, seed: int) -> dict[str, np.ndarray]:
   """Shuffles ``indices`` with ``seed`` and cuts them by ``fractions`` (train, val, test)."""
+  f = np.asarray(fractions, dtype=np.float64)
+  if f.shape != (3,) or not np.all(np.isfinite(f)) or np.any(f < 0) or abs(f.sum() - 1) > 1e-6:
+    raise ValueError(f"fractions={tuple(fractions)!r}: need three non-negative fractions "
+                     "(train, val, test) that sum to 1")
   indices = np.asarray(indices)
   perm = np.random.default_rng(seed).permutation(indices)
   n = len(perm)

@@ -148,8 +148,10 @@ class DynamicsStats:
       raise ValueError(f"the training split's one-step keypoint displacement has std "
                        f"{float(step.std())!r}: the rod never moves (or holds NaN); the "
                        "model's output scale would divide by it")
-    return cls(float(step.std()), tuple(float(v) for v in ds["actions"][indices].reshape(-1, 3)
-                                        .std(0).clip(1e-9)))
+    # A component the data never varies (a policy that never turns) is left unscaled, as
+    # Dataset.stats does, instead of being multiplied by ~1e9.
+    action_std = ds["actions"][indices].reshape(-1, 3).std(0)
+    return cls(float(step.std()), tuple(float(v) if v >= 1e-9 else 1.0 for v in action_std))
 
 
 @dataclasses.dataclass(frozen=True)
