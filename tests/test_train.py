@@ -173,6 +173,45 @@ def test_crash_between_best_and_latest_checkpoint_resumes(tmp_path, data, straig
   assert [l["step"] for l in lines] == [150, 300, 450, 600]
 
 
+@pytest.mark.parametrize("kind", ["best", "latest"])
+def test_crash_between_a_checkpoint_and_its_digest_resumes(tmp_path, data, straight, kind,
+                                                           monkeypatch):
+  """The process dies after orbax saved step 450 and before its digest was recorded: the
+  run is refused for loading with a word to resume it, and resumes exactly (from step
+  300, whose best checkpoint is still kept)."""
+  from dlom_jax.train import trainer
+  model = p2ft(data)
+  params = model.init(jax.random.PRNGKey(0))
+  train, val, _, _ = data
+  straight, straight_dir = straight
+  lines = [json.loads(l) for l in (straight_dir / "metrics.jsonl").read_text().splitlines()]
+  assert lines[2]["val_loss"] < lines[1]["val_loss"]  # step 450 is a new best
+  record = trainer.write_digest
+
+  def dies_at_450(workdir, which, step):
+    if (which, step) == (kind, 450):
+      raise KeyboardInterrupt("killed")
+    record(workdir, which, step)
+
+  monkeypatch.setattr(trainer, "write_digest", dies_at_450)
+  with pytest.raises(KeyboardInterrupt):
+    fit(model.loss, params, train, val, TC, tmp_path / "run", card=model.card(), progress=False)
+  monkeypatch.setattr(trainer, "write_digest", record)
+  assert "450" in {p.name for p in (tmp_path / "run" / "checkpoints" / kind).iterdir()}
+  if kind == "best":
+    with pytest.raises(CheckpointError, match="step 450 is not in .*interrupted while saving "
+                                              r"it \(resume it\)"):
+      restore_best(tmp_path / "run", params)
+  resumed = fit(model.loss, params, train, val, TC, tmp_path / "run", card=model.card(),
+                progress=False)
+  assert resumed.resumed_from == 300
+  _leaves_equal(resumed.state.params, straight.state.params)
+  assert resumed.best_step == straight.best_step
+  _leaves_equal(restore_best(tmp_path / "run", params), straight.params)
+  lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+  assert [l["step"] for l in lines] == [150, 300, 450, 600]
+
+
 def test_mismatched_and_corrupt_checkpoints_rejected(tmp_path, data):
   model = p2ft(data)
   params = model.init(jax.random.PRNGKey(0))
@@ -197,6 +236,16 @@ def test_mismatched_and_corrupt_checkpoints_rejected(tmp_path, data):
     restore_best(tmp_path / "run", params)
   biggest.write_bytes(good)
   restore_best(tmp_path / "run", params)
+  # The same for the train state a resumed run would go on from.
+  files = [p for p in (tmp_path / "run" / "checkpoints" / "latest" / "100").rglob("*")
+           if p.is_file()]
+  biggest = max(files, key=lambda f: f.stat().st_size)
+  good = biggest.read_bytes()
+  biggest.write_bytes(good[:-9] + bytes([good[-9] ^ 0xFF]) + good[-8:])
+  with pytest.raises(CheckpointError, match="latest checkpoint of step 100 have changed"):
+    fit(model.loss, params, train, val, tc, tmp_path / "run", card=model.card(), progress=False)
+  biggest.write_bytes(good)
+  files = [p for p in (tmp_path / "run" / "checkpoints" / "best").rglob("*") if p.is_file()]
   # Damaged checkpoint files in a directory without the digest (one written before it was
   # recorded): orbax's own failure, named.
   (tmp_path / "run" / "checkpoints" / "best_sha256.json").unlink()

@@ -11,8 +11,10 @@ A work directory holds::
 
     card.json            what rebuilds the model (its config and normalisation)
     train.json           the training config a resumed run must share
-    checkpoints/latest/  the whole train state at the last evaluation (for resuming)
-    checkpoints/best/    the parameters with the lowest validation loss so far
+    checkpoints/latest/  the whole train state at the last two evaluations (for resuming)
+    checkpoints/best/    the parameters with the lowest validation loss so far, and the
+                         previous best
+    checkpoints/*_sha256.json  the SHA-256 of each kept step's files, written after it
     metrics.jsonl        one line per evaluation: step, losses, learning rate, time
 """
 
@@ -43,9 +45,12 @@ TRAIN = "train.json"
 # evaluated, not what it is: left out when a directory's card is compared on reuse.
 NOT_COMPARED = "not_compared"
 METRICS = "metrics.jsonl"
-# The best checkpoint's step and the SHA-256 of its files: orbax stores raw arrays with no
-# checksum, so flipped bytes would otherwise load as wrong weights without a word.
-BEST_DIGEST = "best_sha256.json"
+# The SHA-256 of each kept checkpoint step's files (DIGESTS[kind]): orbax stores raw arrays
+# with no checksum, so flipped bytes would otherwise load as wrong weights without a word.
+# A step the record lacks was saved by a run that died before recording it. Two steps are
+# kept of each, so that such a run resumes from the one before (see fit).
+DIGESTS = {"latest": "latest_sha256.json", "best": "best_sha256.json"}
+BEST_DIGEST = DIGESTS["best"]
 
 
 class CheckpointError(RuntimeError):
@@ -84,7 +89,7 @@ def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
 
 
 def _managers(workdir: Path):
-  options = ocp.CheckpointManagerOptions(max_to_keep=1, create=True,
+  options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
                                          enable_async_checkpointing=False)
   root = Path(workdir).resolve() / "checkpoints"  # orbax wants absolute paths
   return (ocp.CheckpointManager(root / "latest", options=options),
@@ -149,47 +154,97 @@ def checkpoint_digest(step_dir: Path) -> str:
   return h.hexdigest()
 
 
-def write_best_digest(workdir: str | Path, step: int) -> None:
-  """Records the digest of ``workdir``'s best checkpoint of ``step`` (see BEST_DIGEST)."""
-  root = Path(workdir) / "checkpoints"
-  atomic_write_text(root / BEST_DIGEST, json.dumps(
-      {"step": int(step), "sha256": checkpoint_digest(root / "best" / str(step))}) + "\n")
-
-
-def _check_best_digest(path: Path, step: int) -> None:
-  """Refuses a best checkpoint whose files differ from what training wrote. A directory
-  without the record (written before it existed) is read unchecked."""
-  file = path.parent / BEST_DIGEST
+def _recorded_digests(root: Path, kind: str) -> dict[int, str] | None:
+  """{step: SHA-256} of ``kind``'s recorded steps; None for a directory without the record
+  (written before it existed), whose steps are read unchecked."""
+  file = root / DIGESTS[kind]
   if not file.exists():
-    return
+    return None
   try:
-    want = json.loads(file.read_text())
-    want_step, want_sha = int(want["step"]), str(want["sha256"])
-  except (ValueError, KeyError, TypeError) as e:
+    record = json.loads(file.read_text())
+    steps = record.get("steps", {str(record["step"]): record["sha256"]})  # one-step records
+    return {int(k): str(v) for k, v in steps.items()}
+  except (ValueError, KeyError, TypeError, AttributeError) as e:
     raise CheckpointError(f"{file}: corrupt checkpoint digest ({type(e).__name__}: {e})") from None
-  if want_step != step:
-    raise CheckpointError(f"{path}: the best checkpoint is of step {step} but {file} records "
-                          f"step {want_step}; the run was interrupted (resume it) or the "
-                          "files were mixed")
+
+
+def write_digest(workdir: str | Path, kind: str, step: int) -> None:
+  """Records the digest of ``workdir``'s ``kind`` checkpoint of ``step`` beside those of
+  the other steps still kept. ``step`` and ``sha256`` name the newest."""
+  root = Path(workdir) / "checkpoints"
+  kept = {int(p.name) for p in (root / kind).iterdir() if p.name.isdigit()}
+  try:
+    steps = {k: v for k, v in (_recorded_digests(root, kind) or {}).items() if k in kept}
+  except CheckpointError:
+    steps = {}  # rewritten from the files below
+  steps[int(step)] = checkpoint_digest(root / kind / str(step))
+  atomic_write_text(root / DIGESTS[kind], json.dumps(
+      {"step": int(step), "sha256": steps[int(step)],
+       "steps": {str(k): steps[k] for k in sorted(steps)}}) + "\n")
+
+
+def write_best_digest(workdir: str | Path, step: int) -> None:
+  """Records the digest of ``workdir``'s best checkpoint of ``step`` (see DIGESTS)."""
+  write_digest(workdir, "best", step)
+
+
+def _check_digest(path: Path, step: int) -> None:
+  """Refuses a checkpoint step whose files differ from what training wrote, or that
+  training never recorded. ``path`` is checkpoints/<kind>."""
+  recorded = _recorded_digests(path.parent, path.name)
+  if recorded is None:
+    return
+  if step not in recorded:
+    raise CheckpointError(f"{path}: the {path.name} checkpoint of step {step} is not in "
+                          f"{path.parent / DIGESTS[path.name]} (which records steps "
+                          f"{sorted(recorded)}); the run was interrupted while saving it "
+                          "(resume it) or the files were mixed")
   got = checkpoint_digest(path / str(step))
-  if got != want_sha:
-    raise CheckpointError(f"{path}: the files of the best checkpoint of step {step} have "
-                          f"changed since training wrote them (SHA-256 {got[:12]}..., recorded "
-                          f"{want_sha[:12]}...); it is corrupt")
+  if got != recorded[step]:
+    raise CheckpointError(f"{path}: the files of the {path.name} checkpoint of step {step} "
+                          f"have changed since training wrote them (SHA-256 {got[:12]}..., "
+                          f"recorded {recorded[step][:12]}...); it is corrupt")
 
 
-def _restore(manager, abstract: Any, what: str, path: Path) -> Any:
-  step = manager.latest_step()
+def _resume_step(manager, path: Path) -> int | None:
+  """The newest kept step whose digest was recorded: a newer one was saved by a run that
+  died before recording it, and deterministic replay rewrites it."""
+  steps = sorted(manager.all_steps(), reverse=True)
+  recorded = _recorded_digests(path.parent, path.name)
+  if recorded is None:
+    return steps[0] if steps else None
+  done = [s for s in steps if s in recorded]
+  if steps and not done:
+    raise CheckpointError(f"{path}: none of the kept steps {steps} is in "
+                          f"{path.parent / DIGESTS[path.name]}; the files were mixed")
+  return done[0] if done else None
+
+
+def _restore(manager, abstract: Any, what: str, path: Path, step: int | None = None) -> Any:
+  """Restores ``step`` (default: the newest) of ``manager``, checked against its digest."""
+  step = manager.latest_step() if step is None else step
   if step is None:
     raise CheckpointError(f"{path}: no {what} checkpoint")
-  if what == "best":
-    _check_best_digest(path, step)
+  if step not in manager.all_steps():
+    raise CheckpointError(f"{path}: no {what} checkpoint of step {step} (kept: "
+                          f"{sorted(manager.all_steps())}); the files were mixed")
+  _check_digest(path, step)
   try:
     return manager.restore(step, args=ocp.args.StandardRestore(abstract))
   except Exception as e:  # orbax raises many types for damaged files
     raise CheckpointError(f"{path}: cannot restore the {what} checkpoint of step {step} "
                           f"({type(e).__name__}: {str(e)[:300]}); it is corrupt or from "
                           "another model") from None
+
+
+def _save(manager, workdir: Path, kind: str, step: int, item: Any) -> None:
+  """Saves ``item`` as ``kind``'s ``step`` and records its digest. A step already kept was
+  saved by the interrupted run this one replays: it is written again, not trusted."""
+  if step in manager.all_steps():
+    manager.delete(step)
+  manager.save(step, args=ocp.args.StandardSave(item), force=True)
+  manager.wait_until_finished()
+  write_digest(workdir, kind, step)
 
 
 def restore_best(workdir: str | Path, abstract_params: Any) -> Any:
@@ -352,12 +407,14 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
   resumed_from = None
   best_params = params
   _check_train_config(workdir, tc, resuming=latest.latest_step() is not None)
-  if latest.latest_step() is not None:
-    state = _restore(latest, state, "latest", workdir / "checkpoints" / "latest")
+  resume_step = _resume_step(latest, workdir / "checkpoints" / "latest")
+  if resume_step is not None:
+    state = _restore(latest, state, "latest", workdir / "checkpoints" / "latest", resume_step)
     _check_tree(state.params, params, workdir)
     resumed_from = int(state.step)
     if int(state.best_step) >= 0:
-      best_params = _restore(best, params, "best", workdir / "checkpoints" / "best")
+      best_params = _restore(best, params, "best", workdir / "checkpoints" / "best",
+                             int(state.best_step))
   history = _read_history(workdir, int(state.step))
   # Donation needs every leaf in its own buffer; fresh optimizer states can share one.
   state = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
@@ -396,19 +453,17 @@ def fit(loss_fn: LossFn, params: Any, train_data: dict, val_data: dict, tc: Trai
     history.append({"step": int(state.step), "train_loss": float(train_loss), "val_loss": val,
                     "lr": float(schedule(int(state.step) - 1)),
                     "elapsed_s": time.perf_counter() - t_start})
-    # Metrics, then best, then latest: a crash between them is replayed on resume (which
-    # drops metrics lines past the restored step). A best checkpoint of this step may
-    # already exist from the interrupted run; replaying is deterministic, so it is the same.
+    # Metrics, then best, then latest, each checkpoint followed by its digest. A crash
+    # anywhere in between resumes from the newest recorded latest step, whose best step is
+    # still kept (two are), and replays this evaluation; resuming drops metrics lines past
+    # the restored step.
     _write_history(workdir, history)
     if val < float(state.best_val):
       state = state.replace(best_val=jnp.asarray(val, jnp.float32),
                             best_step=jnp.array(state.step, jnp.int32, copy=True))
       best_params = jax.tree_util.tree_map(jnp.copy, state.params)
-      if best.latest_step() != int(state.step):
-        best.save(int(state.step), args=ocp.args.StandardSave(best_params), force=True)
-      best.wait_until_finished()
-      write_best_digest(workdir, int(state.step))
-    latest.save(int(state.step), args=ocp.args.StandardSave(state), force=True)
+      _save(best, workdir, "best", int(state.step), best_params)
+    _save(latest, workdir, "latest", int(state.step), state)
     bar.update(n)
     bar.set_postfix(train=f"{float(train_loss):.3g}", val=f"{val:.3g}")
     evals += 1
