@@ -70,12 +70,26 @@ def test_the_equilibria_seed_must_differ_from_the_suites_and_ppo():
     apply_overrides(get_preset("test"), ["--equilibria.seed=0"]).validate()
 
 
+def test_a_missing_task_file_is_refused_before_collecting(tmp_path):
+  from dlom_jax.control.tasks import TaskError
+  from dlom_jax.data.summary import collect_equilibria_and_summarise
+  with pytest.raises(TaskError, match="none.npz: no such task file"):
+    collect_equilibria_and_summarise(get_preset("test"), tmp_path, tasks_path=tmp_path / "none.npz",
+                                     progress=False)
+  assert not (tmp_path / "equilibria").exists()
+
+
 def test_static_models_train_and_are_measured_on_each_set(collected, tmp_path):
   from dlom_jax.control.benchmark import load_pair
   from dlom_jax.models import load_model
   from dlom_jax.train.static import equilibrium_pairs, train_static
   from dlom_jax.train.trainer import CheckpointError
   cfg, work, _ = collected
+  # A bad comparison directory is named before the training it would otherwise follow.
+  with pytest.raises(CheckpointError, match="none/p2ft: no card.json"):
+    train_static(cfg, tmp_path / "bad", work / "equilibria", moving_models=tmp_path / "none",
+                 progress=False)
+  assert not (tmp_path / "bad" / "p2ft").exists()
   results = train_static(cfg, tmp_path, work / "equilibria", progress=False)
   assert set(results["models"]) == {"p2ft_static", "f2pt_static", "f2pt_static_wide",
                                     "p2ft_exact", "f2pt_exact"}

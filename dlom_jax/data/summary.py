@@ -96,12 +96,12 @@ def collect_equilibria_and_summarise(cfg: config_lib.Config, workdir: str | Path
 
   workdir = Path(workdir)
   dataset_path = Path(dataset_path) if dataset_path else workdir / "equilibria"
+  suites = load_suites(tasks_path, cfg) if tasks_path else None  # refused before collecting
   cli.write_config(cfg, workdir)
   stats = equilibria.collect_equilibria(cfg, dataset_path, progress=progress)
   ds = load_dataset(dataset_path)
   if ds.kind != "equilibria":
     raise ValueError(f"{dataset_path}: a dataset of {ds.kind}, not of equilibria")
-  suites = load_suites(tasks_path, cfg) if tasks_path else None
   summary = {
       "provenance": provenance(), "preset": cfg.name,
       "dataset": {"path": str(dataset_path), "id": ds.manifest["dataset_id"],

@@ -116,11 +116,13 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
   from dlom_jax.control.tasks import load_suites
 
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   ds = load_dataset(equilibria_path)
   if ds.kind != "equilibria":
     raise DatasetError(f"{equilibria_path}: a dataset of {ds.kind}; train_static needs one of "
                        "equilibria (python -m experiments.collect_equilibria)")
+  # Every input is read before the training, which a bad path named after it would waste.
+  pair = load_pair(moving_models) if moving_models else None
+  cli.write_config(cfg, workdir)
   splits = ds.splits()
   stats = ds.stats(splits["train"])
   train, val, test = (equilibrium_pairs(ds, splits[k]) for k in ("train", "val", "test"))
@@ -163,8 +165,7 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
                      "steps_per_s": result.steps_per_s,
                      "n_params": int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params)))},
         "checkpoint": display_path(workdir / name)}
-  if moving_models:
-    pair = load_pair(moving_models)
+  if pair is not None:
     predictors["p2ft_moving"] = ("p2ft", lambda v: predict_batched(pair.p2ft, pair.p2ft_params, v))
     predictors["f2pt_moving"] = ("f2pt", lambda v: predict_batched(pair.f2pt, pair.f2pt_params, v))
     results["moving_models"] = display_path(moving_models)
