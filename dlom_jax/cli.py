@@ -74,9 +74,10 @@ def read_results(flag: str, path: str | Path, is_kind: Callable[[object], bool],
     raise SystemExit(f"{flag} {e}") from None
 
 
-def write_config(cfg: config_lib.Config, workdir: str | Path) -> Path:
-  """Writes the resolved config next to the results."""
-  path = Path(workdir) / "config.json"
+def write_config(cfg: config_lib.Config, workdir: str | Path, name: str = "config.json") -> Path:
+  """Writes the resolved config next to the results, as ``name``: an experiment that adds
+  its results to another's work directory names its own, leaving that one's config."""
+  path = Path(workdir) / name
   atomic_write_text(path, config_lib.to_json(cfg) + "\n")
   return path
 

@@ -112,7 +112,10 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
                                        "'test''s"):
     evaluate.train_and_evaluate(test_cfg, other, train=False, policy_dir=tmp_path)
   # --policy RUN: RUN's newest policy and training are reported, and RUN is only read.
-  before = sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+  (tmp_path / "eval").mkdir(exist_ok=True)
+  (tmp_path / "eval" / "config.json").write_text("shape_control's")
+  before = sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*")
+                  if "eval" not in p.relative_to(tmp_path).parts)
   seen = []
   monkeypatch.setattr(evaluate.tasks_lib, "open_or_make_suites", lambda *a: {})
   monkeypatch.setattr(evaluate, "evaluate_policy",
@@ -122,6 +125,9 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   assert len(seen) == 1 and out["training"] == json.loads(json.dumps(resumed))
   assert out["checkpoint"].endswith(ppo.latest_checkpoint(tmp_path).name)
   assert (tmp_path / "eval" / "ppo.json").exists()
+  # Its config goes beside ppo.json; the table's config.json stays the table's.
+  assert json.loads((tmp_path / "eval" / "ppo_config.json").read_text())["name"] == "test"
+  assert (tmp_path / "eval" / "config.json").read_text() == "shape_control's"
   assert sorted((p, p.stat().st_mtime_ns) for p in tmp_path.rglob("*")
                 if "eval" not in p.relative_to(tmp_path).parts) == before
   policy = ppo.load_policy(tmp_path, test_cfg)

@@ -96,7 +96,8 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path, tasks_path=N
                        "use another --workdir")
   sim = DLOEnv(cfg.sim)
   suites = tasks_lib.named_or_drawn_suites(sim, cfg, tasks_path, workdir / "tasks.npz")
-  cli.write_config(cfg, workdir)
+  # Beside ppo.json: the directory's config.json describes its shape_control.json.
+  cli.write_config(cfg, workdir, "ppo_config.json")
   if train:  # goes on from an earlier, cut-off run's newest checkpoint
     summary = ppo.train(cfg, run, ppo.make_env(cfg, sim), log=lambda m: print(m, flush=True))
   else:  # evaluating only: the training an earlier run reported
