@@ -42,6 +42,13 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
   assert trained == ["nominal"] and (tmp_path / "property_ablation.json").read_text() == before
   with pytest.raises(ValueError, match="stiff"):
     ab.ablate(cfg, tmp_path, (0.5, 2.0), ("ea_pe_gat",), datasets=("stiff",))
+  # A bad scale or model is named before the nominal rod is trained, not after.
+  with pytest.raises(ValueError, match=r"scale=\(2.0,\): need two positive multipliers"):
+    ab.ablate(cfg, tmp_path / "new", (2.0,), models, datasets=("nominal", "varied"))
+  with pytest.raises(ValueError, match="gcn"):
+    ab.ablate(cfg, tmp_path / "new", (0.5, 2.0), ("ea_pe_gat", "gcn"),
+              datasets=("nominal", "varied"))
+  assert trained == ["nominal"] and collected == ["nominal"]
 
 
 def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):

@@ -12,6 +12,7 @@ on the varied data. ``python -m experiments.ablate_properties`` is its command l
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from dlom_jax import config as config_lib
@@ -32,6 +33,16 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
   unknown = set(datasets) - set(DATASETS)
   if unknown:
     raise ValueError(f"datasets {sorted(unknown)}: choose from {DATASETS}")
+  if not (len(scale) == 2 and all(math.isfinite(v) and v > 0 for v in scale)
+          and scale[0] <= scale[1]):
+    raise ValueError(f"scale={tuple(scale)!r}: need two positive multipliers lo <= hi of the "
+                     "varied rod's stiffness and damping")
+  ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
+  # Every rod's config is checked before the first is trained.
+  configs = {name: config_lib.apply_overrides(cfg, [
+      f"--data.stiffness_scale={ranges[name][0]},{ranges[name][1]}",
+      f"--data.damping_scale={ranges[name][0]},{ranges[name][1]}",
+      f"--dynamics.models={','.join(models)}"]).validate() for name in datasets}
   path = workdir / "property_ablation.json"
   as_saved = json.loads(config_lib.to_json(cfg))  # lists, as the file holds them
   results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
@@ -46,15 +57,10 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
       raise ValueError(f"{path} holds another ablation ({len(diffs)} difference(s), first: "
                        f"{diffs[0]}); use another workdir, or move that file away")
     results["datasets"] = dict(prev["datasets"])
-  ranges = {"nominal": (1.0, 1.0), "varied": tuple(scale)}
   for name in dict.fromkeys(datasets):  # in order, each once
     if name in results["datasets"]:
       continue
-    lo_hi = ranges[name]
-    c = config_lib.apply_overrides(cfg, [
-        f"--data.stiffness_scale={lo_hi[0]},{lo_hi[1]}",
-        f"--data.damping_scale={lo_hi[0]},{lo_hi[1]}",
-        f"--dynamics.models={','.join(models)}"]).validate()
+    c = configs[name]
     run = workdir / name
     # Each rod's dataset is this ablation's own: collected (or resumed) here first. collect
     # returns at once for a complete one; train_all then loads it (once, not twice).
