@@ -74,6 +74,15 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   evaluations, run_evaluation = [], acting.Evaluator.run_evaluation
   monkeypatch.setattr(acting.Evaluator, "run_evaluation",
                       lambda self, *a, **k: evaluations.append(1) or run_evaluation(self, *a, **k))
+  # A leg cut off before its first evaluation leaves no finished run's summary behind,
+  # which an evaluation-only run would report beside the newer policy.
+  from brax.training.agents.ppo import train as ppo_train
+  with monkeypatch.context() as m:
+    m.setattr(ppo_train, "train", lambda **k: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+      ppo.train(more, tmp_path, rl_env)
+  cut = ppo.training_summary(tmp_path)
+  assert cut["finished"] is False and cut["env_steps"] == steps
   resumed = ppo.train(more, tmp_path, rl_env)
   assert len(evaluations) == 1
   assert resumed["restored_from"].endswith(first.name) and resumed["legs"] == 2

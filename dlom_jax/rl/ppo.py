@@ -82,6 +82,9 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   t0 = time.perf_counter()
   params = None
   if remaining > 0:
+    # The last finished leg's summary no longer describes the run once this leg starts:
+    # cut off, the run reports its curve so far (training_summary).
+    (workdir / "summary.json").unlink(missing_ok=True)
     env = env or make_env(cfg)
     factory = network_factory(cfg)
     ckpt_config = checkpoint.network_config(
