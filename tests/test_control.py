@@ -26,6 +26,32 @@ def test_force_waypoints_interpolate_linearly():
   np.testing.assert_allclose(way, [[1, 0, -1], [2, -1, 0], [3, -2, 1], [4, -3, 2]], atol=1e-6)
 
 
+def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_path):
+  """A hand-built Hyper past the program's solver bounds would run fewer steps (cut to the
+  bound) or another solver (the index clamped), and a resume file without a fingerprint
+  would match any run's: each is refused before the program starts."""
+  from dlom_jax.control.strategies import EpisodesProgram, Setting, run_episodes, stack_settings
+
+  class Started(Exception):
+    pass
+
+  def init(*a, **k):
+    raise Started
+
+  sgd = Setting("p", 0.1, 2, 1, 5, 0.0, "sgd")
+  program = EpisodesProgram(init, None, 1, 1, 5, (sgd,), ("sgd",), 2, 1)
+  hyper = program.hyper([sgd])
+  targets = jnp.zeros((1, 5, 2))
+  with pytest.raises(Started):  # what the program was built for goes through
+    run_episodes(program, None, targets, hyper)
+  with pytest.raises(ValueError, match=r"grad_steps=\[50\] exceeds the program's 2"):
+    run_episodes(program, None, targets, hyper.replace(grad_steps=jnp.asarray([50])))
+  with pytest.raises(ValueError, match=r"optimizer=\[1\] exceeds the program's 0"):
+    run_episodes(program, None, targets, hyper.replace(optimizer=jnp.asarray([1])))
+  with pytest.raises(ValueError, match="without a fingerprint"):
+    run_episodes(program, None, targets, hyper, resume=tmp_path / "r.npz")
+
+
 def test_tension_guard_stops_only_the_outward_pull_of_a_taut_rod():
   from dlom_jax.control.closed_loop import tension_guard
   guard = jax.jit(tension_guard, static_argnums=3)

@@ -538,15 +538,25 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   """
   from dlom_jax.control.mpc import check_horizon
   from dlom_jax.utils import concrete
+  if resume is not None and not fingerprint:
+    # Any file saved without one would match: another run's results would come back.
+    raise ValueError(f"resume={str(resume)!r} without a fingerprint: name what the saved run "
+                     "must match (the settings, the tasks, the models)")
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
   # A Hyper built by hand rather than by program.hyper: past these static sizes the plan
-  # would silently lose its target, or the fallback its horizon.
+  # would silently lose its target, the fallback its horizon, the solver its steps (cut
+  # to the bound) or the optimizer index its solver (clamped to the tuple's last).
   for name, most in (("n_waypoints", program.max_waypoints),
-                     ("fallback_horizon", program.max_horizon)):
+                     ("fallback_horizon", program.max_horizon),
+                     ("grad_steps", program.max_grad_steps),
+                     ("optimizer", len(program.optimizers) - 1)):
     values = concrete(getattr(hyper, name))
+    if most < 0 or (name == "grad_steps" and not most):
+      continue  # a program built without that bound
     if values is not None and values.size and values.max() > most:
       raise ValueError(f"{name}={values.tolist()} exceeds the program's {most}: build the "
-                       f"program with settings that need as many")
+                       f"program with settings that need as many, and the Hyper with "
+                       "program.hyper")
   starts, targets = shard_tasks((starts, targets), devices)
   carry, way = program.init(starts, targets, hyper, perturb, history=history,
                             past_actions=past_actions)
