@@ -93,6 +93,10 @@ def test_impossible_settings_are_refused(args, needle):
     (["--control.handover.solver=adom:0.01"], "control.handover.solver='adom:0.01': write "
                                               "optimizer:value"),
     (["--control.robustness.suites=papr"], "control.robustness.suites=('papr',): must name"),
+    # A string's number is checked too: an infinite rate turns every plan into NaNs.
+    (["--control.solvers=sgd:inf"], "'sgd:inf': write optimizer:learning_rate"),
+    (["--control.study.grid=adam:1e999@2"], "'adam:1e999@2': write optimizer:value@budget"),
+    (["--control.handover.solver=adam:nan"], "control.handover.solver='adam:nan': write"),
 ])
 def test_bad_sweeps_and_solvers_are_refused(args, needle):
   with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):

@@ -30,7 +30,7 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
   """A hand-built Hyper past the program's solver bounds would run fewer steps (cut to the
   bound) or another solver (the index clamped), and a resume file without a fingerprint
   would match any run's: each is refused before the program starts."""
-  from dlom_jax.control.strategies import EpisodesProgram, Setting, run_episodes, stack_settings
+  from dlom_jax.control.strategies import EpisodesProgram, Setting, run_episodes
 
   class Started(Exception):
     pass
@@ -189,8 +189,12 @@ def test_plan_errors_follow_the_mpc_solve_step_by_step(problem):
                                                         solved, target, horizon)), rel=1e-4)
   assert errors[-1] < errors[0]
   assert parse_solvers("sgd:0.1,adam:1e-2") == [("sgd", 0.1), ("adam", 0.01)]
-  with pytest.raises(ValueError, match="'lbfgs:1'"):
-    parse_solvers("lbfgs:1")
+  for bad in ("lbfgs:1", "sgd:0", "sgd:-1", "adam:inf", "adam:nan", "adam:abc", "adam"):
+    with pytest.raises(ValueError, match=f"--solvers: '{bad}'; write optimizer:learning_rate"):
+      parse_solvers(bad)
+  from dlom_jax.control.strategies import Setting
+  with pytest.raises(ValueError, match="learning_rate=inf must be finite and > 0"):
+    Setting("p", float("inf"), 2, 1, 5, 0.0, "sgd")
 
 
 def test_model_loop_executes_each_solve_in_the_learned_model(problem):

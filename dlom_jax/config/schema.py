@@ -515,12 +515,12 @@ class SolverStudyConfig:
       solver, _, budget = point.partition("@")
       name, _, value = solver.partition(":")
       try:
-        ok = name in OPTIMIZER_NAMES and float(value) > 0 and int(budget) >= 1
+        ok = name in OPTIMIZER_NAMES and _positive(value) and int(budget) >= 1
       except ValueError:
         ok = False
       _check(ok, "control.study.grid", self.grid,
              f"{point!r}: write optimizer:value@budget with an optimizer of {OPTIMIZER_NAMES}, "
-             "a positive value and a budget >= 1, e.g. adam:0.01@2")
+             "a finite positive value and a budget >= 1, e.g. adam:0.01@2")
     for s in self.strategies:
       _check(s in STRATEGY_NAMES, "control.study.strategies",
              self.strategies, f"{s!r} is not one of {STRATEGY_NAMES}")
@@ -545,11 +545,16 @@ PERTURBATION_NAMES = ("keypoint_noise_mm", "dropout", "occluded_keypoints", "del
                       "stiffness_scale", "damping_scale", "wrench_noise")
 
 
+def _positive(text: str) -> bool:
+  """A solver's ``value`` text is a finite number above 0 (ValueError if not a number)."""
+  return math.isfinite(float(text)) and float(text) > 0
+
+
 def _check_solver_and_suites(section: str, solver: str, suites: tuple[str, ...]) -> None:
   """A study's one ``optimizer:value`` solver and its task suites."""
   name, _, value = solver.partition(":")
   try:
-    ok = name in OPTIMIZER_NAMES and float(value) > 0
+    ok = name in OPTIMIZER_NAMES and _positive(value)
   except ValueError:
     ok = False
   _check(ok, f"{section}.solver", solver,
@@ -768,7 +773,7 @@ class ControlConfig:
     for solver in self.solvers:
       name, _, lr = solver.partition(":")
       try:
-        ok = name in OPTIMIZER_NAMES and float(lr) > 0
+        ok = name in OPTIMIZER_NAMES and _positive(lr)
       except ValueError:
         ok = False
       _check(ok, "control.solvers", self.solvers,

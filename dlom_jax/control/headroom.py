@@ -147,10 +147,14 @@ def parse_solvers(text: str) -> list[tuple[str, float]]:
   out = []
   for item in text.split(","):
     name, _, lr = item.partition(":")
-    if name not in mpc.OPTIMIZERS or not lr:
+    try:
+      rate = float(lr)
+    except ValueError:
+      rate = float("nan")
+    if name not in mpc.OPTIMIZERS or not (np.isfinite(rate) and rate > 0):
       raise ValueError(f"--solvers: {item!r}; write optimizer:learning_rate with an optimizer "
-                       f"of {sorted(mpc.OPTIMIZERS)}")
-    out.append((name, float(lr)))
+                       f"of {sorted(mpc.OPTIMIZERS)} and a finite learning rate > 0")
+    out.append((name, rate))
   return out
 
 

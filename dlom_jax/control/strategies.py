@@ -87,8 +87,9 @@ class Setting:
     for name in ("grad_steps", "n_waypoints", "steps_per_waypoint"):
       if getattr(self, name) < 1:
         raise ValueError(f"setting {self.label!r}: {name}={getattr(self, name)} must be >= 1")
-    if not self.learning_rate > 0:
-      raise ValueError(f"setting {self.label!r}: learning_rate={self.learning_rate} must be > 0")
+    if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+      raise ValueError(f"setting {self.label!r}: learning_rate={self.learning_rate} must be "
+                       "finite and > 0")
     if not self.max_tension >= 0:
       raise ValueError(f"setting {self.label!r}: max_tension={self.max_tension} must be >= 0 "
                        "(0: the tension guard off)")
