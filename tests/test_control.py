@@ -52,6 +52,30 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
     run_episodes(program, None, targets, hyper, resume=tmp_path / "r.npz")
 
 
+def test_a_refused_run_leaves_the_directorys_config(tmp_path):
+  """Table I, the sweep and the handover study read their inputs before writing their
+  config: a task file of another config (or, here, models missing) is refused, and
+  config.json still describes the results already in the directory."""
+  from dlom_jax import cli, config
+  from dlom_jax.control import TaskError, benchmark, handover, sweep, tasks
+  from dlom_jax.train.trainer import CheckpointError
+  a = get_preset("test").validate()
+  z = lambda *s: np.zeros(s, np.float32)  # noqa: E731
+  suite = lambda n: tasks.TaskSuite(n, z(1, 3), z(1, 3), z(1, 3), z(1, 5, 2), z(1, 3),  # noqa: E731
+                                    z(1, 5, 2), z(1, 3), z(1, 3), np.ones(1, bool), z(1))
+  tasks.save_suites(tmp_path / "tasks.npz", {"paper": suite("paper"),
+                                             "extended": suite("extended")}, a)
+  written = cli.write_config(a, tmp_path).read_text()
+  b = config.apply_overrides(get_preset("test"), ["--control.tasks.seed=7"]).validate()
+  for run in (lambda: sweep.sweep(b, tmp_path),
+              lambda: benchmark.shape_control(b, tmp_path, bench=False),
+              lambda: handover.handover_study(b, tmp_path, tmp_path / "tasks.npz",
+                                              tmp_path / "policy")):
+    with pytest.raises((TaskError, CheckpointError), match="drawn for a different|no card"):
+      run()
+    assert (tmp_path / "config.json").read_text() == written
+
+
 def test_tension_guard_stops_only_the_outward_pull_of_a_taut_rod():
   from dlom_jax.control.closed_loop import tension_guard
   guard = jax.jit(tension_guard, static_argnums=3)

@@ -583,7 +583,6 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   if not (bench or episodes):
     raise ValueError("bench=False with episodes=False leaves nothing to run")
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
   t_dir, d_dir = default_model_dirs(cfg.name)
   settings = strategy_settings(cfg.control)
@@ -606,6 +605,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
                                                            cfg.control.suites))
   else:  # the solve's cost does not depend on the shapes: arcs need no equilibrium search
     joined = arc_inputs(env)
+  # Once the inputs are read: a refused run leaves the directory's config as it was.
+  cli.write_config(cfg, workdir)
   latency = {}
   if bench:  # first: it needs no simulator, so it is there even if the episodes fail
     for label, setting in zip(labels, settings):

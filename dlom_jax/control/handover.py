@@ -214,13 +214,13 @@ def handover_study(cfg: config_lib.Config, workdir: str | Path, tasks_path: str 
 
   hc = cfg.control.handover
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   setting = handover_setting(cfg)
   models, suites, dirs = load_study_inputs(cfg, tasks_path, hc.suites, hc.large_only,
                                            setting.planner == "static", transformers_dir,
                                            dynamics_dir, static_dir)
   policy = ppo.load_policy(policy_dir, cfg)
   dirs = {**dirs, "ppo": str(ppo.latest_checkpoint(policy_dir))}
+  cli.write_config(cfg, workdir)  # once the inputs are read: a refused run changes nothing
   env = DLOEnv(cfg.sim)
   alone = strategy_setting(hc.strategy, cfg.control, hc.solver)
   run = handover_programs(env, models, setting, policy, cfg, hc.steps, alone)

@@ -74,13 +74,13 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
           tasks_path=None) -> dict:
   """Runs the grid on the chosen suite; writes the JSON, table and figure."""
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   env = DLOEnv(cfg.sim)
   suites = tasks_lib.named_or_drawn_suites(env, cfg, tasks_path, workdir / "tasks.npz")
   suite = suites[cfg.control.sweep_suite]
   t_dir, d_dir = default_model_dirs(cfg.name)
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
   check_models(models, cfg)
+  cli.write_config(cfg, workdir)  # once the inputs are read: a refused run changes nothing
   settings = grid(cfg.control)
   resume = workdir / "sweep.resume.npz"
   out, timing = run_settings(env, models, settings, suite, cfg, resume)
