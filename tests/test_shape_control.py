@@ -266,7 +266,7 @@ def test_rl_row_joins_the_table_whichever_experiment_writes_last():
           " · commit `1234567`") in "\n".join(_shape_control_lines(sc, run, "", root, 25, "#"))
 
 
-def test_named_strategies_map_to_settings_of_the_loop():
+def test_named_strategies_map_to_settings_of_the_loop(tmp_path):
   from dlom_jax.config import ConfigError
   from dlom_jax.control import Setting, strategy_setting
   cc = apply_overrides(get_preset("paper"), [
@@ -279,6 +279,15 @@ def test_named_strategies_map_to_settings_of_the_loop():
     apply_overrides(get_preset("paper"), ["--control.strategies=ppo"]).validate()
   with pytest.raises(ValueError, match="strategy 'ppo'"):
     strategy_setting("ppo", cc)
+  # A bench of a strategy that is not run would time nothing and empty the latency file.
+  from dlom_jax.control.benchmark import shape_control
+  only_p = apply_overrides(get_preset("test"), ["--control.strategies=p_mpc_short",
+                                                "--control.bench_strategies=hybrd"]).validate()
+  with pytest.raises(ValueError, match=r"bench_strategies=\('hybrd',\): \['hybrd'\] not among"):
+    shape_control(only_p, tmp_path)
+  assert not (tmp_path / "config.json").exists()
+  with pytest.raises(ConfigError, match="control.bench_batch_sizes=.0,.: need at least one"):
+    apply_overrides(get_preset("test"), ["--control.bench_batch_sizes=0"]).validate()
 
 
 def test_runs_of_other_strategies_merge_into_one_table():

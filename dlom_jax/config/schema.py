@@ -754,6 +754,9 @@ class ControlConfig:
       _check(getattr(self, name) >= 1, f"control.{name}", getattr(self, name), "must be positive")
     _check(self.segment_steps >= 1 and self.n_steps % self.segment_steps == 0,
            "control.segment_steps", self.segment_steps, f"must divide n_steps={self.n_steps}")
+    _check(len(self.bench_batch_sizes) >= 1 and all(b >= 1 for b in self.bench_batch_sizes),
+           "control.bench_batch_sizes", self.bench_batch_sizes,
+           "need at least one batch size, each >= 1")
     _check(all(k >= 1 for k in self.bench_unrolls), "control.bench_unrolls", self.bench_unrolls,
            "must be positive")
     _check(self.unroll >= 1, "control.unroll", self.unroll, "must be positive")

@@ -587,6 +587,12 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   t_dir, d_dir = default_model_dirs(cfg.name)
   settings = strategy_settings(cfg.control)
   labels = [s.label for s in settings]
+  timed = set(cfg.control.bench_strategies) - {label.split("@")[0] for label in labels}
+  if bench and timed:  # nothing of theirs would be timed, and the latency file emptied
+    raise ValueError(f"control.bench_strategies={cfg.control.bench_strategies}: "
+                     f"{sorted(timed)} not among the strategies run, "
+                     f"control.strategies={cfg.control.strategies}; time those, or pass "
+                     "--no-bench")
   if static_dir is None and any(s.planner == "static" for s in settings):
     raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
                      "directory (--static-transformers DIR)")
