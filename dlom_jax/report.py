@@ -15,8 +15,25 @@ from dlom_jax.control.benchmark import PAPER_TABLE, SHAPE_CONTROL_KIND, is_shape
 from dlom_jax.utils import read_json, utc_now
 
 
-def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
-  """A stage's result and its folder relative to ``workdir`` ("" or ``stage_dir/``).
+# What the sections read first, for the files whose library has no kind check of its own:
+# a file of another kind is named, not a KeyError deep in a table.
+def _has(*keys: str):
+  return lambda r: isinstance(r, dict) and set(keys) <= set(r)
+
+
+SOLVERS_KIND = (_has("provenance", "suites", "latency_ms"),
+                "an mpc_solvers.json: it lacks 'provenance', 'suites' or 'latency_ms'")
+HANDOVER_KIND = (_has("provenance", "handover", "n_steps"),
+                 "a handover.json: it lacks 'provenance', 'handover' or 'n_steps'")
+ROBUSTNESS_KIND = (robustness.is_results, "a robustness.json: it lacks 'curves' or 'suites'")
+# The training section reads these; the RL row of Table I checks its own (is_ppo_results).
+PPO_KIND = (_has("provenance", "training"), "a ppo.json: it lacks 'provenance' or 'training'")
+
+
+def _load(workdir: Path, stage_dir: str, name: str,
+          kind: tuple | None = None) -> tuple[dict | None, str]:
+  """A stage's result and its folder relative to ``workdir`` ("" or ``stage_dir/``);
+  ``kind`` = (is_kind, what) refuses a file of another kind by name.
 
   A run of this module keeps each stage in its folder; ``results/`` holds the same files
   side by side (each from its own run), so the report reads either layout.
@@ -24,7 +41,7 @@ def _load(workdir: Path, stage_dir: str, name: str) -> tuple[dict | None, str]:
   for rel in (f"{stage_dir}/", ""):
     path = workdir / rel / name
     if path.exists():
-      return read_json(path), rel
+      return read_json(path, *(kind or ())), rel
   return None, ""
 
 
@@ -287,7 +304,7 @@ def _scope_lines(cfg: config_lib.Config, workdir: Path) -> list[str]:
            f"of {cc.n_steps} control steps on tasks{travel}. It shows that every stage runs "
            "end to end and resumes, and whether the controllers can solve a task with such "
            "models. Its rates are not the paper's: those need the paper preset on a GPU.", ""]
-  sc, _ = _load(workdir, "control", "shape_control.json")
+  sc, _ = _load(workdir, "control", "shape_control.json", (is_shape_control, SHAPE_CONTROL_KIND))
   if sc:
     solved = [f"`{name}` {round(r['large']['success_rate'] * r['large']['n'])} of "
               f"{r['large']['n']} ({suite} suite)"
@@ -393,8 +410,8 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
     for key, r in dy["ratios"].items():
       lines.append(f"| {key} | {_fmt(r['ours'])} | {r['paper']} |")
     lines += ["", f"![rmse]({d}dynamics_rmse.png) ![time]({d}dynamics_time.png)", ""]
-  sc, d = _load(workdir, "control", "shape_control.json")
-  pp, d_pp = _load(workdir, "control", "ppo.json")
+  sc, d = _load(workdir, "control", "shape_control.json", (is_shape_control, SHAPE_CONTROL_KIND))
+  pp, d_pp = _load(workdir, "control", "ppo.json", PPO_KIND)
   hold = cfg.control.success_hold_steps
   if sc:
     lines += _shape_control_lines(sc, pp, d, workdir, hold,
@@ -414,10 +431,10 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
   for path in sorted(workdir.glob("shape_control_latency_*.json")):
     lines += _latency_lines(read_json(path),
                             f"### MPC latency, another run: `{path.name}`")
-  ms, d = _load(workdir, "control", "mpc_solvers.json")
+  ms, d = _load(workdir, "control", "mpc_solvers.json", SOLVERS_KIND)
   if ms:
     lines += _solver_lines(ms, d)
-  rb, d = _load(workdir, "control", "robustness.json")
+  rb, d = _load(workdir, "control", "robustness.json", ROBUSTNESS_KIND)
   if rb:
     lines += _robustness_lines(rb, d)
   for path in sorted(workdir.glob("robustness_*.json")):  # other runs, in results/
@@ -429,11 +446,11 @@ def report(cfg: config_lib.Config, workdir: Path) -> str:
       continue
     figure = path.with_suffix(".png")
     lines += _robustness_lines(other, "", title, figure.name if figure.exists() else None)
-  ho, d = _load(workdir, "control", "handover.json")
+  ho, d = _load(workdir, "control", "handover.json", HANDOVER_KIND)
   if ho:
     lines += _handover_lines(ho, "## Policy first, MPC to finish (ours)")
   for path in sorted(workdir.glob("handover_*/handover.json")):  # runs kept in results/
-    lines += _handover_lines(read_json(path),
+    lines += _handover_lines(read_json(path, *HANDOVER_KIND),
                              f"### Policy first, MPC to finish: `{path.parent.name}`")
   headroom = [p for pattern in ("plan_headroom*.json", "plan_headroom_*/*/plan_headroom.json",
                                  "model_loop*.json", "model_loop_*/*/model_loop.json")

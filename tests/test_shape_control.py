@@ -410,7 +410,8 @@ def test_a_small_presets_report_says_what_it_shows_and_what_it_solved(tmp_path):
   report = lambda cfg, workdir: "\n".join(_scope_lines(cfg, workdir))
   cfg = get_preset("quick")
   large = lambda rate: {"large": {"n": 8, "success_rate": rate}}
-  results = {"suites": {"paper": {"strategies": {"p_mpc": large(0.0)}},
+  results = {"settings": [], "table": {},
+             "suites": {"paper": {"strategies": {"p_mpc": large(0.0)}},
                         "extended": {"strategies": {"hybrid": large(0.0), "p_mpc": large(0.125)}}}}
   (tmp_path / "control").mkdir()
   (tmp_path / "control" / "shape_control.json").write_text(json.dumps(results))
