@@ -76,6 +76,25 @@ def test_a_refused_run_leaves_the_directorys_config(tmp_path):
     assert (tmp_path / "config.json").read_text() == written
 
 
+def test_truncated_files_and_a_missing_suite_are_named(tmp_path):
+  from dlom_jax.control import TaskError, headroom, sweep, tasks
+  cfg = get_preset("test").validate()
+  z = lambda *s: np.zeros(s, np.float32)  # noqa: E731
+  suite = tasks.TaskSuite("extended", z(1, 3), z(1, 3), z(1, 3), z(1, 5, 2), z(1, 3),
+                          z(1, 5, 2), z(1, 3), z(1, 3), np.ones(1, bool), z(1))
+  tasks.save_suites(tmp_path / "tasks.npz", {"extended": suite}, cfg)
+  (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04" + b"\0" * 20)  # a zip cut short
+  (tmp_path / "run.json").write_text("{}")
+  for bad in ("cut.npz", "run.json"):
+    with pytest.raises(ValueError, match=f"{bad}: not a resume file of the closed loop"):
+      headroom.extract_stalled(tmp_path / bad, tmp_path / "tasks.npz", cfg, suite="extended")
+  with pytest.raises(ValueError, match="cut.npz: not a states file"):
+    headroom.load_states(tmp_path / "cut.npz")
+  # The sweep's suite (control.sweep_suite, paper) is not in this task file.
+  with pytest.raises(TaskError, match=r"no paper suite among the task file's \['extended'\]"):
+    sweep.sweep(cfg, tmp_path)
+
+
 def test_tension_guard_stops_only_the_outward_pull_of_a_taut_rod():
   from dlom_jax.control.closed_loop import tension_guard
   guard = jax.jit(tension_guard, static_argnums=3)
@@ -990,6 +1009,18 @@ def test_the_report_lists_each_missing_stage_and_names_a_corrupt_file(test_cfg, 
   assert ("### Shape control, another run: `shape_control_notes/`\n\nNot a "
           "shape_control.json: it holds no 'settings', 'suites' and 'table': left out."
           in report(test_cfg, tmp_path))
+  # A stage's main file of another kind is named, not a KeyError deep in its table.
+  for name, kind in (("shape_control.json", "a shape_control.json"),
+                     ("mpc_solvers.json", "an mpc_solvers.json"),
+                     ("robustness.json", "a robustness.json"),
+                     ("handover.json", "a handover.json")):
+    (tmp_path / name).write_text(json.dumps({"provenance": prov}))
+    with pytest.raises(ValueError, match=f"{name}: not {kind}"):
+      report(test_cfg, tmp_path)
+    (tmp_path / name).unlink()
+  (tmp_path / "ppo.json").write_text(json.dumps({"training": {}}))
+  with pytest.raises(ValueError, match="ppo.json: not a ppo.json"):
+    report(test_cfg, tmp_path)
   (tmp_path / "transformers.json").write_text("{not json")
   with pytest.raises(ValueError, match="transformers.json: cannot read it as JSON"):
     report(test_cfg, tmp_path)

@@ -26,6 +26,7 @@ that ``--loop`` can run whole episodes of position-only MPC in the model.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import jax
@@ -72,7 +73,12 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   suites = tasks_lib.load_suites(tasks_path, cfg)
   if suite not in suites:
     raise ValueError(f"--suite {suite!r}: the task file holds {sorted(suites)}")
-  z = dict(np.load(resume))
+  try:
+    with np.load(resume) as f:
+      z = dict(f)
+  except (OSError, ValueError, zipfile.BadZipFile) as e:  # truncated: BadZipFile
+    raise ValueError(f"{resume}: not a resume file of the closed loop's Table I program "
+                     f"({type(e).__name__}: {e})") from None
   # The carry's leaves are saved by name (strategies.carry_key): read the ones needed.
   names = {"history": "carry/history", "past": "carry/past_actions",
            "pose": "carry/obs.ee_pose", "keypoints": "carry/obs.keypoints",
@@ -137,7 +143,7 @@ def load_states(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     with np.load(path) as z:
       meta = json.loads(bytes(z["meta"]).decode())
       states = {k: z[k] for k in STATE_KEYS}
-  except (OSError, KeyError, ValueError) as e:
+  except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:  # truncated: BadZipFile
     raise ValueError(f"{path}: not a states file written by `plan_headroom extract` ({e})") from e
   return states, meta
 

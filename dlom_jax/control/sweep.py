@@ -76,7 +76,7 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   workdir = Path(workdir)
   env = DLOEnv(cfg.sim)
   suites = tasks_lib.named_or_drawn_suites(env, cfg, tasks_path, workdir / "tasks.npz")
-  suite = suites[cfg.control.sweep_suite]
+  suite = tasks_lib.select_suites(suites, (cfg.control.sweep_suite,))[cfg.control.sweep_suite]
   t_dir, d_dir = default_model_dirs(cfg.name)
   models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
   check_models(models, cfg)
