@@ -37,6 +37,9 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
     pipeline.reproduce(other, tmp_path, stages, progress=False)
 
   results = json.loads((tmp_path / "control" / "shape_control.json").read_text())
+  # What a merge compares: the episodes' length and success threshold.
+  assert (results["n_steps"], results["success_tol"]) == (cfg.control.n_steps,
+                                                          cfg.control.success_tol)
   tc = cfg.control.tasks
   for name in ("hybrid", "p_mpc", "hybrid_anchored"):
     for suite, n in (("paper", tc.n_large + tc.n_small), ("extended", tc.n_extended)):
@@ -383,6 +386,15 @@ def test_runs_of_other_strategies_merge_into_one_table():
     merge_results([part(["p_mpc"]), through])
   assert merge_results([through, {**part(["p_mpc"]), "projection_gradient": "straight_through"}]
                        )["projection_gradient"] == "straight_through"
+  # Episodes of another length or success threshold count success otherwise; a part from
+  # before the fields were recorded is merged as it comes.
+  long, strict = {**part(["p_mpc"]), "n_steps": 200}, {**part(["hybrid"]), "success_tol": 0.01}
+  with pytest.raises(ValueError, match="parts differ in n_steps: 200 and 100"):
+    merge_results([long, {**part(["hybrid"]), "n_steps": 100}])
+  with pytest.raises(ValueError, match="parts differ in success_tol: 0.02 and 0.01"):
+    merge_results([{**part(["p_mpc"]), "success_tol": 0.02}, strict])
+  assert merge_results([long, {**part(["hybrid"]), "n_steps": 200}])["n_steps"] == 200
+  assert "n_steps" not in merge_results([long, part(["hybrid"])])
 
 
 def test_a_run_recorded_before_a_config_field_existed_still_resumes(tmp_path):

@@ -342,6 +342,7 @@ def _rename_latency(key: str, rename: dict[str, str]) -> str:
 # What a results file (shape_control.json, robustness.json) from before a field ran with.
 ABSENT_DEFAULTS = {"hold_tol": 0.0, "projection_gradient": "exact"}
 # What a merged table takes from its first part (the others must agree where it matters).
+EPISODE_FIELDS = ("n_steps", "success_tol")
 MERGED_FIELDS = ("preset", "definitions", "success_hold_steps", "max_tension", "models",
                  "control_period_ms")
 
@@ -370,6 +371,11 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
       a, b = first.get(key, ABSENT_DEFAULTS.get(key)), p.get(key, ABSENT_DEFAULTS.get(key))
       if a != b:
         raise ValueError(f"parts differ in {key}: {a!r} and {b!r}")
+    # The episode length and the success threshold, recorded since they were compared: a
+    # part from before is taken as it comes.
+    for key in EPISODE_FIELDS:
+      if key in first and key in p and first[key] != p[key]:
+        raise ValueError(f"parts differ in {key}: {first[key]!r} and {p[key]!r}")
   for i, p in enumerate(parts):
     missing = [k for k in MERGED_FIELDS + ("settings", "suites", "table", "provenance")
                if k not in p]
@@ -407,6 +413,7 @@ def merge_results(parts: list[dict], rl: dict | None = None) -> dict:
     merged[key] = first.get(key, default)
   if "perturb" in first:
     merged["perturb"] = first["perturb"]
+  merged.update({k: first[k] for k in EPISODE_FIELDS if all(k in p for p in parts)})
   # The merge's own commit (the code that joined the parts); each part keeps its device.
   merged["provenance"] = {"merged": True,
                           **{k: provenance()[k] for k in ("command", "commit", "date")},
@@ -647,6 +654,7 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   results = {"provenance": provenance(), "preset": cfg.name, "definitions": DEFINITIONS,
              "solvers": sorted({f"{s.optimizer}:{s.learning_rate:g}" for s in settings}),
              "success_hold_steps": cfg.control.success_hold_steps,
+             "n_steps": cfg.control.n_steps, "success_tol": cfg.control.success_tol,
              "max_tension": cfg.control.max_tension, "hold_tol": cfg.control.hold_tol,
              "projection_gradient": cfg.control.projection_gradient,
              **({"perturb": config_lib.to_dict(cfg.control.perturb)}
