@@ -225,9 +225,11 @@ def test_mismatched_and_corrupt_checkpoints_rejected(tmp_path, data):
         card=other.card(), progress=False)
   with pytest.raises(CheckpointError, match="do not match|cannot restore"):
     restore_best(tmp_path / "run", other.init(jax.random.PRNGKey(0)))
-  # One flipped byte in the largest file (the arrays) loads as other weights unless the
-  # recorded digest catches it.
-  files = [p for p in (tmp_path / "run" / "checkpoints" / "best").rglob("*") if p.is_file()]
+  # One flipped byte in the largest file (the arrays) of the best step that loads (the
+  # newest of the two kept) gives other weights unless the recorded digest catches it.
+  best = tmp_path / "run" / "checkpoints" / "best"
+  newest = max((p for p in best.iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+  files = [p for p in newest.rglob("*") if p.is_file()]
   assert files
   biggest = max(files, key=lambda f: f.stat().st_size)
   good = biggest.read_bytes()
