@@ -183,11 +183,6 @@ def write_digest(workdir: str | Path, kind: str, step: int) -> None:
        "steps": {str(k): steps[k] for k in sorted(steps)}}) + "\n")
 
 
-def write_best_digest(workdir: str | Path, step: int) -> None:
-  """Records the digest of ``workdir``'s best checkpoint of ``step`` (see DIGESTS)."""
-  write_digest(workdir, "best", step)
-
-
 def _check_digest(path: Path, step: int) -> None:
   """Refuses a checkpoint step whose files differ from what training wrote, or that
   training never recorded. ``path`` is checkpoints/<kind>."""
