@@ -513,9 +513,8 @@ class SolverStudyConfig:
            self.grid, "need at least one point, each once")
     for point in self.grid:
       solver, _, budget = point.partition("@")
-      name, _, value = solver.partition(":")
       try:
-        ok = name in OPTIMIZER_NAMES and _positive(value) and int(budget) >= 1
+        ok = is_solver(solver) and int(budget) >= 1
       except ValueError:
         ok = False
       _check(ok, "control.study.grid", self.grid,
@@ -545,19 +544,20 @@ PERTURBATION_NAMES = ("keypoint_noise_mm", "dropout", "occluded_keypoints", "del
                       "stiffness_scale", "damping_scale", "wrench_noise")
 
 
-def _positive(text: str) -> bool:
-  """A solver's ``value`` text is a finite number above 0 (ValueError if not a number)."""
-  return math.isfinite(float(text)) and float(text) > 0
+def is_solver(text: str) -> bool:
+  """Whether ``text`` is ``optimizer:value``: an optimizer of OPTIMIZER_NAMES and a finite
+  number above 0 (its learning rate, MPPI's temperature, LM's damping)."""
+  name, _, value = text.partition(":")
+  try:
+    number = float(value)
+  except ValueError:
+    return False
+  return name in OPTIMIZER_NAMES and math.isfinite(number) and number > 0
 
 
 def _check_solver_and_suites(section: str, solver: str, suites: tuple[str, ...]) -> None:
   """A study's one ``optimizer:value`` solver and its task suites."""
-  name, _, value = solver.partition(":")
-  try:
-    ok = name in OPTIMIZER_NAMES and _positive(value)
-  except ValueError:
-    ok = False
-  _check(ok, f"{section}.solver", solver,
+  _check(is_solver(solver), f"{section}.solver", solver,
          f"write optimizer:value with an optimizer of {OPTIMIZER_NAMES}, e.g. adam:0.01")
   _check(len(suites) > 0 and len(set(suites)) == len(suites)
          and set(suites) <= {"paper", "extended"}, f"{section}.suites", suites,
@@ -774,12 +774,7 @@ class ControlConfig:
     _check(self.optimizer in OPTIMIZER_NAMES, "control.optimizer", self.optimizer,
            f"choose one of {OPTIMIZER_NAMES}")
     for solver in self.solvers:
-      name, _, lr = solver.partition(":")
-      try:
-        ok = name in OPTIMIZER_NAMES and _positive(lr)
-      except ValueError:
-        ok = False
-      _check(ok, "control.solvers", self.solvers,
+      _check(is_solver(solver), "control.solvers", self.solvers,
              f"{solver!r}: write optimizer:learning_rate with an optimizer of {OPTIMIZER_NAMES} "
              "and a positive rate")
     _check(len(set(self.solvers)) == len(self.solvers), "control.solvers", self.solvers,

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax import cli, config as config_lib
+from dlom_jax.config.schema import is_solver
 from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
 from dlom_jax.control.benchmark import default_model_dirs
 from dlom_jax.sim.env import COMMAND_BOUNDS, Workspace, command_bounds
@@ -152,15 +153,11 @@ def parse_solvers(text: str) -> list[tuple[str, float]]:
   """``"sgd:0.1,adam:0.01"`` -> [("sgd", 0.1), ("adam", 0.01)]."""
   out = []
   for item in text.split(","):
-    name, _, lr = item.partition(":")
-    try:
-      rate = float(lr)
-    except ValueError:
-      rate = float("nan")
-    if name not in mpc.OPTIMIZERS or not (np.isfinite(rate) and rate > 0):
+    if not is_solver(item):
       raise ValueError(f"--solvers: {item!r}; write optimizer:learning_rate with an optimizer "
                        f"of {sorted(mpc.OPTIMIZERS)} and a finite learning rate > 0")
-    out.append((name, rate))
+    name, _, lr = item.partition(":")
+    out.append((name, float(lr)))
   return out
 
 
