@@ -238,6 +238,8 @@ def test_plan_errors_follow_the_mpc_solve_step_by_step(problem):
   from dlom_jax.control.strategies import Setting
   with pytest.raises(ValueError, match="learning_rate=inf must be finite and > 0"):
     Setting("p", float("inf"), 2, 1, 5, 0.0, "sgd")
+  with pytest.raises(ValueError, match="setting 'p': optimizer 'adamx', choose one of"):
+    Setting("p", 0.1, 2, 1, 5, 0.0, "adamx")
 
 
 def test_model_loop_executes_each_solve_in_the_learned_model(problem):

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dlom_jax.config import STRATEGY_NAMES, ControlConfig
+from dlom_jax.config.schema import OPTIMIZER_NAMES
 from dlom_jax.control.closed_loop import (Hyper, LoopCarry, SimPlant, episode_init,
                                           episode_segment, perturbed_start, perturbed_step,
                                           shape_rmse)
@@ -96,6 +97,9 @@ class Setting:
     if not self.hold_tol >= 0:
       raise ValueError(f"setting {self.label!r}: hold_tol={self.hold_tol} must be >= 0 "
                        "(0: no hold)")
+    if self.optimizer not in OPTIMIZER_NAMES:
+      raise ValueError(f"setting {self.label!r}: optimizer {self.optimizer!r}, choose one of "
+                       f"{OPTIMIZER_NAMES}")
     if self.planner not in PLANNERS:
       raise ValueError(f"setting {self.label!r}: planner {self.planner!r}, choose one of "
                        f"{PLANNERS}")
