@@ -53,7 +53,8 @@ def test_ablation_keeps_finished_rods_and_trains_the_rest_in_order(tmp_path, mon
 
 def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeypatch):
   from dlom_jax.train import ablation as ab
-  monkeypatch.setattr(ab, "train_all", lambda *a, **k: None)
+  monkeypatch.setattr(ab, "train_all", lambda *a, **k: {
+      "models": {"ea_pe_gat": {"best_val_loss": 3e-4}, "ea_gat": {"best_val_loss": 4e-4}}})
   monkeypatch.setattr(ab, "collect", lambda *a, **k: None)
   monkeypatch.setattr(ab, "evaluate_prediction", lambda *a, **k: {
       "models": {"ea_pe_gat": {"rmse_mm": [1.0, 3.0]}, "ea_gat": {"rmse_mm": [2.0, 2.0]}}})
@@ -66,3 +67,4 @@ def test_a_finished_rod_survives_a_run_that_asks_for_the_other(tmp_path, monkeyp
   saved = json.loads((tmp_path / "property_ablation.json").read_text())
   assert saved["datasets"]["nominal"] == nominal  # not dropped by the run for the other rod
   assert out["datasets"]["varied"]["ea_pe_gat_over_ea_gat"] == pytest.approx(1.0)
+  assert saved["datasets"]["varied"]["best_val_loss"] == {"ea_pe_gat": 3e-4, "ea_gat": 4e-4}

@@ -365,7 +365,7 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
 
   def episode(way, lr):
     hyper = Hyper(learning_rate=lr, grad_steps=jnp.asarray(2), steps_per_waypoint=jnp.asarray(3),
-                  switch_tol=jnp.asarray(0.03), n_waypoints=jnp.asarray(2))
+                  switch_tol=jnp.asarray(0.0), n_waypoints=jnp.asarray(2))
     return run_episode(env, model, params, start, way, hyper, n_steps=5, max_horizon=3,
                        max_grad_steps=2)
 
@@ -375,9 +375,10 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
   assert out["rmse"].shape == (2, 2, 5) and out["actions"].shape == (2, 2, 5, 3)
   assert np.isfinite(np.asarray(out["rmse"])).all() and not np.asarray(out["unstable"]).any()
   assert (np.abs(np.asarray(out["actions"])) <= np.asarray(test_cfg.sim.u_max) + 1e-6).all()
-  # Waypoints advance after steps_per_waypoint steps at the latest, and stop at the last.
+  # With no tolerance to reach, a waypoint times out after its steps_per_waypoint steps,
+  # and the last one is kept.
   way = np.asarray(out["waypoint"])
-  assert way[..., 0].max() == 0 and (way[..., -1] == 1).all()
+  assert (way[..., :3] == 0).all() and (way[..., 3:] == 1).all(), way
   single = jax.jit(episode)(waypoints[1], jnp.asarray(1.0))
   np.testing.assert_allclose(np.asarray(single["rmse"]), np.asarray(out["rmse"][1, 1]), atol=1e-5)
 

@@ -65,11 +65,14 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
     # Each rod's dataset is this ablation's own: collected (or resumed) here first. collect
     # returns at once for a complete one; train_all then loads it (once, not twice).
     collect(c, run / "dataset", progress=progress)
-    train_all(c, run, run / "dataset", progress=progress)
+    trained = train_all(c, run, run / "dataset", progress=progress)
     ev = evaluate_prediction(c, run, run / "dataset", progress=progress)
     mean = {m: sum(r["rmse_mm"]) / len(r["rmse_mm"]) for m, r in ev["models"].items()}
     entry = {"provenance": provenance(), "mean_rmse_mm": mean,
-             "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()}}
+             "rmse_mm": {m: r["rmse_mm"] for m, r in ev["models"].items()},
+             # The one-step validation loss at each model's best checkpoint (the training
+             # summary in the rod's work directory is not kept with the results).
+             "best_val_loss": {m: trained["models"][m]["best_val_loss"] for m in models}}
     if len(models) >= 2:
       entry[f"{models[0]}_over_{models[1]}"] = mean[models[0]] / mean[models[1]]
     results["datasets"][name] = entry
