@@ -296,8 +296,9 @@ def test_the_straight_through_projection_predicts_the_same_and_passes_a_gradient
   assert jac_t[2, 2] == pytest.approx(sim.control_dt)
   np.testing.assert_allclose(jac_t, np.eye(3) * sim.control_dt, atol=1e-7)
   # The gradient reaches the keypoints too: the applied u is what the model sees.
-  g_t = jax.grad(lambda u: jnp.sum(predicted(through, u)[1]))(u)
-  assert np.all(np.isfinite(np.asarray(g_t)))
+  g_e, g_t = (np.asarray(jax.grad(lambda u: jnp.sum(predicted(m, u)[1]))(u))
+              for m in (exact, through))
+  assert np.all(np.isfinite(g_t)) and g_e[2] == 0.0 and abs(g_t[2]) > 1e-6, (g_e, g_t)
   # A plant's limits set again (as closed_loop.run_episode does) keep the chosen gradient.
   assert through.for_plant(ws).projection_gradient == "straight_through"
   assert model.for_plant(ws).projection_gradient == "exact"
