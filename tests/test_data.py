@@ -189,6 +189,9 @@ def test_splits_are_disjoint_and_stats_use_train_only(ds, data_cfg):
   stats = ds.stats(splits["train"])
   train_wrench = ds["wrench"][splits["train"]].reshape(-1, 3)
   np.testing.assert_allclose(stats["wrench"].mean, train_wrench.mean(0), rtol=1e-4, atol=1e-9)
+  np.testing.assert_allclose(stats["wrench"].std, train_wrench.std(0), rtol=1e-4)
+  train_keypoints = ds["keypoints"][splits["train"]].reshape(-1, data_cfg.sim.n_keypoints, 2)
+  np.testing.assert_allclose(stats["keypoints"].std[1:], train_keypoints.std(0)[1:], rtol=1e-4)
   all_wrench = ds["wrench"].reshape(-1, 3)
   assert not np.allclose(stats["wrench"].mean, all_wrench.mean(0), rtol=1e-3, atol=0)
   # The clamped keypoint never moves: std 1, so it normalises to zeros, not NaNs.
@@ -307,7 +310,7 @@ def test_rod_properties_randomised_and_recorded(tmp_path, data_cfg):
   assert ((ds["stiffness"] >= 0.5 * k0 * (1 - 1e-5))
           & (ds["stiffness"] <= 2 * k0 * (1 + 1e-5))).all()
   assert ((ds["damping"] >= 0.5 * c0 * (1 - 1e-5)) & (ds["damping"] <= 2 * c0 * (1 + 1e-5))).all()
-  assert len(set(ds["stiffness"].tolist())) == 4
+  assert len(set(ds["stiffness"].tolist())) == 4 and len(set(ds["damping"].tolist())) == 4
   # The reset's moment is the rod's own stiffness times its curvature.
   moment = -ds["stiffness"] * ds["reset_bend"] / cfg.sim.n_capsules
   np.testing.assert_allclose(ds["wrench"][:, 0, 2], moment, rtol=1e-5)

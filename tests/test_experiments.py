@@ -10,8 +10,11 @@ ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "experiments").glob("*.py") if p.stem != "__init__")
 
 
-def test_every_experiment_module_is_listed_here():
-  assert len(EXPERIMENTS) >= 14 and "reproduce" in EXPERIMENTS
+def test_every_experiment_module_is_documented():
+  """A user finds each command in the README or docs/: none is an unlisted script."""
+  text = "\n".join(p.read_text() for p in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")])
+  missing = [n for n in EXPERIMENTS if f"python -m experiments.{n}" not in text]
+  assert len(EXPERIMENTS) >= 14 and not missing, missing
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
