@@ -56,7 +56,8 @@ def test_the_config_and_the_mpc_know_the_same_solvers():
 
 @pytest.mark.parametrize("name,value,steps,tol", [
     ("sgd", 0.05, 50, 1e-6), ("adam", 0.003, 50, 1e-2), ("adam_carried", 0.003, 50, 1e-2),
-    ("momentum_carried", 0.05, 50, 1e-2), ("levenberg_marquardt", 1e-6, 2, 1e-10),
+    ("momentum", 0.05, 50, 1e-2), ("momentum_carried", 0.05, 50, 1e-2),
+    ("levenberg_marquardt", 1e-6, 2, 1e-10),
     ("mppi", 0.2, 50, 1e-2)])
 def test_each_solver_reaches_a_known_optimum_inside_the_bounds(name, value, steps, tol):
   target = _target([0.1, -0.08, 0.3])  # inside the horizon's reach: the optimum is 0
@@ -66,6 +67,17 @@ def test_each_solver_reaches_a_known_optimum_inside_the_bounds(name, value, step
   assert (np.abs(np.asarray(actions)) <= np.asarray(U_MAX) + 1e-7).all()
   # Past the horizon nothing reaches the cost, and no solver moves those actions.
   np.testing.assert_array_equal(np.asarray(actions[H:]), 0.0)
+
+
+def test_momentum_is_the_heavy_ball_on_sgd():
+  """Its first step is SGD's; its second adds 0.9 of the first step's gradient."""
+  target = _target([0.1, -0.08, 0.3])
+  sgd1, mom1 = (np.asarray(_solve(n, 0.05, 1, target)[0]) for n in ("sgd", "momentum"))
+  np.testing.assert_allclose(mom1, sgd1, rtol=1e-6, atol=1e-9)
+  sgd2 = np.asarray(_solve("sgd", 0.05, 2, target)[0])
+  mom2 = np.asarray(_solve("momentum", 0.05, 2, target)[0])
+  # SGD's second step is sgd2 - sgd1; momentum's is that plus 0.9 times the first (sgd1).
+  np.testing.assert_allclose(mom2, sgd2 + 0.9 * sgd1, rtol=1e-5, atol=1e-9)
 
 
 def test_levenberg_marquardt_solves_a_linear_least_squares_in_one_step():
