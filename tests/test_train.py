@@ -278,7 +278,14 @@ def test_shapes_and_normalisation(name, data):
   stats = model.y_stats
   np.testing.assert_allclose(np.asarray(stats.denormalize(stats.normalize(y))), y, rtol=1e-5,
                              atol=1e-6)
-  # Normalised outputs are O(1): the physical output carries the data's scale.
+  # The network's output is in normalised units and the prediction carries the output
+  # field's scale: doubling that field's std doubles the prediction's distance from its mean.
+  wide = lambda f: FieldStats(f.mean, 2 * f.std)
+  wider = (build(name, SMALL, kp_stats, wide(w_stats)) if name.endswith("p2ft")
+           else build(name, SMALL, wide(kp_stats), w_stats))
+  out2 = jax.jit(wider.predict)(params, jnp.asarray(x))
+  np.testing.assert_allclose(np.asarray(out2 - stats.mean), 2 * np.asarray(out - stats.mean),
+                             rtol=1e-4, atol=1e-7)
   if name == "p2ft":
     assert model.in_dim == 2 * N_KEYPOINTS
 
