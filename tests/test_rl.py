@@ -83,7 +83,13 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
       ppo.train(more, tmp_path, rl_env)
   cut = ppo.training_summary(tmp_path)
   assert cut["finished"] is False and cut["env_steps"] == steps
-  resumed = ppo.train(more, tmp_path, rl_env)
+  # brax itself is handed the first leg's checkpoint, not only the summary naming it.
+  handed, brax_train = [], ppo_train.train
+  with monkeypatch.context() as m:
+    m.setattr(ppo_train, "train",
+              lambda **k: handed.append(k["restore_checkpoint_path"]) or brax_train(**k))
+    resumed = ppo.train(more, tmp_path, rl_env)
+  assert handed == [str(first)]
   assert len(evaluations) == 1
   assert resumed["restored_from"].endswith(first.name) and resumed["legs"] == 2
   assert resumed["curve"][:len(summary["curve"])] == summary["curve"]
