@@ -350,7 +350,16 @@ def test_the_occlusion_fill_study_scores_every_estimate_on_the_test_frames(datas
   assert out["n_trajectories"] == len(test) and out["n_frames"] == len(test) * ds.n_steps
   assert out["occluded_keypoints"] == [1, 2]  # the middle two of the test preset's five
   assert set(out["all"]) == {"interpolate", "force", "static_map"}
-  for row in [out["all"]] + out["by_speed"]:
+  # Each estimate is scored on the test split's own frames and wrenches, every frame once.
+  from dlom_jax.control.perturbations import occlusion_fill_errors
+  k = ds.config.sim.n_keypoints
+  errors = occlusion_fill_errors(ds.config.sim, ds["keypoints"][test][:, :-1].reshape(-1, k, 2),
+                                 ds["wrench"][test][:, :-1].reshape(-1, 3),
+                                 np.isin(np.arange(k), [1, 2]))
+  for name, e in errors.items():
+    assert out["all"][name]["median_mm"] == pytest.approx(float(np.median(e)), rel=1e-6)
+    assert out["all"][name]["mean_mm"] == pytest.approx(float(np.mean(e)), rel=1e-6)
+  for row in out["by_speed"]:
     assert all(np.isfinite(v["median_mm"]) and v["median_mm"] > 0 for v in row.values()
                if isinstance(v, dict))
   with pytest.raises(ValueError, match="n_occluded=4: hide 1 to 3 of the 5 keypoints"):
