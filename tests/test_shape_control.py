@@ -78,8 +78,11 @@ def test_pipeline_runs_end_to_end_and_resumes_after_a_failure(tmp_path, monkeypa
 
   sweep = json.loads((tmp_path / "control" / "sweep_mpc.json").read_text())
   assert sweep["n_settings"] == len(sweep_mpc.grid(cfg.control)) == len(sweep["rows"])
-  rates = [r["summary"]["all"]["success_rate"] for r in sweep["rows"]]
-  assert rates == sorted(rates, reverse=True)
+  # Best first: by success, then by the lower mean final error.
+  order = [(-r["summary"]["all"]["success_rate"],
+            r["summary"]["all"]["final_rmse_mm_mean"] or float("inf"))
+           for r in sweep["rows"]]
+  assert order == sorted(order) and len(set(order)) > 1, order
   assert (tmp_path / "control" / "sweep_mpc.md").read_text().count("\n") == 2 + len(sweep["rows"])
   assert np.isfinite(sweep["timing"]["wall_s"])
   report = (tmp_path / "REPORT.md").read_text()
