@@ -30,7 +30,7 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
   """A hand-built Hyper past the program's solver bounds would run fewer steps (cut to the
   bound) or another solver (the index clamped), and a resume file without a fingerprint
   would match any run's: each is refused before the program starts."""
-  from dlom_jax.control.strategies import EpisodesProgram, Setting, run_episodes
+  from dlom_jax.control.strategies import EpisodesProgram, Setting, run_episodes, stack_settings
 
   class Started(Exception):
     pass
@@ -50,6 +50,15 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
     run_episodes(program, None, targets, hyper.replace(optimizer=jnp.asarray([1])))
   with pytest.raises(ValueError, match="without a fingerprint"):
     run_episodes(program, None, targets, hyper, resume=tmp_path / "r.npz")
+  # Index 0 is in range for both, but it is SGD in the settings' own order and Adam in the
+  # program's: a Hyper stacked in another order than the program's is refused.
+  adam = Setting("q", 0.01, 2, 1, 5, 0.0, "adam")
+  both = EpisodesProgram(init, None, 1, 1, 5, (sgd, adam), ("adam", "sgd"), 2, 1)
+  with pytest.raises(Started):
+    run_episodes(both, None, targets, both.hyper([sgd, adam]))
+  with pytest.raises(ValueError, match=r"index is into \('sgd', 'adam'\), the program runs "
+                                       r"\('adam', 'sgd'\)"):
+    run_episodes(both, None, targets, stack_settings([sgd, adam]))
 
 
 def test_a_refused_run_leaves_the_directorys_config(tmp_path):

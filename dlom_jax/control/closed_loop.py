@@ -72,6 +72,10 @@ class Hyper:
   # exact map finds an infeasible wrench (0: off); read when the waypoints are planned
   # (strategies.episodes_program), not by the loop.
   fallback_horizon: jax.Array | int = 0
+  # Static: the optimizer tuple that ``optimizer`` indexes, as strategies.stack_settings
+  # built it, so that a program running another tuple refuses the Hyper rather than read
+  # an in-range index as another solver (strategies.run_episodes); () where not recorded.
+  optimizers: tuple[str, ...] = struct.field(pytree_node=False, default=())
 
 
 @struct.dataclass

@@ -229,7 +229,8 @@ def stack_settings(settings: list[Setting], optimizers: tuple[str, ...] | None =
       optimizer=jnp.asarray(shape(index), jnp.int32),
       max_tension=jnp.asarray([s.max_tension for s in settings], jnp.float32),
       hold_tol=jnp.asarray([s.hold_tol for s in settings], jnp.float32),
-      fallback_horizon=jnp.asarray([s.fallback_horizon for s in settings], jnp.int32))
+      fallback_horizon=jnp.asarray([s.fallback_horizon for s in settings], jnp.int32),
+      optimizers=names)
 
 
 def fall_back(carry: LoopCarry, gave_up: jax.Array, hyper: Hyper) -> LoopCarry:
@@ -548,6 +549,9 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     raise ValueError(f"resume={str(resume)!r} without a fingerprint: name what the saved run "
                      "must match (the settings, the tasks, the models)")
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
+  if hyper.optimizers and tuple(hyper.optimizers) != tuple(program.optimizers):
+    raise ValueError(f"the Hyper's optimizer index is into {hyper.optimizers}, the program "
+                     f"runs {program.optimizers}: build the Hyper with program.hyper")
   # A Hyper built by hand rather than by program.hyper: past these static sizes the plan
   # would silently lose its target, the fallback its horizon, the solver its steps (cut
   # to the bound) or the optimizer index its solver (clamped to the tuple's last).
