@@ -56,6 +56,9 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
   both = EpisodesProgram(init, None, 1, 1, 5, (sgd, adam), ("adam", "sgd"), 2, 1)
   with pytest.raises(Started):
     run_episodes(both, None, targets, both.hyper([sgd, adam]))
+  with pytest.raises(Started):  # its settings' own optimizers lead a program's tuple
+    run_episodes(EpisodesProgram(init, None, 1, 1, 5, (sgd,), ("sgd", "adam"), 2, 1), None,
+                 targets, stack_settings([sgd]))
   with pytest.raises(ValueError, match=r"index is into \('sgd', 'adam'\), the program runs "
                                        r"\('adam', 'sgd'\)"):
     run_episodes(both, None, targets, stack_settings([sgd, adam]))
@@ -373,7 +376,7 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
   waypoints = jnp.stack([jnp.stack([(start.keypoints + t) / 2, t]) for t in targets])
 
   def episode(way, lr):
-    hyper = Hyper(learning_rate=lr, grad_steps=jnp.asarray(2), steps_per_waypoint=jnp.asarray(3),
+    hyper = Hyper(learning_rate=lr, grad_steps=jnp.asarray(2), steps_per_waypoint=jnp.asarray(2),
                   switch_tol=jnp.asarray(0.0), n_waypoints=jnp.asarray(2))
     return run_episode(env, model, params, start, way, hyper, n_steps=5, max_horizon=3,
                        max_grad_steps=2)
@@ -385,9 +388,9 @@ def test_closed_loop_runs_jitted_and_vmapped_over_tasks_and_hyperparameters(env,
   assert np.isfinite(np.asarray(out["rmse"])).all() and not np.asarray(out["unstable"]).any()
   assert (np.abs(np.asarray(out["actions"])) <= np.asarray(test_cfg.sim.u_max) + 1e-6).all()
   # With no tolerance to reach, a waypoint times out after its steps_per_waypoint steps,
-  # and the last one is kept.
+  # and the last one is kept past its own timeout (at step 3), its horizon renewed.
   way = np.asarray(out["waypoint"])
-  assert (way[..., :3] == 0).all() and (way[..., 3:] == 1).all(), way
+  assert (way[..., :2] == 0).all() and (way[..., 2:] == 1).all(), way
   single = jax.jit(episode)(waypoints[1], jnp.asarray(1.0))
   np.testing.assert_allclose(np.asarray(single["rmse"]), np.asarray(out["rmse"][1, 1]), atol=1e-5)
 

@@ -1,5 +1,6 @@
 """Every experiment is a thin command line: it starts, parses its flags and refuses bad ones."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,7 @@ EXPERIMENTS = sorted(p.stem for p in (ROOT / "experiments").glob("*.py") if p.st
 def test_every_experiment_module_is_documented():
   """A user finds each command in the README or docs/: none is an unlisted script."""
   text = "\n".join(p.read_text() for p in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")])
-  missing = [n for n in EXPERIMENTS if f"python -m experiments.{n}" not in text]
+  missing = [n for n in EXPERIMENTS if not re.search(rf"python -m experiments\.{n}\b", text)]
   assert len(EXPERIMENTS) >= 14 and not missing, missing
 
 

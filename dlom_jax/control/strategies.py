@@ -549,9 +549,15 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     raise ValueError(f"resume={str(resume)!r} without a fingerprint: name what the saved run "
                      "must match (the settings, the tasks, the models)")
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
-  if hyper.optimizers and tuple(hyper.optimizers) != tuple(program.optimizers):
-    raise ValueError(f"the Hyper's optimizer index is into {hyper.optimizers}, the program "
-                     f"runs {program.optimizers}: build the Hyper with program.hyper")
+  # A program's tuple starts with its settings' own optimizers (episodes_program), so a
+  # Hyper indexing a leading part of it reads the same solvers.
+  mine = tuple(hyper.optimizers)
+  if mine and tuple(program.optimizers[:len(mine)]) != mine:
+    raise ValueError(f"the Hyper's optimizer index is into {mine}, the program runs "
+                     f"{program.optimizers}: build the Hyper with program.hyper")
+  # One pytree structure per program: the compiled segment's in_axes were built from the
+  # first Hyper it saw, static fields included.
+  hyper = hyper.replace(optimizers=tuple(program.optimizers))
   # A Hyper built by hand rather than by program.hyper: past these static sizes the plan
   # would silently lose its target, the fallback its horizon, the solver its steps (cut
   # to the bound) or the optimizer index its solver (clamped to the tuple's last).
