@@ -776,7 +776,7 @@ class ControlConfig:
     for solver in self.solvers:
       _check(is_solver(solver), "control.solvers", self.solvers,
              f"{solver!r}: write optimizer:learning_rate with an optimizer of {OPTIMIZER_NAMES} "
-             "and a positive rate")
+             "and a finite rate > 0")
     _check(len(set(self.solvers)) == len(self.solvers), "control.solvers", self.solvers,
            "lists a solver twice")
     for name, values, ok, why in (
