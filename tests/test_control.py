@@ -342,6 +342,11 @@ def test_start_states_are_the_closed_loops_start(tmp_path, test_cfg, monkeypatch
   assert np.median(row["last_rmse_mm"]) == pytest.approx(every[-1], abs=0.01)
   assert np.all(np.asarray(row["best_rmse_mm"]) <= np.minimum(row["last_rmse_mm"],
                                                                states["final_rmse_mm"]) + 0.01)
+  # The best is over every step, not the start and the last alone.
+  dip = headroom.summarise({"k": np.array([[3.0, 1.0, 2.0]])}, {
+      "task": np.array([0]), "final_rmse_mm": np.array([3.0])}, test_cfg, "rmse_mm", True)
+  assert dip["solvers"]["k"]["best_rmse_mm"] == [1.0]
+  assert dip["solvers"]["k"]["last_rmse_mm"] == [2.0]
   # A horizon longer than the states' plans is refused, not cut to them and recorded whole.
   longer = dataclasses.replace(test_cfg, control=dataclasses.replace(
       test_cfg.control, steps_per_waypoint=states["actions"].shape[-2] + 1))

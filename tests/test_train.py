@@ -99,6 +99,17 @@ def test_data_parallel_training_takes_the_same_steps(tmp_path, data):
   for a, b in zip(jax.tree_util.tree_leaves(one.params), jax.tree_util.tree_leaves(two.params)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-5)
   np.testing.assert_allclose(one.best_val, two.best_val, rtol=1e-4)
+  # The batch is split over both devices, so the gradients are summed across them: the
+  # compiled step holds a cross-device reduction, which one device's program does not.
+  from dlom_jax.train.trainer import initial_state, train_chunk_program
+  arrays = jax.tree_util.tree_map(jnp.asarray, train)
+
+  def compiled(t):
+    chunk = train_chunk_program(model.loss, t, len(train["x"]))
+    return chunk.lower(initial_state(params, t), arrays, 1).compile().as_text()
+
+  assert "all-reduce" in compiled(dataclasses.replace(tc, data_parallel=True))
+  assert "all-reduce" not in compiled(tc)
   with pytest.raises(ValueError, match="multiple of the 2 local devices"):
     fit(model.loss, params, train, val, dataclasses.replace(tc, data_parallel=True, batch_size=63),
         tmp_path / "odd", card=model.card(), progress=False)
