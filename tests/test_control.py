@@ -107,6 +107,50 @@ def test_truncated_files_and_a_missing_suite_are_named(tmp_path):
     sweep.sweep(cfg, tmp_path)
 
 
+def test_stalled_states_are_the_failed_episodes_on_their_settings_target(tmp_path):
+  """extract_stalled reads each setting's waypoint count from the resume file: an episode
+  still on an intermediate waypoint is not taken for one stalled on the target, even where
+  no episode of the setting reached its target."""
+  from dlom_jax.control import closed_loop, headroom, tasks
+  cfg = get_preset("test").validate()
+  k, h, t, n = cfg.sim.n_keypoints, cfg.dynamics.history, 4, cfg.control.n_steps
+  rng = np.random.default_rng(0)
+  z = lambda *s: np.zeros(s, np.float32)  # noqa: E731
+  targets = rng.normal(scale=0.05, size=(3, k, 2)).astype(np.float32)
+  tasks.save_suites(tmp_path / "tasks.npz", {"paper": tasks.TaskSuite(
+      "paper", z(3, 3), z(3, 3), z(3, 3), z(3, k, 2), z(3, 3), targets, z(3, 3), z(3, 3),
+      np.ones(3, bool), z(3))}, cfg)
+  # Setting 0 plans 3 waypoints, setting 1 one. Tasks 0 and 1 fail, task 2 succeeds.
+  shapes = targets[None] + np.array([0.1, 0.1, 0.0], np.float32)[None, :, None, None]
+  shapes = np.repeat(shapes, 2, axis=0)
+  rmse = np.asarray(jax.vmap(jax.vmap(closed_loop.shape_rmse), (0, None))(shapes, targets))
+  file = {"done": np.asarray(n), "carry/history": rng.normal(size=(2, 3, h, k, 2)),
+          "carry/past_actions": z(2, 3, h - 1, 3), "carry/obs.ee_pose": z(2, 3, 3),
+          "carry/obs.keypoints": shapes, "carry/actions": rng.normal(size=(2, 3, t, 3)),
+          "carry/waypoint": np.array([[1, 2, 1], [0, 0, 0]]),
+          "out/rmse": np.repeat(rmse[..., None], n, axis=-1), "out/predicted": z(2, 3, n),
+          "hyper/n_waypoints": np.array([3, 1])}
+  np.savez(tmp_path / "resume.npz", **file)
+  first = headroom.extract_stalled(tmp_path / "resume.npz", tmp_path / "tasks.npz", cfg, 0)
+  np.testing.assert_array_equal(first["task"], [1])  # task 0 is still on waypoint 1
+  np.testing.assert_array_equal(first["history"], file["carry/history"][0, [1]])
+  np.testing.assert_array_equal(first["goal"], targets[[1]])
+  np.testing.assert_allclose(first["final_rmse_mm"], 1e3 * rmse[0, [1]], rtol=1e-6)
+  # Setting 1's target is waypoint 0.
+  second = headroom.extract_stalled(tmp_path / "resume.npz", tmp_path / "tasks.npz", cfg, 1)
+  np.testing.assert_array_equal(second["task"], [0, 1])
+  np.testing.assert_array_equal(second["actions"], file["carry/actions"][1, :2])
+  # Setting 0 again, where no episode reached waypoint 2: none is on its target.
+  file["carry/waypoint"] = np.array([[1, 1, 1], [0, 0, 0]])
+  np.savez(tmp_path / "resume.npz", **file)
+  assert headroom.extract_stalled(tmp_path / "resume.npz", tmp_path / "tasks.npz",
+                                  cfg, 0)["task"].size == 0
+  del file["hyper/n_waypoints"]
+  np.savez(tmp_path / "old.npz", **file)
+  with pytest.raises(ValueError, match="old.npz: no hyper/n_waypoints in it"):
+    headroom.extract_stalled(tmp_path / "old.npz", tmp_path / "tasks.npz", cfg)
+
+
 def test_tension_guard_stops_only_the_outward_pull_of_a_taut_rod():
   from dlom_jax.control.closed_loop import tension_guard
   guard = jax.jit(tension_guard, static_argnums=3)
@@ -467,6 +511,8 @@ def test_segmented_episodes_resume_to_the_same_result(env, controllers, test_cfg
           "carry/plant.data.qacc_warmstart"} <= kept
   assert not {"carry/plant.data.xpos", "carry/plant.data.sensordata"} & kept
   assert not any("_impl" in k for k in kept)
+  with np.load(resume) as z:  # each setting's own waypoint count, for extract_stalled
+    np.testing.assert_array_equal(z["hyper/n_waypoints"], hyper.n_waypoints)
   with pytest.raises(ValueError, match="saved by a different run"):
     run_episodes(whole, starts, targets, hyper, resume=resume, fingerprint="b")
   lines = []

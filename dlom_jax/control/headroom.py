@@ -61,8 +61,8 @@ def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None
 def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.Config,
                     setting: int = 0, suite: str = "paper") -> dict[str, np.ndarray]:
   """The MPC's last state in each failed episode of ``setting`` on ``suite`` whose loop had
-  reached the plan's last waypoint (the highest any of the setting's episodes reached: the
-  target), so that its next solve aims at the target.
+  reached the plan's last waypoint (the target: the setting's ``n_waypoints - 1``, saved
+  in the file), so that its next solve aims at the target.
 
   ``resume`` is a finished program's resume file and ``tasks_path`` the task file of
   its run. Returns arrays with a leading episode axis: history (E, H, K, 2),
@@ -84,11 +84,12 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
   names = {"history": "carry/history", "past": "carry/past_actions",
            "pose": "carry/obs.ee_pose", "keypoints": "carry/obs.keypoints",
            "actions": "carry/actions", "way": "carry/waypoint"}
-  missing = [key for key in ["done", *names.values(), "out/rmse", "out/predicted"]
-             if key not in z]
+  missing = [key for key in ["done", *names.values(), "out/rmse", "out/predicted",
+                             "hyper/n_waypoints"] if key not in z]
   if missing:
     raise ValueError(f"{resume}: no {missing[0]} in it; not a resume file of this closed "
-                     "loop's Table I program (or one from before its carry was saved by name)")
+                     "loop's Table I program (or one from before its carry and settings "
+                     "were saved by name)")
   if int(z["done"]) < cfg.control.n_steps:
     raise ValueError(f"{resume}: the program ran {int(z['done'])} of its "
                      f"{cfg.control.n_steps} control steps; extract from a finished one")
@@ -107,7 +108,7 @@ def extract_stalled(resume: str | Path, tasks_path: str | Path, cfg: config_lib.
                      f"distances from these targets (largest gap {np.abs(check - rmse).max():.3g}"
                      " mm); pass the task file of the run")
   plan = metrics.plan_rmse_mm(z["out/predicted"][setting, sl], cfg.sim.n_keypoints)
-  last_way = int(np.asarray(way).max())
+  last_way = int(np.broadcast_to(z["hyper/n_waypoints"], (n_settings,))[setting]) - 1
   failed = np.nonzero((rmse >= 1e3 * cfg.control.success_tol)
                       & (np.asarray(way[sl]) == last_way))[0]
   pick = lambda x: np.asarray(x[sl][failed])  # noqa: E731

@@ -636,6 +636,10 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
       arrays = {n: np.asarray(x) for n, x, d in zip(names, jax.tree_util.tree_leaves(carry),
                                                     derived) if not d}
       arrays.update({f"out/{k}": v for k, v in joined.items()})
+      # The settings too, read by whoever analyses the file (headroom.extract_stalled
+      # needs each setting's waypoint count); resuming checks the fingerprint instead.
+      arrays.update({"hyper/" + jax.tree_util.keystr(p).lstrip("."): np.asarray(x)
+                     for p, x in jax.tree_util.tree_flatten_with_path(hyper)[0]})
       with atomic_file(resume, "wb") as f:
         np.savez(f, fingerprint=np.asarray(fingerprint), done=np.asarray(done),
                  segment_s=np.asarray(json.dumps(invocations + [seconds])),
