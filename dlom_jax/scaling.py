@@ -51,7 +51,8 @@ from dlom_jax.data import collect, load_dataset, open_dataset
 from dlom_jax.sim import DLOEnv
 from dlom_jax.train.dynamics import build_model, one_step_windows
 from dlom_jax.train.trainer import initial_state, train_chunk_program
-from dlom_jax.utils import display_path, provenance, save_figure, write_json
+from dlom_jax.utils import (differences, display_path, provenance, read_json, save_figure,
+                            write_json)
 
 
 PARTS = ("collect", "sweep", "train")
@@ -302,17 +303,24 @@ def bench_scaling(cfg: config_lib.Config, workdir: str | Path, parts=PARTS,
     raise ValueError(f"parts {sorted(unknown) or 'none'}: choose from {PARTS}")
   cfg.bench.validate()  # also checked by cli.parse; a config built in code may skip that
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
-  devices = jax.local_devices()
-  counts = device_counts(len(devices), cfg.bench.scaling_device_counts)
-  t_dir, d_dir = default_model_dirs(cfg.name)
   out_path = workdir / "scaling.json"
   resolved = config_lib.to_dict(cfg)
   done = {}
   if out_path.exists():  # keep parts measured by an earlier run of the same config
-    earlier = json.loads(out_path.read_text())
-    if earlier.get("config") == json.loads(json.dumps(resolved)):
-      done = earlier.get("parts", {})
+    earlier = read_json(out_path, lambda r: isinstance(r, dict) and "parts" in r,
+                        "a bench_scaling result")
+    # Another config's parts would be replaced part by part: refused, so that nothing
+    # already written is lost.
+    diffs = differences(earlier.get("config"), json.loads(json.dumps(resolved)), "config")
+    if diffs:
+      raise ValueError(f"{out_path} holds a run of another config ({len(diffs)} "
+                       f"difference(s), first: {diffs[0]}); use another workdir, or move "
+                       "that file away")
+    done = earlier["parts"]
+  cli.write_config(cfg, workdir)
+  devices = jax.local_devices()
+  counts = device_counts(len(devices), cfg.bench.scaling_device_counts)
+  t_dir, d_dir = default_model_dirs(cfg.name)
   here = {"provenance": provenance(), "devices": [str(d) for d in devices], "counts": counts,
           "compilation_cache_dir": jax.config.jax_compilation_cache_dir}
   for part in (p for p in PARTS if p in parts):

@@ -27,6 +27,10 @@ def test_overrides_are_typed():
     (["--sim.u_max=1,2"], "expected 3"),
     (["--sim=3"], "is a section"),
     (["sim.n_capsules=3"], "--section.field=value"),
+    # A value left out of a list is named, not skipped.
+    (["--sim.u_max=0.05,,0.05,0.2"], "sim.u_max='0.05,,0.05,0.2': an empty item"),
+    (["--control.strategies=hybrid,,p_mpc"], "an empty item in the comma-separated list"),
+    (["--control.strategies=hybrid,"], "control.strategies='hybrid,': an empty item"),
 ])
 def test_bad_overrides_name_the_value(args, needle):
   with pytest.raises(ConfigError, match=needle):
@@ -64,6 +68,9 @@ def test_derived_physics():
     (["--control.hold_tol=-0.005"], "control.hold_tol=-0.005: >= 0"),
     (["--control.tasks.n_large=-1"], "control.tasks.n_large=-1: a number of tasks"),
     (["--control.strategies="], r"control.strategies=\(\): need at least one strategy"),
+    (["--dynamics.models="], r"dynamics.models=\(\): name at least one model"),
+    (["--transformers.models=p2ft,p2ft"], r"transformers.models=\('p2ft', 'p2ft'\): name at"),
+    (["--statics.models="], r"statics.models=\(\): name at least one model"),
     (["--control.success_tol=-0.01"], "control.success_tol=-0.01: must be positive"),
     (["--transformers.vit_heads=0"], "transformers.vit_heads=0: must be positive"),
     (["--sim.control_dt=inf"], "sim.control_dt=inf: must be finite"),

@@ -211,6 +211,8 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   from dlom_jax.train.dynamics import evaluate_prediction, train_all
   cfg = apply_overrides(test_cfg, ["--dynamics.models=ea_pe_gat,mlp",
                                    "--dynamics.train.steps=50"]).validate()
+  with pytest.raises(ValueError, match="models=\(\): name at least one model"):
+    train_all(cfg, tmp_path / "none", models=(), progress=False)  # not cfg's, silently
   train_all(cfg, tmp_path, progress=False)
   from dlom_jax.train import CheckpointError
   with pytest.raises(CheckpointError, match="no trained ga_net under"):  # named, not trained

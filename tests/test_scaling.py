@@ -97,3 +97,11 @@ def test_scaling_benchmark_on_two_devices_and_split_runs(trained, tmp_path):
   assert set(again["parts"]) == set(out["parts"])
   assert again["parts"]["collect"] == out["parts"]["collect"]
   assert [r["n"] for r in again["parts"]["train"]["runs"]] == [1, 2]
+  # Another config's run is refused before anything is written, not replaced part by part.
+  other = apply_overrides(cfg, ["--bench.scaling_data_factor=3"]).validate()
+  written = (tmp_path / "config.json").read_text()
+  with pytest.raises(ValueError, match="scaling.json holds a run of another config .1 "
+                                       r"difference\(s\), first: config.bench.scaling_data_f"):
+    bench_scaling(other, tmp_path, ("train",), progress=False)
+  assert json.loads((tmp_path / "scaling.json").read_text()) == again
+  assert (tmp_path / "config.json").read_text() == written

@@ -43,6 +43,11 @@ def test_travel_steps_bound_every_task(env, test_cfg, suites):
   assert travel_steps([0.1, 0, 0.2], [0.1, 0, -0.1], sim) == 15  # the angle is not wrapped
   np.testing.assert_array_equal(travel_steps(np.zeros((2, 3)), [[0.0051, 0, 0], [0, 0, 0]], sim),
                                 [2, 0])
+  from dlom_jax.sim.env import WorkspaceError
+  with pytest.raises(WorkspaceError, match=r"target_pose \[nan, 0.0, 0.0\]: not finite"):
+    travel_steps([0, 0, 0], [np.nan, 0, 0], sim)  # not -2**63 steps, a feasible task
+  with pytest.raises(WorkspaceError, match=r"start_pose of shape \(2,\): expected"):
+    travel_steps([0, 0], [0, 0, 0], sim)
   # The test preset draws no limit; 220 steps drops the two pairs beyond it (256 and 310).
   unlimited = np.concatenate([travel_steps(s.start_ee_pose, s.target_ee_pose, sim)
                               for s in suites.values()])
@@ -106,8 +111,10 @@ def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   assert list(select_suites(loaded, ("paper",))) == ["paper"]
   with pytest.raises(TaskError, match="no extended suite"):
     select_suites({"paper": loaded["paper"]}, ("paper", "extended"))
-  for other in (["--control.tasks.seed=1"], ["--control.tasks.source=exact"]):
-    with pytest.raises(TaskError, match="different tasks config"):
+  for other, field in ((["--control.tasks.seed=1"], "tasks.seed"),
+                       (["--control.tasks.source=exact"], "tasks.source")):
+    with pytest.raises(TaskError, match=f"different tasks config .first difference, file vs "
+                                        f"ours: {field}: "):
       load_suites(path, apply_overrides(test_cfg, other))
   # A file written before a tasks field existed holds its default: the same draw.
   import json
@@ -120,6 +127,24 @@ def test_suites_round_trip_and_refuse_other_configs(tmp_path, test_cfg, suites):
   np.savez(older, **arrays)
   np.testing.assert_array_equal(load_suites(older, test_cfg)["paper"].start_qpos,
                                 suites["paper"].start_qpos)
+  # Arrays missing, of the wrong shape, of disagreeing lengths or not finite are named.
+  k = test_cfg.sim.n_keypoints
+  n = len(suites["paper"])
+  target = arrays["paper/target_keypoints"]
+  for change, needle in (
+      (lambda a: a.pop("paper/target_keypoints"), r"'paper' lacks the arrays \['target_keyp"),
+      (lambda a: a.update({"paper/target_keypoints": target[:, :-1]}),
+       rf"paper/target_keypoints has shape \({n}, {k - 1}, 2\), expected \({n}, {k}, 2\)"),
+      (lambda a: a.update({"paper/large": arrays["paper/large"][:-1]}),
+       "'paper''s arrays disagree on the number of tasks"),
+      (lambda a: a.update({"paper/target_keypoints": np.where(
+          np.arange(n)[:, None, None] == 1, np.nan, target)}),
+       r"paper/target_keypoints is not finite in tasks \[1\]")):
+    bad = dict(arrays)
+    change(bad)
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(TaskError, match=needle):
+      load_suites(tmp_path / "bad.npz", test_cfg)
   path.write_bytes(b"not a task file")
   with pytest.raises(TaskError, match="not a readable task file"):
     load_suites(path, test_cfg)

@@ -14,7 +14,10 @@ def _coerce(text: str, annotation: Any, where: str) -> Any:
   origin = typing.get_origin(annotation)
   if origin is tuple:
     args = typing.get_args(annotation)
-    items = [t for t in text.strip("()[] ").split(",") if t.strip()]
+    body = text.strip("()[] ")
+    items = [t.strip() for t in body.split(",")] if body else []
+    if "" in items:  # "a,,b" or a trailing comma: a value left out, not one to skip
+      raise ConfigError(f"{where}={text!r}: an empty item in the comma-separated list")
     elem = args[0]
     if len(args) != 2 or args[1] is not Ellipsis:
       if len(items) != len(args):

@@ -263,9 +263,7 @@ class TransformersConfig:
   train: TrainConfig = TrainConfig()
 
   def validate(self) -> None:
-    for m in self.models:
-      _check(m in REPRESENTATION_MODELS, "transformers.models", self.models,
-             f"{m!r} is not one of {REPRESENTATION_MODELS}")
+    _check_models("transformers.models", self.models, REPRESENTATION_MODELS)
     for name in ("vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim", "dit_dim", "dit_depth",
                  "dit_heads", "dit_mlp_dim", "dit_steps", "bench_calls"):
       _check(getattr(self, name) >= 1, f"transformers.{name}", getattr(self, name),
@@ -315,9 +313,7 @@ class DynamicsConfig:
   train: TrainConfig = TrainConfig()
 
   def validate(self) -> None:
-    for m in self.models:
-      _check(m in DYNAMICS_MODELS, "dynamics.models", self.models,
-             f"{m!r} is not one of {DYNAMICS_MODELS}")
+    _check_models("dynamics.models", self.models, DYNAMICS_MODELS)
     _check(self.history >= 2, "dynamics.history", self.history, "need at least 2 states")
     _check(self.rigid_neighbours >= 0, "dynamics.rigid_neighbours", self.rigid_neighbours,
            "must be >= 0 (0: the explicit action encoder moves the grasped node alone)")
@@ -854,9 +850,7 @@ class StaticsConfig:
   train: TrainConfig = TrainConfig(steps=100_000, eval_every=5_000)
 
   def validate(self) -> None:
-    for m in self.models:
-      _check(m in STATIC_MODELS, "statics.models", self.models,
-             f"{m!r} is not one of {STATIC_MODELS}")
+    _check_models("statics.models", self.models, STATIC_MODELS)
     _check(all(w >= 1 for w in self.wide_hidden), "statics.wide_hidden", self.wide_hidden,
            "widths must be positive")
     self.train.validate("statics.train")
@@ -1029,6 +1023,13 @@ def _walk_numbers(section: Any, integers: bool, where: str = "") -> None:
         _check(not integers or v >= 0, name, value, "must be >= 0")
       else:
         _check(integers or math.isfinite(v), name, value, "must be finite")
+
+
+def _check_models(field: str, models: tuple[str, ...], known: tuple[str, ...]) -> None:
+  _check(len(models) > 0 and len(set(models)) == len(models), field, models,
+         "name at least one model, each once")
+  for m in models:
+    _check(m in known, field, models, f"{m!r} is not one of {known}")
 
 
 def _check(ok: bool, field: str, value: Any, why: str) -> None:

@@ -38,7 +38,7 @@ import numpy as np
 from dlom_jax.config import (Config, ConfigError, DataConfig, SimConfig, TasksConfig, from_dict,
                              to_dict)
 from dlom_jax.sim import DLOEnv, State, statics, travel_steps, workspace_radius
-from dlom_jax.utils import atomic_file
+from dlom_jax.utils import atomic_file, differences
 
 SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
 ARRAYS = ("start_qpos", "start_qvel", "start_ee_pose", "start_keypoints", "start_wrench",
@@ -279,13 +279,41 @@ def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
       recorded = to_dict(from_dict(cls, meta.get(section)))
     except ConfigError:
       recorded = None
-    if json.loads(json.dumps(recorded)) != json.loads(json.dumps(want[section])):
-      raise TaskError(f"{path}: drawn for a different {section} config; delete it or pass "
-                      "the config it was made with")
+    diffs = differences(json.loads(json.dumps(recorded)), json.loads(json.dumps(want[section])),
+                        section)
+    if diffs:
+      raise TaskError(f"{path}: drawn for a different {section} config (first difference, "
+                      f"file vs ours: {diffs[0]}); delete it or pass the config it was made "
+                      "with")
   suites = {}
   for name in meta["suites"]:
+    missing = [f for f in ARRAYS if f"{name}/{f}" not in arrays]
+    if missing:
+      raise TaskError(f"{path}: suite {name!r} lacks the arrays {missing}; not a whole task "
+                      "file")
     suites[name] = TaskSuite(name=name, **{f: arrays[f"{name}/{f}"] for f in ARRAYS})
+    _check_suite(path, suites[name], cfg.sim.n_keypoints)
   return suites
+
+
+def _check_suite(path: Path, suite: TaskSuite, k: int) -> None:
+  """Every array of ``suite`` has its task axis and trailing shape, and is finite."""
+  counts = {f: getattr(suite, f).shape[0] if getattr(suite, f).ndim else None for f in ARRAYS}
+  if len(set(counts.values())) != 1:
+    raise TaskError(f"{path}: suite {suite.name!r}'s arrays disagree on the number of tasks: "
+                    f"{counts}")
+  b = len(suite.large)
+  tails = {"start_ee_pose": (3,), "start_keypoints": (k, 2), "start_wrench": (3,),
+           "target_keypoints": (k, 2), "target_wrench": (3,), "target_ee_pose": (3,),
+           "large": (), "initial_rmse": ()}
+  for f in ARRAYS:
+    a = getattr(suite, f)
+    if f in tails and a.shape[1:] != tails[f]:
+      raise TaskError(f"{path}: {suite.name}/{f} has shape {a.shape}, expected "
+                      f"{(b, *tails[f])} for {b} tasks of {k} keypoints")
+    if a.dtype != bool and not np.isfinite(a).all():
+      bad = np.nonzero(~np.isfinite(a.reshape(b, -1)).all(axis=1))[0]
+      raise TaskError(f"{path}: {suite.name}/{f} is not finite in tasks {bad[:5].tolist()}")
 
 
 def named_or_drawn_suites(env: DLOEnv, cfg: Config, tasks_path: str | Path | None,

@@ -130,7 +130,13 @@ def travel_steps(start_pose: Any, target_pose: Any, cfg: SimConfig) -> np.ndarra
 
   The angle is not wrapped: turning the gripper through a full turn winds the rod.
   """
-  move = np.abs(np.asarray(target_pose, np.float64) - np.asarray(start_pose, np.float64))
+  start, target = (np.asarray(p, np.float64) for p in (start_pose, target_pose))
+  for name, p in (("start_pose", start), ("target_pose", target)):
+    if p.ndim == 0 or p.shape[-1] != 3:
+      raise WorkspaceError(f"{name} of shape {p.shape}: expected (..., 3) = [x, y, theta]")
+    if not np.isfinite(p).all():  # NaN would count as -2**63 steps, a feasible task
+      raise WorkspaceError(f"{name} {p.tolist()}: not finite")
+  move = np.abs(target - start)
   per_step = np.asarray(cfg.u_max, np.float64) * cfg.control_dt
   return np.ceil(np.max(move / per_step, axis=-1) - 1e-9).astype(np.int64)
 

@@ -45,6 +45,10 @@ def build_model(name: str, cfg: config_lib.Config, ds, train_idx) -> dynamics.Dy
 def train_all(cfg: config_lib.Config, workdir: str | Path, dataset_path: str | Path | None = None,
               models: tuple[str, ...] | None = None, progress: bool = True) -> dict:
   """Trains the named models (default: cfg.dynamics.models); returns the training summary."""
+  models = cfg.dynamics.models if models is None else tuple(models)
+  if not models:
+    raise ValueError("models=(): name at least one model to train, or leave it out for "
+                     f"cfg.dynamics.models {cfg.dynamics.models}")
   workdir = Path(workdir)
   cli.write_config(cfg, workdir)
   ds = open_dataset(cfg, Path(dataset_path) if dataset_path else workdir / "dataset",
@@ -57,7 +61,7 @@ def train_all(cfg: config_lib.Config, workdir: str | Path, dataset_path: str | P
              "dataset": {"id": ds.manifest["dataset_id"], "train_windows": len(train["actions"]),
                          "val_windows": len(val["actions"])},
              "models": {}}
-  for name in models or cfg.dynamics.models:
+  for name in models:
     model = build_model(name, cfg, ds, splits["train"])
     params = model.init(jax.random.PRNGKey(cfg.dynamics.train.seed))
     result = fit(model.loss, params, train, val, cfg.dynamics.train, workdir / name,
