@@ -211,7 +211,7 @@ def test_prediction_experiments_run_end_to_end(tmp_path, test_cfg):
   from dlom_jax.train.dynamics import evaluate_prediction, train_all
   cfg = apply_overrides(test_cfg, ["--dynamics.models=ea_pe_gat,mlp",
                                    "--dynamics.train.steps=50"]).validate()
-  with pytest.raises(ValueError, match="models=\(\): name at least one model"):
+  with pytest.raises(ValueError, match=r"models=\(\): name at least one model"):
     train_all(cfg, tmp_path / "none", models=(), progress=False)  # not cfg's, silently
   train_all(cfg, tmp_path, progress=False)
   from dlom_jax.train import CheckpointError
@@ -345,3 +345,20 @@ def test_loading_a_directory_of_another_model_kind_is_refused(tmp_path, test_cfg
   with pytest.raises(CheckpointError, match="no best checkpoint"):
     dynamics.load_model(tmp_path)
   assert not (tmp_path / "checkpoints").exists()
+  # A card whose scales no training split gives (the digest covers the checkpoint, not
+  # the card) is named, not loaded to predict NaN or inf.
+  import json
+  card = json.loads((tmp_path / "card.json").read_text())
+  for scale in (0.0, float("nan")):
+    card["stats"]["step_std"] = scale
+    (tmp_path / "card.json").write_text(json.dumps(card))
+    with pytest.raises(CheckpointError, match="step_std and the 3 action_std must be finite"):
+      dynamics.load_model(tmp_path)
+  from dlom_jax.config import TransformersConfig
+  from dlom_jax.data import FieldStats
+  rep = representation.build("p2ft", TransformersConfig(), FieldStats(np.zeros(4), np.ones(4)),
+                             FieldStats(np.zeros(3), np.array([1.0, 0.0, 1.0])))
+  (tmp_path / "rep").mkdir()
+  (tmp_path / "rep" / "card.json").write_text(json.dumps(rep.card()))
+  with pytest.raises(CheckpointError, match=r"card.json does not describe.*std \[1.0, 0.0, "):
+    representation.load_model(tmp_path / "rep")

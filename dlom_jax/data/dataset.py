@@ -253,7 +253,14 @@ class FieldStats:
 
   @classmethod
   def from_dict(cls, d: dict) -> "FieldStats":
-    return cls(np.asarray(d["mean"], np.float32), np.asarray(d["std"], np.float32))
+    """Stats as :meth:`to_dict` wrote them; a ValueError names a mean or std that no
+    training split gives (misshapen, non-finite, or a std <= 0 that normalising divides by)."""
+    mean, std = np.asarray(d["mean"], np.float32), np.asarray(d["std"], np.float32)
+    if mean.shape != std.shape or not (np.isfinite(mean).all() and np.isfinite(std).all()
+                                       and (std > 0).all()):
+      raise ValueError(f"stats mean {mean.tolist()}, std {std.tolist()}: need two finite "
+                       "arrays of one shape, the std > 0")
+    return cls(mean, std)
 
 
 @dataclasses.dataclass(frozen=True)

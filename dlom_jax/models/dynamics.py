@@ -363,6 +363,10 @@ def from_card(card: dict) -> DynamicsModel:
 
   cfg = config_lib.from_dict(DynamicsConfig, card["cfg"])
   stats = DynamicsStats(card["stats"]["step_std"], tuple(card["stats"]["action_std"]))
+  scales = np.asarray([stats.step_std, *stats.action_std], np.float64)
+  if scales.shape != (4,) or not (np.isfinite(scales).all() and (scales > 0).all()):
+    raise ValueError(f"stats {card['stats']}: step_std and the 3 action_std must be finite "
+                     "and > 0 (the model's input and output scales)")
   return build(card["name"], cfg, stats, card["n_keypoints"], card["dt"])
 
 
