@@ -50,6 +50,16 @@ def test_run_episodes_refuses_a_hyper_or_resume_the_program_would_misread(tmp_pa
     run_episodes(program, None, targets, hyper.replace(optimizer=jnp.asarray([1])))
   with pytest.raises(ValueError, match="without a fingerprint"):
     run_episodes(program, None, targets, hyper, resume=tmp_path / "r.npz")
+  # Targets that are not one (K, 2) shape per start, or not finite, are named.
+  from types import SimpleNamespace
+  two = SimpleNamespace(keypoints=jnp.zeros((2, 5, 2)))
+  with pytest.raises(ValueError, match=r"targets of shape \(1, 5, 2\): expected \(B, K, 2\) "
+                                       r"= \(2, 5, 2\), one per start"):
+    run_episodes(program, two, targets, hyper)
+  with pytest.raises(ValueError, match=r"targets of shape \(5, 2\): expected \(B, K, 2\)"):
+    run_episodes(program, None, targets[0], hyper)
+  with pytest.raises(ValueError, match=r"targets \[1\]: not finite"):
+    run_episodes(program, two, jnp.zeros((2, 5, 2)).at[1, 3, 0].set(jnp.nan), hyper)
   # Index 0 is in range for both, but it is SGD in the settings' own order and Adam in the
   # program's: a Hyper stacked in another order than the program's is refused.
   adam = Setting("q", 0.01, 2, 1, 5, 0.0, "adam")

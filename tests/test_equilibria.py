@@ -90,6 +90,12 @@ def test_static_models_train_and_are_measured_on_each_set(collected, tmp_path):
     train_static(cfg, tmp_path / "bad", work / "equilibria", moving_models=tmp_path / "none",
                  progress=False)
   assert not (tmp_path / "bad" / "p2ft").exists()
+  # Another rod's equilibria are refused before any training, the field named.
+  stiffer = apply_overrides(cfg, ["--sim.young_modulus=4e7"]).validate()
+  with pytest.raises(DatasetError, match="equilibria of another rod than this run's .first "
+                     "difference, dataset vs ours: sim.young_modulus: "):
+    train_static(stiffer, tmp_path / "stiffer", work / "equilibria", progress=False)
+  assert not (tmp_path / "stiffer" / "p2ft").exists()
   results = train_static(cfg, tmp_path, work / "equilibria", progress=False)
   assert set(results["models"]) == {"p2ft_static", "f2pt_static", "f2pt_static_wide",
                                     "p2ft_exact", "f2pt_exact"}

@@ -185,3 +185,25 @@ def test_one_solver_index_for_a_whole_batch_runs_only_that_solver():
     got = jax.jit(jax.vmap(solve, in_axes=(0, None)))(plans, jnp.asarray(i))
     alone = _solve(name, 0.01, 2, target)[0]
     np.testing.assert_allclose(np.asarray(got[0]), np.asarray(alone), atol=1e-7)
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({"target": jnp.zeros((2,))}, r"target of shape \(2,\): expected \(2, 2\)"),
+    ({"target": jnp.zeros((1, 2, 2))}, r"target of shape \(1, 2, 2\): expected \(2, 2\)"),
+    ({"value": -0.1}, r"learning_rate=-0.1: must be finite and >= 0"),
+    ({"value": float("nan")}, r"learning_rate=nan: must be finite"),
+    ({"steps": -3}, r"n_steps=-3: must be finite and >= 0"),
+    ({"u_max": -U_MAX}, r"u_max=\[-0.05, -0.05, -0.2\]: must be finite"),
+    ({"u_max": U_MAX[:2]}, r"u_max of shape \(2,\): expected \(3,\)"),
+])
+def test_a_solve_of_misshapen_or_impossible_inputs_is_refused(change, needle):
+  """Named, not broadcast against the prediction, run for no steps, or run backwards."""
+  args = {"target": _target([0.1, -0.08, 0.3]), "value": 0.05, "steps": 5, "u_max": U_MAX,
+          **change}
+  with pytest.raises(ValueError, match=needle):
+    mpc.solve_actions(MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)),
+                      args["target"], jnp.asarray(H), jnp.asarray(args["value"]),
+                      jnp.asarray(args["steps"]), args["u_max"], 50, "sgd")
+  if "target" in change:  # the shape error alone, likewise
+    with pytest.raises(ValueError, match=needle):
+      _error(jnp.zeros((T, 3)), change["target"])

@@ -205,6 +205,9 @@ class LoopCarry:
 
 def shape_rmse(keypoints: jax.Array, target: jax.Array) -> jax.Array:
   """Root mean square keypoint distance (m) between two shapes (K, 2)."""
+  if jnp.shape(keypoints) != jnp.shape(target):  # static: broadcasting would hide it
+    raise ValueError(f"shapes {jnp.shape(keypoints)} and {jnp.shape(target)}: the RMSE "
+                     "compares two shapes of the same keypoints")
   return jnp.sqrt(jnp.mean(jnp.sum(jnp.square(keypoints - target), axis=-1)))
 
 

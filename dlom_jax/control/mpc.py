@@ -48,6 +48,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from dlom_jax.models.dynamics import DynamicsModel
@@ -81,6 +82,33 @@ def check_horizon(horizon: Any, buffer: int) -> None:
                      "silently)")
 
 
+def check_target_shape(history: Any, target: Any) -> None:
+  """Refuses a target that is not (K, 2), the shape of the history's (H, K, 2) states: the
+  shape error would broadcast it against the prediction instead (shapes are static under
+  jit, so this costs nothing there)."""
+  want = tuple(jnp.shape(history)[-2:])
+  if jnp.shape(target) != want:
+    raise ValueError(f"target of shape {jnp.shape(target)}: expected {want}, the measured "
+                     f"shape's {want[0]} keypoints (x, y)")
+
+
+def check_solve(history: Any, target: Any, learning_rate: Any, n_steps: Any,
+                u_max: Any) -> None:
+  """Refuses a solve's inputs that would run it silently wrong: a misshapen target and,
+  where they are concrete, a negative or non-finite learning rate, a negative step count
+  or a command bound that is not (3,) finite values >= 0."""
+  check_target_shape(history, target)
+  for name, value in (("learning_rate", learning_rate), ("n_steps", n_steps),
+                      ("u_max", u_max)):
+    v = concrete(value)
+    if v is not None and not (np.isfinite(v).all() and (v >= 0).all()):
+      shown = v.tolist() if v.dtype.kind in "iub" else np.round(v.astype(float), 6).tolist()
+      raise ValueError(f"{name}={shown}: must be finite and >= 0")
+  if jnp.shape(u_max) not in ((), (3,)):
+    raise ValueError(f"u_max of shape {jnp.shape(u_max)}: expected (3,), the bound on "
+                     "[dx, dy, dθ]")
+
+
 def final_shape(model: DynamicsModel, params: Any, history: jax.Array, past_actions: jax.Array,
                 ee_pose: jax.Array, actions: jax.Array, horizon: jax.Array,
                 remat: bool = True) -> jax.Array:
@@ -97,6 +125,7 @@ def shape_error(model: DynamicsModel, params: Any, history: jax.Array, past_acti
 
   Actions after the horizon do not reach the state it reads, so their gradient is zero.
   """
+  check_target_shape(history, target)
   final = final_shape(model, params, history, past_actions, ee_pose, actions, horizon, remat)
   return jnp.sum(jnp.square(final - target))
 
@@ -271,6 +300,7 @@ def solve_actions(model: DynamicsModel, params: Any, history: jax.Array,
   :meth:`DynamicsModel.rollout` (off trades memory for a faster solve of few tasks).
   A concrete horizon longer than the buffer is refused (:func:`check_horizon`).
   """
+  check_solve(history, target, learning_rate, n_steps, u_max)
   start, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
                                     horizon, learning_rate, u_max, optimizer, remat,
                                     optimizer_index)
@@ -317,6 +347,7 @@ def plan_solve(model: DynamicsModel, params: Any, history: jax.Array, past_actio
                learning_rate: jax.Array, n_steps: int, u_max: jax.Array,
                optimizer: str = "sgd", remat: bool = True) -> tuple[jax.Array, jax.Array]:
   """:func:`plan_errors` (n_steps + 1,) and the plan after the last step (T_max, 3)."""
+  check_solve(history, target, learning_rate, n_steps, u_max)
   _, update = _projected_solver(model, params, history, past_actions, ee_pose, target,
                                 horizon, learning_rate, u_max, optimizer, remat)
 

@@ -549,6 +549,16 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     raise ValueError(f"resume={str(resume)!r} without a fingerprint: name what the saved run "
                      "must match (the settings, the tasks, the models)")
   check_horizon(hyper.steps_per_waypoint, program.max_horizon)
+  got = tuple(jnp.shape(targets))
+  if starts is not None and got != tuple(jnp.shape(starts.keypoints)):
+    raise ValueError(f"targets of shape {got}: expected (B, K, 2) = "
+                     f"{tuple(jnp.shape(starts.keypoints))}, one per start, as its keypoints")
+  if len(got) != 3 or got[-1] != 2:
+    raise ValueError(f"targets of shape {got}: expected (B, K, 2)")
+  values = concrete(targets)
+  if values is not None and not np.isfinite(values).all():
+    bad = np.nonzero(~np.isfinite(values.reshape(len(values), -1)).all(axis=1))[0]
+    raise ValueError(f"targets {bad[:5].tolist()}: not finite")
   # A program's tuple starts with its settings' own optimizers (episodes_program), so a
   # Hyper indexing a leading part of it reads the same solvers.
   mine = tuple(hyper.optimizers)

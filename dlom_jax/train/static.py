@@ -24,6 +24,7 @@ which it refuses to predict (:class:`dlom_jax.models.representation.Representati
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
@@ -37,7 +38,7 @@ from dlom_jax.models.layers import MLP
 from dlom_jax.sim import statics
 from dlom_jax.train.representation import metrics, predict_batched, state_pairs
 from dlom_jax.train.trainer import fit
-from dlom_jax.utils import display_path, provenance, save_figure, write_json
+from dlom_jax.utils import differences, display_path, provenance, save_figure, write_json
 
 # The paper's figures (Simulation Results, Representation Transformers), for its F2PT and
 # P2FT on its (moving) data.
@@ -120,6 +121,14 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
   if ds.kind != "equilibria":
     raise DatasetError(f"{equilibria_path}: a dataset of {ds.kind}; train_static needs one of "
                        "equilibria (python -m experiments.collect_equilibria)")
+  # The equilibria are this rod's: a model of another rod's static map would be scored
+  # against this rod's exact map and tasks under this preset's name.
+  diffs = differences(ds.manifest.get("config", {}).get("sim"),
+                      json.loads(config_lib.to_json(cfg))["sim"], "sim")
+  if diffs:
+    raise DatasetError(f"{equilibria_path}: equilibria of another rod than this run's "
+                       f"(first difference, dataset vs ours: {diffs[0]}); pass the matching "
+                       "--preset and overrides, or another dataset")
   # Every input is read before the training, which a bad path named after it would waste.
   pair = load_pair(moving_models) if moving_models else None
   cli.write_config(cfg, workdir)
