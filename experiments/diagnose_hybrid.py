@@ -25,10 +25,12 @@ def _flags(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--results", required=True, help="a finished run's shape_control.json")
   cli.tasks_flag(parser)
   parser.add_argument("--transformers", default=None,
-                      help="the moving-data P2FT/F2PT (default: the preset's, "
-                      "pretrained/transformers for paper, runs/PRESET/transformers otherwise)")
+                      help="the moving-data P2FT/F2PT (default: those the results record, "
+                      "else the preset's: pretrained/transformers for paper, "
+                      "runs/PRESET/transformers otherwise)")
   parser.add_argument("--static-transformers", default=None,
-                      help="the equilibrium-trained P2FT/F2PT, for hybrid_static rows")
+                      help="the equilibrium-trained P2FT/F2PT, for hybrid_static rows "
+                      "(default: those the results record)")
 
 
 def main(argv=None) -> None:
@@ -40,8 +42,8 @@ def main(argv=None) -> None:
                                           is_shape_control)
 
   results = cli.read_results("--results", results_path, is_shape_control, SHAPE_CONTROL_KIND)
-  planners = diagnose.load_planners(cfg.sim, args.transformers or default_model_dirs(cfg.name)[0],
-                                    args.static_transformers)
+  planners = diagnose.load_planners(cfg.sim, *diagnose.model_dirs(
+      results, args.transformers, args.static_transformers, default_model_dirs(cfg.name)[0]))
   out = diagnose.hybrid_failures(results, tasks_lib.load_suites(args.tasks, cfg), cfg.sim,
                                  planners)
   out["provenance"] = provenance()

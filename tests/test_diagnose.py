@@ -23,6 +23,9 @@ class Suite:  # the fields of a TaskSuite that the diagnosis reads
   def __len__(self):
     return len(self.large)
 
+  def digest(self):
+    return "0123456789abcdef"
+
 
 @dataclasses.dataclass(frozen=True)
 class ShiftedF2PT:  # the exact F2PT, every keypoint moved by `shift` metres in y
@@ -96,6 +99,14 @@ def test_bad_input_is_named():
   small = dataclasses.replace(_suite(), large=np.array([True]))
   with pytest.raises(ValueError, match="has 1 tasks, the results 2"):
     hybrid_failures(_results(tasks, tasks), {"paper": small}, SIM, load_planners(SIM))
+  # As many tasks, but not the ones the results ran: refused by their digest.
+  other = _results(tasks, tasks)
+  other["suites"]["paper"]["digest"] = "fedcba9876543210"
+  with pytest.raises(ValueError, match="paper suite is not the one the results ran .digest "
+                                       "0123456789abcdef, the results' fedcba9876543210"):
+    hybrid_failures(other, {"paper": _suite()}, SIM, load_planners(SIM))
+  other["suites"]["paper"]["digest"] = "0123456789abcdef"
+  hybrid_failures(other, {"paper": _suite()}, SIM, load_planners(SIM))
 
 
 def test_the_report_names_each_part_of_a_merged_run_and_the_causes():
@@ -112,3 +123,11 @@ def test_the_report_names_each_part_of_a_merged_run_and_the_causes():
                          load_planners(SIM))
   assert ("| paper | hybrid_exact@adam:0.01 | 2 of 2 | 2 | 0 | 1 | 0 | 2 |"
           in _failure_lines(diag, ""))
+
+
+def test_the_diagnosis_loads_the_models_the_run_planned_with():
+  from dlom_jax.control.diagnose import model_dirs
+  run = {"models": {"transformers": "run/moving", "static_transformers": "run/static"}}
+  assert model_dirs(run, default_transformers="preset") == ("run/moving", "run/static")
+  assert model_dirs(run, "mine", None, "preset") == ("mine", "run/static")  # named wins
+  assert model_dirs({}, default_transformers="preset") == ("preset", None)

@@ -105,6 +105,12 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
                                                                     include_wrench=False))
   with pytest.raises(ValueError, match="observation size"):
     ppo.load_policy(tmp_path, no_wrench)
+  # Another rod's (here another u_max, which scales every command) is refused too.
+  faster = dataclasses.replace(test_cfg, sim=dataclasses.replace(test_cfg.sim,
+                                                                 u_max=(0.5, 0.5, 2.0)))
+  with pytest.raises(ValueError, match=r"another rod than this config's .first difference, "
+                                       r"train.json vs ours: sim.u_max: "):
+    ppo.load_policy(tmp_path, faster)
   from dlom_jax.rl import evaluate
   with pytest.raises(ValueError, match="evaluated, not trained on"):
     evaluate.train_and_evaluate(test_cfg, tmp_path / "eval", policy_dir=tmp_path)
@@ -220,6 +226,10 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset(tmp_pa
       paper.ppo, observe_clamped_keypoint=False))  # it was trained with that keypoint
   with pytest.raises(ValueError, match=r"observation size 47 \(the config's: 43\)"):
     ppo.load_policy(root, without)
+  with pytest.raises(ValueError, match=r"another rod .*config.json vs ours: sim.u_max: "
+                                       r"\[0.05, 0.05, 0.2\] vs \[0.5, 0.5, 1.0\]"):
+    ppo.load_policy(root, dataclasses.replace(paper, sim=dataclasses.replace(
+        paper.sim, u_max=(0.5, 0.5, 1.0))))
   with pytest.raises(ValueError, match=r"observation of shape \(46,\): this policy reads "
                                        r"\(\.\.\., 47\)"):
     policy(jnp.asarray(obs[:, 1:]))  # vmapped: each row is seen alone

@@ -122,6 +122,11 @@ def hybrid_failures(results: dict, suites: dict[str, tasks_lib.TaskSuite],
     suite = suites[name]
     if len(suite) != entry["n_tasks"]:
       raise ValueError(f"the {name} suite has {len(suite)} tasks, the results {entry['n_tasks']}")
+    # The same count of other tasks would be diagnosed against the wrong targets.
+    if entry.get("digest") is not None and entry["digest"] != suite.digest():
+      raise ValueError(f"the task file's {name} suite is not the one the results ran (digest "
+                       f"{suite.digest()}, the results' {entry['digest']}): pass the task file "
+                       "of the run")
     rows, waypoints = {}, {}
     for label in hybrids:
       if label not in entry["strategies"]:
@@ -169,6 +174,16 @@ def hybrid_failures(results: dict, suites: dict[str, tasks_lib.TaskSuite],
           "tasks": failed}
     out["suites"][name] = rows
   return out
+
+
+def model_dirs(results: dict, transformers: Any = None, static: Any = None,
+               default_transformers: Any = None) -> tuple[Any, Any]:
+  """(moving-data, static) P2FT/F2PT directories for diagnosing ``results``: those named,
+  else those the results record (``results["models"]``, the models the run planned with),
+  else ``default_transformers`` for the moving pair and none for the static one."""
+  recorded = results.get("models") or {}
+  return (transformers or recorded.get("transformers") or default_transformers,
+          static or recorded.get("static_transformers"))
 
 
 def load_planners(sim: config_lib.SimConfig, transformers_dir: Any = None,

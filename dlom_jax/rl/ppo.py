@@ -233,6 +233,32 @@ def check_checkpoint(path: Path, hidden: tuple[int, ...], obs_size: int) -> None
                      "the preset it was trained with")
 
 
+def _check_policy_rod(workdir: Path, cfg: Config) -> None:
+  """Refuses a policy trained on another rod than ``cfg.sim``'s, as its run's record
+  (train.json, or the run's config.json) names it: its actions are scaled by u_max, so
+  another u_max would silently rescale every command. A directory with neither file has
+  no rod to compare."""
+  from dlom_jax import config as config_lib
+  from dlom_jax.utils import differences, read_json
+
+  for name in (TRAINING_RECORD, "config.json"):
+    if (workdir / name).exists():
+      saved = read_json(workdir / name, lambda r: isinstance(r, dict) and "sim" in r,
+                        "a PPO run's record (no sim section)")
+      try:  # a record from before a sim field was added holds its default
+        rod = config_lib.to_dict(config_lib.from_dict(config_lib.SimConfig, saved["sim"]))
+      except config_lib.ConfigError as e:
+        raise ValueError(f"{workdir / name}: its sim section is not a rod of this version "
+                         f"({e})") from None
+      diffs = differences(json.loads(json.dumps(rod)),
+                          json.loads(config_lib.to_json(cfg))["sim"], "sim")
+      if diffs:
+        raise ValueError(f"{workdir}: a policy trained on another rod than this config's "
+                         f"(first difference, {name} vs ours: {diffs[0]}); load it with the "
+                         "preset and overrides it was trained with")
+      return
+
+
 def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.Array]:
   """The newest checkpoint's deterministic policy, ``observation -> u`` in physical units.
 
@@ -249,6 +275,7 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
   obs_size = observation_size(cfg.sim.n_keypoints, cfg.ppo.include_wrench,
                               cfg.ppo.observe_clamped_keypoint)
   check_checkpoint(path, cfg.ppo.hidden, obs_size)
+  _check_policy_rod(Path(workdir), cfg)
   try:
     params = checkpoint.load(path.absolute())
   except Exception as e:  # orbax raises many types for damaged files
