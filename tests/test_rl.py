@@ -95,6 +95,16 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   assert resumed["curve"][:len(summary["curve"])] == summary["curve"]
   assert 2 * steps <= resumed["env_steps"] < 3 * steps
   assert int(ppo.latest_checkpoint(tmp_path).name) == resumed["env_steps"]
+  # Every checkpoint's files are recorded as it is saved, and a damaged one is not resumed.
+  latest = ppo.latest_checkpoint(tmp_path)
+  recorded = json.loads((tmp_path / "checkpoints" / ppo.CHECKPOINT_DIGESTS).read_text())
+  assert sorted(recorded) == sorted(p.name for p in (tmp_path / "checkpoints").glob("0*"))
+  (latest / "ppo_network_config.json").write_text(
+      (latest / "ppo_network_config.json").read_text() + " ")
+  with pytest.raises(ValueError, match=f"{latest.name}: its files have changed"):
+    ppo.train(more, tmp_path, rl_env)
+  (latest / "ppo_network_config.json").write_text(
+      (latest / "ppo_network_config.json").read_text()[:-1])
 
   # A policy of another kind is refused by name, not rebuilt with the config's networks.
   wide = dataclasses.replace(test_cfg, ppo=dataclasses.replace(test_cfg.ppo, hidden=(8, 8)))
@@ -237,6 +247,20 @@ def test_the_committed_paper_policy_loads_acts_and_refuses_another_preset(tmp_pa
   import shutil
   copy = tmp_path / "ppo"
   shutil.copytree(root / "checkpoints", copy / "checkpoints")
+  # One flipped bit in a weight file, which orbax would load as a wrong weight unwarned,
+  # is refused by the digest recorded beside the checkpoint.
+  data = max((f for f in copy.rglob("*") if f.is_file() and "/d/" in f.as_posix()),
+             key=lambda f: f.stat().st_size)
+  original = data.read_bytes()
+  flipped = bytearray(original)
+  flipped[len(flipped) // 2] ^= 1
+  data.write_bytes(bytes(flipped))
+  with pytest.raises(ValueError, match="its files have changed since training saved them"):
+    ppo.load_policy(copy, paper)
+  data.write_bytes(original)
+  ppo.load_policy(copy, paper)
+  # A truncated file, without the record (a directory from before it), is named too.
+  (copy / "checkpoints" / ppo.CHECKPOINT_DIGESTS).unlink()
   metadata = next(copy.rglob("_METADATA"))
   metadata.write_bytes(metadata.read_bytes()[:100])
   with pytest.raises(ValueError, match="cannot restore the PPO checkpoint .* corrupt or "

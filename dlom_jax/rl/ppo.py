@@ -49,6 +49,43 @@ def latest_checkpoint(workdir: str | Path) -> Path | None:
   return ckpts[-1] if ckpts else None
 
 
+# The SHA-256 of each checkpoint's files (dlom_jax.train.trainer.checkpoint_digest), kept
+# beside them: orbax stores raw arrays with no checksum, so a flipped byte would otherwise
+# load as a wrong weight without a word. A directory without the record (from before it)
+# is read unchecked.
+CHECKPOINT_DIGESTS = "sha256.json"
+
+
+def record_checkpoint(path: Path) -> None:
+  """Adds the digest of the checkpoint at ``path`` (``checkpoints/<steps>``) to the record."""
+  from dlom_jax.train.trainer import checkpoint_digest
+  from dlom_jax.utils import read_json
+
+  record = path.parent / CHECKPOINT_DIGESTS
+  steps = read_json(record) if record.exists() else {}
+  steps[path.name] = checkpoint_digest(path)
+  atomic_write_text(record, json.dumps(dict(sorted(steps.items())), indent=1) + "\n")
+
+
+def check_checkpoint_files(path: Path) -> None:
+  """Refuses the checkpoint at ``path`` if its files differ from those recorded when it was
+  saved, or if the record exists and lacks it (a run stopped while saving it)."""
+  from dlom_jax.train.trainer import checkpoint_digest
+  from dlom_jax.utils import read_json
+
+  record = path.parent / CHECKPOINT_DIGESTS
+  if not record.exists():
+    return
+  steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
+  if path.name not in steps:
+    raise ValueError(f"{path}: not in {record} (which records {sorted(steps)}); the run "
+                     "stopped while saving it: delete that directory and resume")
+  got = checkpoint_digest(path)
+  if got != steps[path.name]:
+    raise ValueError(f"{path}: its files have changed since training saved them (SHA-256 "
+                     f"{got[:12]}..., recorded {str(steps[path.name])[:12]}...); it is corrupt")
+
+
 def _read_curve(workdir: Path) -> list[dict]:
   path = workdir / "metrics.jsonl"
   return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
@@ -74,6 +111,8 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   workdir.mkdir(parents=True, exist_ok=True)
   restore = latest_checkpoint(workdir)
   _check_training_record(cfg, workdir, resuming=restore is not None)
+  if restore is not None:
+    check_checkpoint_files(restore)  # brax would resume from damaged weights unwarned
   done = int(restore.name) if restore else 0
   # Evaluations after the newest checkpoint belong to no saved policy.
   curve = [r for r in _read_curve(workdir) if r["env_steps"] <= done]
@@ -95,6 +134,7 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
       # brax names its checkpoints by the leg's own steps; these are named by all steps.
       if step > 0:
         checkpoint.save(workdir / "checkpoints", done + step, leg_params, ckpt_config)
+        record_checkpoint(workdir / "checkpoints" / f"{done + step:012d}")  # brax's name
 
     def progress(step: int, metrics: dict) -> None:
       row = {"env_steps": done + int(step), "leg": leg, "wall_s": time.perf_counter() - t0,
@@ -276,6 +316,7 @@ def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.A
                               cfg.ppo.observe_clamped_keypoint)
   check_checkpoint(path, cfg.ppo.hidden, obs_size)
   _check_policy_rod(Path(workdir), cfg)
+  check_checkpoint_files(path)
   try:
     params = checkpoint.load(path.absolute())
   except Exception as e:  # orbax raises many types for damaged files
