@@ -94,6 +94,10 @@ def test_the_exact_pool_is_the_simulators_equilibria(env, jit_step, test_cfg):
   i = int(np.argmax(exact["ok"]))
   state = env.state_from(*(exact[f][i] for f in ("qpos", "qvel", "ee_pose", "keypoints",
                                                  "wrench")))
+  with pytest.raises(ValueError, match=rf"qpos of shape \(2,\): this rod's state has "
+                                       rf"\({env.model.nq},\)"):
+    env.state_from(exact["qpos"][i][:2], *(exact[f][i] for f in ("qvel", "ee_pose",
+                                                               "keypoints", "wrench")))
   held = state
   for _ in range(3):
     held = jit_step(held, np.zeros(3, np.float32))

@@ -592,6 +592,14 @@ class DLOEnv:
     next ``step`` fills the rest, so no forward pass (and no second copy of the forward
     dynamics) enters the program. Used to start episodes from saved equilibria.
     """
+    # Shapes are static, so this costs nothing under jit or vmap; a wrong one would
+    # otherwise broadcast or fail deep inside MJX.
+    want = {"qpos": (self.model.nq,), "qvel": (self.model.nv,), "ee_pose": (3,),
+            "keypoints": (self.cfg.n_keypoints, 2), "wrench": (3,)}
+    for (name, shape), value in zip(want.items(), (qpos, qvel, ee_pose, keypoints, wrench)):
+      if jnp.shape(value) != shape:
+        raise ValueError(f"{name} of shape {jnp.shape(value)}: this rod's state has {shape} "
+                         "(one state; vmap for a batch)")
     data = mjx.make_data(self.model)
     data = data.replace(qpos=jnp.asarray(qpos, float), qvel=jnp.asarray(qvel, float),
                         ctrl=jnp.zeros_like(data.ctrl))
