@@ -354,6 +354,11 @@ def test_loading_a_directory_of_another_model_kind_is_refused(tmp_path, test_cfg
     (tmp_path / "card.json").write_text(json.dumps(card))
     with pytest.raises(CheckpointError, match="step_std and the 3 action_std must be finite"):
       dynamics.load_model(tmp_path)
+  card["stats"]["step_std"] = 0.003
+  for field, value in (("dt", "0.1"), ("n_keypoints", 0)):
+    (tmp_path / "card.json").write_text(json.dumps({**card, field: value}))
+    with pytest.raises(CheckpointError, match=f"{field}={value!r}: the card's {field} must be"):
+      dynamics.load_model(tmp_path)
   from dlom_jax.config import TransformersConfig
   from dlom_jax.data import FieldStats
   rep = representation.build("p2ft", TransformersConfig(), FieldStats(np.zeros(4), np.ones(4)),

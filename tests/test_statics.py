@@ -158,6 +158,8 @@ def test_bad_stiffness_counts_and_rods_are_named():
                              rtol=1e-5)
   with pytest.raises(ValueError, match="n_steps=0: need a whole number >= 1"):
     statics.follow_path(sim, np.pi / 2, jnp.array([0.5, 0.3, 1.0]), 0)
+  with pytest.raises(ValueError, match="start_bend of shape \\(\\) is not finite"):
+    statics.follow_path(sim, np.nan, jnp.array([0.5, 0.3, 1.0]), 5)  # not a NaN wrench
   with pytest.raises(ValueError, match="iterations=0: need a whole number >= 1"):
     statics.wrench_from_keypoints(sim, statics.keypoints_from_wrench(sim, wrench), iterations=0)
   short = dataclasses.replace(sim, n_capsules=3, n_keypoints=3)

@@ -363,6 +363,10 @@ def from_card(card: dict) -> DynamicsModel:
 
   cfg = config_lib.from_dict(DynamicsConfig, card["cfg"])
   stats = DynamicsStats(card["stats"]["step_std"], tuple(card["stats"]["action_std"]))
+  for name, kind in (("dt", (int, float)), ("n_keypoints", int)):
+    value = card.get(name)
+    if not isinstance(value, kind) or isinstance(value, bool) or not value > 0:
+      raise ValueError(f"{name}={value!r}: the card's {name} must be a positive number")
   scales = np.asarray([stats.step_std, *stats.action_std], np.float64)
   if scales.shape != (4,) or not (np.isfinite(scales).all() and (scales > 0).all()):
     raise ValueError(f"stats {card['stats']}: step_std and the 3 action_std must be finite "

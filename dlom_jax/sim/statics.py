@@ -386,6 +386,7 @@ def follow_path(cfg: SimConfig, start_bend: Any, ee_pose: Any, n_steps: int,
     return wrench, (worst < tol) & (_margin_one(wrench, cfg, k) > 1e-3)
 
   bend = jnp.asarray(start_bend, float)
+  _check_finite(bend, "start_bend")
   pose = _check_last(ee_pose, 3, "ee_pose")
   lead = pose.shape[:-1]
   w, ok = jax.vmap(one)(jnp.broadcast_to(bend, lead).reshape(-1), pose.reshape(-1, 3))
