@@ -204,6 +204,20 @@ def test_a_solve_of_misshapen_or_impossible_inputs_is_refused(change, needle):
     mpc.solve_actions(MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)),
                       args["target"], jnp.asarray(H), jnp.asarray(args["value"]),
                       jnp.asarray(args["steps"]), args["u_max"], 50, "sgd")
+  with pytest.raises(ValueError, match=needle):  # the headroom study's solve, likewise
+    mpc.plan_solve(MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), jnp.zeros((T, 3)),
+                   args["target"], jnp.asarray(H), jnp.asarray(args["value"]),
+                   args["steps"], args["u_max"], "sgd")
   if "target" in change:  # the shape error alone, likewise
     with pytest.raises(ValueError, match=needle):
       _error(jnp.zeros((T, 3)), change["target"])
+
+
+def test_a_rate_or_step_count_of_zero_leaves_the_plan_where_it_is():
+  """Zero is a plan left as it is (the headroom study's reference), not bad input."""
+  plan = jnp.full((T, 3), 0.01)
+  for value, steps in ((0.0, 5), (0.05, 0)):
+    actions, _, _ = mpc.solve_actions(
+        MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), plan, _target([0.1, 0.0, 0.0]),
+        jnp.asarray(H), jnp.asarray(value), jnp.asarray(steps), U_MAX, 50, "sgd")
+    np.testing.assert_array_equal(np.asarray(actions), np.asarray(plan))

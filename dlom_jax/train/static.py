@@ -123,7 +123,8 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
                        "equilibria (python -m experiments.collect_equilibria)")
   # The equilibria are this rod's: a model of another rod's static map would be scored
   # against this rod's exact map and tasks under this preset's name.
-  diffs = differences(ds.manifest.get("config", {}).get("sim"),
+  # ds.config fills the defaults of fields added since the dataset was written.
+  diffs = differences(json.loads(config_lib.to_json(ds.config))["sim"],
                       json.loads(config_lib.to_json(cfg))["sim"], "sim")
   if diffs:
     raise DatasetError(f"{equilibria_path}: equilibria of another rod than this run's "
