@@ -221,3 +221,10 @@ def test_a_rate_or_step_count_of_zero_leaves_the_plan_where_it_is():
         MODEL, None, START, jnp.zeros((0, 3)), jnp.zeros(3), plan, _target([0.1, 0.0, 0.0]),
         jnp.asarray(H), jnp.asarray(value), jnp.asarray(steps), U_MAX, 50, "sgd")
     np.testing.assert_array_equal(np.asarray(actions), np.asarray(plan))
+
+
+def test_the_shape_rmse_of_two_different_shapes_is_refused():
+  from dlom_jax.control.closed_loop import shape_rmse
+  assert float(shape_rmse(jnp.zeros((5, 2)), jnp.ones((5, 2)))) == pytest.approx(np.sqrt(2))
+  with pytest.raises(ValueError, match=r"shapes \(5, 2\) and \(2,\): the RMSE compares"):
+    shape_rmse(jnp.zeros((5, 2)), jnp.ones(2))  # not broadcast to a distance
