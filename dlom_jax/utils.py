@@ -58,6 +58,14 @@ def concrete(x: Any, dtype: Any = None) -> Any:
     return None
 
 
+def non_finite_rows(a: Any) -> Any:
+  """Indices along the leading axis of ``a`` (N, ...) whose entries are not all finite."""
+  import numpy as np
+
+  a = np.asarray(a)
+  return np.nonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))[0]
+
+
 def git_commit() -> str:
   """The checkout's commit, with ``-dirty`` when there are uncommitted changes (outside
   ``results/``) or files git does not track in the code's folders (``CODE_DIRS``).

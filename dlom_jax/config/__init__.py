@@ -10,8 +10,8 @@ written next to the results so that a run can be reproduced from its output.
 * :mod:`~dlom_jax.config.overrides`: ``apply_overrides`` and the JSON round trip.
 """
 
-from dlom_jax.config.overrides import (apply_overrides, from_dict, override, to_dict,
-                                       to_json)
+from dlom_jax.config.overrides import (apply_overrides, as_saved, from_dict, override,
+                                       section_differences, to_dict, to_json)
 from dlom_jax.config.presets import PRESETS, get_preset
 from dlom_jax.config.schema import (DYNAMICS_MODELS, REPRESENTATION_MODELS, STRATEGIES,
                                     STATIC_MODELS, STRATEGY_NAMES, BenchConfig, Config,
@@ -27,5 +27,6 @@ __all__ = [
     "DynamicsConfig", "EquilibriaConfig", "HandoverConfig", "PPOConfig", "PerturbConfig",
     "SimConfig", "RobustnessConfig", "SolverStudyConfig", "StaticsConfig", "TasksConfig",
     "TrainConfig", "TransformersConfig",
-    "apply_overrides", "from_dict", "get_preset", "override", "to_dict", "to_json",
+    "apply_overrides", "as_saved", "from_dict", "get_preset", "override",
+    "section_differences", "to_dict", "to_json",
 ]

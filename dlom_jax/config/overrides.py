@@ -87,6 +87,21 @@ def to_json(cfg: Any) -> str:
   return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
 
 
+def as_saved(cfg: Any) -> dict:
+  """A config (or section) in the JSON form files hold it: lists for tuples."""
+  return json.loads(to_json(cfg))
+
+
+def section_differences(saved: Any, current: Any, where: str) -> list[str]:
+  """Where a config section as a file stored it (a dict) differs from ``current`` (a section
+  dataclass): ``where.field: stored vs ours``, first field first. The stored one is read as
+  today's section, so fields added since it was written hold their defaults; ConfigError
+  if it does not read (a field unknown here)."""
+  from dlom_jax.utils import differences
+
+  return differences(as_saved(from_dict(type(current), saved)), as_saved(current), where)
+
+
 def from_dict(cls: type, data: dict) -> Any:
   """Rebuilds a (nested) config dataclass from ``to_dict`` output.
 

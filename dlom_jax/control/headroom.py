@@ -38,7 +38,8 @@ from dlom_jax.config.schema import is_solver
 from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
 from dlom_jax.control.benchmark import default_model_dirs
 from dlom_jax.sim.env import COMMAND_BOUNDS, Workspace, command_bounds
-from dlom_jax.utils import atomic_file, display_path, provenance, save_figure, write_json
+from dlom_jax.utils import (atomic_file, display_path, non_finite_rows, provenance, save_figure,
+                            write_json)
 
 
 STATE_KEYS = ("history", "past_actions", "ee_pose", "actions", "goal", "final_rmse_mm",
@@ -229,7 +230,7 @@ def summarise(curves: dict[str, np.ndarray], states: dict, cfg: config_lib.Confi
   tol = 1e3 * cfg.control.success_tol
   rows = {}
   for key, rmse in curves.items():
-    bad = np.nonzero(~np.isfinite(rmse).all(axis=1))[0]
+    bad = non_finite_rows(rmse)
     if bad.size:  # a diverged rollout, not a failure to count, nor NaN in the JSON
       raise ValueError(f"{key}: {what} is not finite in episodes {bad.tolist()} (tasks "
                        f"{np.asarray(states['task'])[bad].tolist()}); the learned model's "

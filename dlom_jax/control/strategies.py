@@ -543,7 +543,7 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
   same bit for bit.
   """
   from dlom_jax.control.mpc import check_horizon
-  from dlom_jax.utils import concrete
+  from dlom_jax.utils import concrete, non_finite_rows
   if resume is not None and not fingerprint:
     # Any file saved without one would match: another run's results would come back.
     raise ValueError(f"resume={str(resume)!r} without a fingerprint: name what the saved run "
@@ -557,7 +557,7 @@ def run_episodes(program: EpisodesProgram, starts: State, targets: jax.Array, hy
     raise ValueError(f"targets of shape {got}: expected (B, K, 2)")
   values = concrete(targets)
   if values is not None and not np.isfinite(values).all():
-    bad = np.nonzero(~np.isfinite(values.reshape(len(values), -1)).all(axis=1))[0]
+    bad = non_finite_rows(values)
     raise ValueError(f"targets {bad[:5].tolist()}: not finite")
   # A program's tuple starts with its settings' own optimizers (episodes_program), so a
   # Hyper indexing a leading part of it reads the same solvers.

@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dlom_jax.config import (Config, ConfigError, DataConfig, SimConfig, TasksConfig, from_dict,
-                             to_dict)
+from dlom_jax.config import (Config, ConfigError, SimConfig, TasksConfig, as_saved,
+                             section_differences, to_dict)
 from dlom_jax.sim import DLOEnv, State, statics, travel_steps, workspace_radius
-from dlom_jax.utils import atomic_file, differences
+from dlom_jax.utils import atomic_file, differences, non_finite_rows
 
 SCHEMA_VERSION = 2  # 2: neighbours drawn from their own stream (draw_equilibria)
 ARRAYS = ("start_qpos", "start_qvel", "start_ee_pose", "start_keypoints", "start_wrench",
@@ -273,14 +273,11 @@ def load_suites(path: str | Path, cfg: Config) -> dict[str, TaskSuite]:
   if meta.get("schema_version") != SCHEMA_VERSION:
     raise TaskError(f"{path}: schema version {meta.get('schema_version')!r}, expected "
                     f"{SCHEMA_VERSION}")
-  want = _identity(cfg)
-  for section, cls in (("sim", SimConfig), ("data", DataConfig), ("tasks", TasksConfig)):
+  for section, ours in (("sim", cfg.sim), ("data", cfg.data), ("tasks", cfg.control.tasks)):
     try:  # a file from before a field was added holds its default
-      recorded = to_dict(from_dict(cls, meta.get(section)))
+      diffs = section_differences(meta.get(section), ours, section)
     except ConfigError:
-      recorded = None
-    diffs = differences(json.loads(json.dumps(recorded)), json.loads(json.dumps(want[section])),
-                        section)
+      diffs = differences(None, as_saved(ours), section)
     if diffs:
       raise TaskError(f"{path}: drawn for a different {section} config (first difference, "
                       f"file vs ours: {diffs[0]}); delete it or pass the config it was made "
@@ -312,7 +309,7 @@ def _check_suite(path: Path, suite: TaskSuite, k: int) -> None:
       raise TaskError(f"{path}: {suite.name}/{f} has shape {a.shape}, expected "
                       f"{(b, *tails[f])} for {b} tasks of {k} keypoints")
     if a.dtype != bool and not np.isfinite(a).all():
-      bad = np.nonzero(~np.isfinite(a.reshape(b, -1)).all(axis=1))[0]
+      bad = non_finite_rows(a)
       raise TaskError(f"{path}: {suite.name}/{f} is not finite in tasks {bad[:5].tolist()}")
 
 

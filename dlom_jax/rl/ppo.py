@@ -173,10 +173,9 @@ def _check_training_record(cfg: Config, workdir: Path, resuming: bool) -> None:
   """A leg must train as the legs before it: another learning rate, network, rod or task
   pool would splice two runs into one policy. The total steps and the evaluations' count
   may change (a longer run is more legs). A run from before the record gets it now."""
-  from dlom_jax import config as config_lib
+  from dlom_jax.config import as_saved
   from dlom_jax.utils import run_record_differences
 
-  as_saved = lambda x: json.loads(config_lib.to_json(x))  # noqa: E731
   ppo = {k: v for k, v in as_saved(cfg.ppo).items() if k not in ("num_timesteps", "num_evals")}
   record = {"ppo": ppo, "sim": as_saved(cfg.sim), "data": as_saved(cfg.data),
             "tasks": as_saved(cfg.control.tasks), "success_tol": cfg.control.success_tol}
@@ -279,19 +278,17 @@ def _check_policy_rod(workdir: Path, cfg: Config) -> None:
   another u_max would silently rescale every command. A directory with neither file has
   no rod to compare."""
   from dlom_jax import config as config_lib
-  from dlom_jax.utils import differences, read_json
+  from dlom_jax.utils import read_json
 
   for name in (TRAINING_RECORD, "config.json"):
     if (workdir / name).exists():
       saved = read_json(workdir / name, lambda r: isinstance(r, dict) and "sim" in r,
                         "a PPO run's record (no sim section)")
       try:  # a record from before a sim field was added holds its default
-        rod = config_lib.to_dict(config_lib.from_dict(config_lib.SimConfig, saved["sim"]))
+        diffs = config_lib.section_differences(saved["sim"], cfg.sim, "sim")
       except config_lib.ConfigError as e:
         raise ValueError(f"{workdir / name}: its sim section is not a rod of this version "
                          f"({e})") from None
-      diffs = differences(json.loads(json.dumps(rod)),
-                          json.loads(config_lib.to_json(cfg))["sim"], "sim")
       if diffs:
         raise ValueError(f"{workdir}: a policy trained on another rod than this config's "
                          f"(first difference, {name} vs ours: {diffs[0]}); load it with the "

@@ -24,7 +24,6 @@ which it refuses to predict (:class:`dlom_jax.models.representation.Representati
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -124,8 +123,7 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
   # The equilibria are this rod's: a model of another rod's static map would be scored
   # against this rod's exact map and tasks under this preset's name.
   # ds.config fills the defaults of fields added since the dataset was written.
-  diffs = differences(json.loads(config_lib.to_json(ds.config))["sim"],
-                      json.loads(config_lib.to_json(cfg))["sim"], "sim")
+  diffs = differences(config_lib.as_saved(ds.config.sim), config_lib.as_saved(cfg.sim), "sim")
   if diffs:
     raise DatasetError(f"{equilibria_path}: equilibria of another rod than this run's "
                        f"(first difference, dataset vs ours: {diffs[0]}); pass the matching "
