@@ -105,6 +105,16 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
     ppo.train(more, tmp_path, rl_env)
   (latest / "ppo_network_config.json").write_text(
       (latest / "ppo_network_config.json").read_text()[:-1])
+  # A run stopped between saving a checkpoint and recording it: resuming and evaluating
+  # take the newest recorded one, not the unverified one (nor refuse the run).
+  record = tmp_path / "checkpoints" / ppo.CHECKPOINT_DIGESTS
+  record.write_text(json.dumps({k: v for k, v in recorded.items() if k != latest.name}))
+  older = max(p for p in (tmp_path / "checkpoints").glob("0*") if p != latest)
+  assert ppo.latest_checkpoint(tmp_path) == older
+  record.write_text(json.dumps({"000000000001": "0" * 64}))
+  with pytest.raises(ValueError, match="none of the checkpoints .* is in .*the files were mixed"):
+    ppo.latest_checkpoint(tmp_path)
+  record.write_text(json.dumps(recorded))
 
   # A policy of another kind is refused by name, not rebuilt with the config's networks.
   wide = dataclasses.replace(test_cfg, ppo=dataclasses.replace(test_cfg.ppo, hidden=(8, 8)))

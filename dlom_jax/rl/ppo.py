@@ -43,17 +43,32 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
                          success_tol=cfg.control.success_tol, pairs=np.argwhere(fits))
 
 
-def latest_checkpoint(workdir: str | Path) -> Path | None:
-  """The newest checkpoint under ``WORKDIR/checkpoints/``, named by its environment steps."""
-  ckpts = sorted((Path(workdir) / "checkpoints").glob("[0-9]" * 12))
-  return ckpts[-1] if ckpts else None
-
-
 # The SHA-256 of each checkpoint's files (dlom_jax.train.trainer.checkpoint_digest), kept
 # beside them: orbax stores raw arrays with no checksum, so a flipped byte would otherwise
 # load as a wrong weight without a word. A directory without the record (from before it)
 # is read unchecked.
 CHECKPOINT_DIGESTS = "sha256.json"
+
+
+def latest_checkpoint(workdir: str | Path) -> Path | None:
+  """The newest checkpoint under ``WORKDIR/checkpoints/``, named by its environment steps.
+
+  Where the digest record exists, the newest one it records: a newer one was saved by a
+  run that stopped before recording it, and resuming trains over it again (as
+  dlom_jax.train.trainer resumes from its newest recorded step).
+  """
+  root = Path(workdir) / "checkpoints"
+  ckpts = sorted(root.glob("[0-9]" * 12))
+  record = root / CHECKPOINT_DIGESTS
+  if ckpts and record.exists():
+    from dlom_jax.utils import read_json
+    steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
+    kept = [p for p in ckpts if p.name in steps]
+    if not kept:
+      raise ValueError(f"{root}: none of the checkpoints {[p.name for p in ckpts]} is in "
+                       f"{record} (which records {sorted(steps)}); the files were mixed")
+    ckpts = kept
+  return ckpts[-1] if ckpts else None
 
 
 def record_checkpoint(path: Path) -> None:
@@ -79,7 +94,7 @@ def check_checkpoint_files(path: Path) -> None:
   steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
   if path.name not in steps:
     raise ValueError(f"{path}: not in {record} (which records {sorted(steps)}); the run "
-                     "stopped while saving it: delete that directory and resume")
+                     "stopped before recording it: resuming the training trains over it")
   got = checkpoint_digest(path)
   if got != steps[path.name]:
     raise ValueError(f"{path}: its files have changed since training saved them (SHA-256 "
