@@ -96,6 +96,21 @@ def test_static_models_train_and_are_measured_on_each_set(collected, tmp_path):
                      "difference, dataset vs ours: sim.young_modulus: "):
     train_static(stiffer, tmp_path / "stiffer", work / "equilibria", progress=False)
   assert not (tmp_path / "stiffer" / "p2ft").exists()
+  # A dataset written before a sim field existed reads it as today's default, not as
+  # another rod: its manifest without the field gets past the rod check (to the bad
+  # comparison directory named after it).
+  import dataclasses
+  import shutil
+  from dlom_jax.config import SimConfig
+  old = tmp_path / "old_equilibria"
+  shutil.copytree(work / "equilibria", old)
+  manifest = json.loads((old / "manifest.json").read_text())
+  field = next(f.name for f in dataclasses.fields(SimConfig)
+               if getattr(cfg.sim, f.name) == f.default and f.name in manifest["config"]["sim"])
+  del manifest["config"]["sim"][field]
+  (old / "manifest.json").write_text(json.dumps(manifest))
+  with pytest.raises(CheckpointError, match="none/p2ft: no card.json"):
+    train_static(cfg, tmp_path / "old", old, moving_models=tmp_path / "none", progress=False)
   results = train_static(cfg, tmp_path, work / "equilibria", progress=False)
   assert set(results["models"]) == {"p2ft_static", "f2pt_static", "f2pt_static_wide",
                                     "p2ft_exact", "f2pt_exact"}
