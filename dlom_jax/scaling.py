@@ -191,7 +191,7 @@ def bench_sweep(cfg: config_lib.Config, devices: list, counts: list[int], transf
   env = DLOEnv(cfg.sim)
   suite = tasks_lib.named_or_drawn_suites(env, cfg, tasks_path,
                                           default_tasks_path)[cfg.control.sweep_suite]
-  models = load_models(transformers_dir, dynamics_dir)
+  models = load_models(transformers_dir, dynamics_dir, sim=cfg.sim)
   check_models(models, cfg)
   settings = grid(cfg.control)
   tasks = sweep_tasks(suite, cfg.bench.scaling_task_factor, counts)

@@ -125,8 +125,10 @@ def test_static_models_train_and_are_measured_on_each_set(collected, tmp_path):
   # The exact map is the reference the learned ones are measured against.
   assert results["models"]["f2pt_exact"]["heldout_equilibria"]["keypoint_error_mm"] < 2.0
   # The static planner's pair loads from there, and refuses the moving-data kind.
-  pair = load_pair(tmp_path, "equilibria")
+  pair = load_pair(tmp_path, "equilibria", sim=cfg.sim)
   assert pair.f2pt.trained_on == "equilibria"
+  with pytest.raises(CheckpointError, match="another rod .*sim.young_modulus: "):
+    load_pair(tmp_path, "equilibria", sim=stiffer.sim)
   with pytest.raises(CheckpointError, match="trained on equilibria data; this planner needs "
                      "one trained on moving"):
     load_pair(tmp_path)

@@ -80,7 +80,7 @@ def test_pretrained_static_pair_maps_the_suites_equilibria():
   mean, a few shapes near a fold dominating it), P2FT within 1e-3 N. A broken or
   moving-data checkpoint is centimetres off (the moving F2PT: 52 mm median)."""
   from dlom_jax.control.benchmark import load_pair
-  pair = load_pair(ROOT.parent / "static", "equilibria")
+  pair = load_pair(ROOT.parent / "static", "equilibria", sim=get_preset("paper").sim)
   with np.load(ROOT.parent.parent / "results" / "tasks_paper.npz") as z:
     kp = np.concatenate([z["paper/start_keypoints"], z["extended/start_keypoints"]])
     wrench = np.concatenate([z["paper/start_wrench"], z["extended/start_wrench"]])
@@ -94,6 +94,34 @@ def test_pretrained_static_pair_maps_the_suites_equilibria():
   # Outside its training range it refuses to extrapolate.
   with pytest.raises(ValueError, match="outside the trained range"):
     pair.f2pt.predict(pair.f2pt_params, np.array([1.0, 0.0, 0.0]))
+
+
+def test_the_committed_models_refuse_another_rod_by_name(tmp_path):
+  """Each committed model directory's training config names its rod: a run of another rod
+  is refused, the field named; a plant-side field (the settling criterion) is not a rod."""
+  import dataclasses
+  from dlom_jax.control.benchmark import check_model_rod
+  from dlom_jax.train.trainer import CheckpointError
+  sim = get_preset("paper").sim
+  for name in ("transformers", "static", "dynamics"):
+    check_model_rod(ROOT.parent / name, sim)
+    check_model_rod(ROOT.parent / name, dataclasses.replace(sim, equilibrium_settle_steps=7))
+    with pytest.raises(CheckpointError, match=f"{name}: models trained on another rod than "
+                       r"this run's \(first difference, config.json vs ours: "
+                       "sim.young_modulus: 10000000.0 vs 20000000.0"):
+      check_model_rod(ROOT.parent / name, dataclasses.replace(sim, young_modulus=2e7))
+  with pytest.raises(CheckpointError, match="sim.n_capsules: 40 vs 4"):
+    check_model_rod(ROOT.parent / "transformers", get_preset("test").sim)
+  # The planner's loader checks the dynamics model's directory too.
+  from dlom_jax.control.benchmark import load_models
+  other = tmp_path / "dynamics"
+  other.mkdir()
+  saved = json.loads((ROOT.parent / "dynamics" / "config.json").read_text())
+  saved["sim"]["density"] = 2000.0
+  (other / "config.json").write_text(json.dumps(saved))
+  with pytest.raises(CheckpointError, match="dynamics: models trained on another rod .*"
+                     "sim.density: 2000.0 vs 1000.0"):
+    load_models(ROOT, other, sim=sim)
 
 
 def test_every_committed_checkpoint_carries_the_digest_of_its_files():

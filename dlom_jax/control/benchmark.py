@@ -115,11 +115,44 @@ def default_model_dirs(preset: str) -> tuple[Path, Path]:
   return Path(f"runs/{preset}/transformers"), Path(f"runs/{preset}/dynamics")
 
 
-def load_pair(directory: str | Path, trained_on: str = "moving") -> RepresentationPair:
+# What makes another rod for a learned model: its geometry, material, damping, keypoints
+# and control step. The physics step, solver, settling and workspace limits are the
+# plant's, which the simulator and DynamicsModel.for_plant apply at run time.
+MODEL_ROD_FIELDS = ("n_capsules", "length", "diameter", "young_modulus", "joint_damping",
+                    "armature", "density", "n_keypoints", "control_dt")
+
+
+def check_model_rod(directory: str | Path, sim: config_lib.SimConfig) -> None:
+  """Refuses the models under ``directory`` if its training run's ``config.json`` names
+  another rod than ``sim`` in a field of MODEL_ROD_FIELDS (the first one named): their
+  maps and predictions would be another rod's, unwarned. A directory without the file
+  (models placed by hand) has no rod to compare."""
+  file = Path(directory) / "config.json"
+  if not file.exists():
+    return
+  saved = read_json(file, lambda r: isinstance(r, dict) and isinstance(r.get("sim"), dict),
+                    "a training run's config (with a sim section)")
+  try:  # one from before a sim field was added holds its default
+    diffs = config_lib.section_differences(saved["sim"], sim, "sim")
+  except config_lib.ConfigError as e:
+    raise CheckpointError(f"{file}: its sim section is not a rod of this version ({e})"
+                          ) from None
+  diffs = [d for d in diffs if d.split(":")[0].removeprefix("sim.") in MODEL_ROD_FIELDS]
+  if diffs:
+    raise CheckpointError(f"{directory}: models trained on another rod than this run's "
+                          f"(first difference, {file.name} vs ours: {diffs[0]}); pass the "
+                          "preset and overrides they were trained with, or models of this rod")
+
+
+def load_pair(directory: str | Path, trained_on: str = "moving",
+              sim: config_lib.SimConfig | None = None) -> RepresentationPair:
   """The P2FT and F2PT under ``directory`` (``p2ft/`` and ``f2pt/``), refusing a directory
-  of another model, or one trained on other data than ``trained_on`` (``moving``: the
-  random-destination trajectories; ``equilibria``: static states)."""
+  of another model, one trained on other data than ``trained_on`` (``moving``: the
+  random-destination trajectories; ``equilibria``: static states) and, with ``sim``, one
+  trained on another rod (check_model_rod)."""
   directory = Path(directory)
+  if sim is not None:
+    check_model_rod(directory, sim)
   out = []
   for name in ("p2ft", "f2pt"):
     model, params = representation.load_model(directory / name)
@@ -133,12 +166,16 @@ def load_pair(directory: str | Path, trained_on: str = "moving") -> Representati
 
 
 def load_models(transformers_dir: str | Path, dynamics_dir: str | Path,
-                dynamics_name: str = "ea_pe_gat", static_dir: str | Path | None = None) -> Models:
+                dynamics_name: str = "ea_pe_gat", static_dir: str | Path | None = None,
+                sim: config_lib.SimConfig | None = None) -> Models:
   """The planner's P2FT and F2PT, a dynamics model and, with ``static_dir``, the
-  equilibrium-trained P2FT and F2PT, each from its own checkpoint directory."""
-  moving = load_pair(transformers_dir)
+  equilibrium-trained P2FT and F2PT, each from its own checkpoint directory; with ``sim``,
+  each directory trained on another rod is refused (check_model_rod)."""
+  moving = load_pair(transformers_dir, sim=sim)
+  if sim is not None:
+    check_model_rod(dynamics_dir, sim)
   dyn, d_params = dynamics.load_model(Path(dynamics_dir) / dynamics_name)
-  static = None if static_dir is None else load_pair(static_dir, "equilibria")
+  static = None if static_dir is None else load_pair(static_dir, "equilibria", sim=sim)
   return Models(dyn, d_params, moving.p2ft, moving.p2ft_params, moving.f2pt,
                 moving.f2pt_params, static=static)
 
@@ -473,7 +510,8 @@ def load_study_inputs(cfg: config_lib.Config, tasks_path: str | Path, suite_name
   if static_dir is None and needs_static:
     raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
                      "directory (--static-transformers DIR)")
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir,
+                       sim=cfg.sim)
   check_models(models, cfg)
   suites = tasks_lib.select_suites(tasks_lib.load_suites(tasks_path, cfg), suite_names)
   if large_only:
@@ -603,7 +641,8 @@ def shape_control(cfg: config_lib.Config, workdir: str | Path, transformers_dir=
   if static_dir is None and any(s.planner == "static" for s in settings):
     raise ValueError("hybrid_static needs the equilibrium-trained P2FT and F2PT: pass their "
                      "directory (--static-transformers DIR)")
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir)
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, static_dir=static_dir,
+                       sim=cfg.sim)
   check_models(models, cfg)
   if episodes and (workdir / "ppo.json").exists():  # a bad one is refused before, not after
     read_json(workdir / "ppo.json", is_ppo_results, PPO_RESULTS_KIND)

@@ -194,7 +194,7 @@ def load_planners(sim: config_lib.SimConfig, transformers_dir: Any = None,
   out = {"exact": RepresentationPair(statics.ExactRepresentation("exact_p2ft", sim), None,
                                      statics.ExactRepresentation("exact_f2pt", sim), None)}
   if transformers_dir is not None:
-    out["moving"] = load_pair(transformers_dir)
+    out["moving"] = load_pair(transformers_dir, sim=sim)
   if static_dir is not None:
-    out["static"] = load_pair(static_dir, "equilibria")
+    out["static"] = load_pair(static_dir, "equilibria", sim=sim)
   return out

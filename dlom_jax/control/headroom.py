@@ -36,7 +36,7 @@ import numpy as np
 from dlom_jax import cli, config as config_lib
 from dlom_jax.config.schema import is_solver
 from dlom_jax.control import closed_loop, mpc, tasks as tasks_lib
-from dlom_jax.control.benchmark import default_model_dirs
+from dlom_jax.control.benchmark import check_model_rod, default_model_dirs
 from dlom_jax.sim.env import COMMAND_BOUNDS, Workspace, command_bounds
 from dlom_jax.utils import (atomic_file, display_path, non_finite_rows, provenance, save_figure,
                             write_json)
@@ -54,8 +54,9 @@ def load_dynamics(cfg: config_lib.Config, dynamics_dir: str | Path | None = None
   simulator's command limits in its rollouts, as the closed loop plans."""
   from dlom_jax.models import dynamics
 
-  model, params = dynamics.load_model(
-      Path(dynamics_dir or default_model_dirs(cfg.name)[1]) / "ea_pe_gat")
+  directory = Path(dynamics_dir or default_model_dirs(cfg.name)[1])
+  check_model_rod(directory, cfg.sim)
+  model, params = dynamics.load_model(directory / "ea_pe_gat")
   return model.for_plant(Workspace.of(cfg.sim), cfg.control.projection_gradient), params
 
 

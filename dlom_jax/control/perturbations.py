@@ -396,6 +396,9 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
   if len(frames) > max_frames:
     frames = frames[np.sort(rng.choice(len(frames), max_frames, replace=False))]
   i, t = frames[:, 0], frames[:, 1]
+  if transformers_dir:
+    from dlom_jax.control.benchmark import check_model_rod
+    check_model_rod(transformers_dir, cfg.sim)
   f2pt = (representation.load_model(Path(transformers_dir) / "f2pt") if transformers_dir
           else None)
   if f2pt is not None and f2pt[0].name != "f2pt":

@@ -78,7 +78,7 @@ def sweep(cfg: config_lib.Config, workdir: str | Path, transformers_dir=None, dy
   suites = tasks_lib.named_or_drawn_suites(env, cfg, tasks_path, workdir / "tasks.npz")
   suite = tasks_lib.select_suites(suites, (cfg.control.sweep_suite,))[cfg.control.sweep_suite]
   t_dir, d_dir = default_model_dirs(cfg.name)
-  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir)
+  models = load_models(transformers_dir or t_dir, dynamics_dir or d_dir, sim=cfg.sim)
   check_models(models, cfg)
   cli.write_config(cfg, workdir)  # once the inputs are read: a refused run changes nothing
   settings = grid(cfg.control)

@@ -129,7 +129,7 @@ def train_static(cfg: config_lib.Config, workdir: str | Path, equilibria_path: s
                        f"(first difference, dataset vs ours: {diffs[0]}); pass the matching "
                        "--preset and overrides, or another dataset")
   # Every input is read before the training, which a bad path named after it would waste.
-  pair = load_pair(moving_models) if moving_models else None
+  pair = load_pair(moving_models, sim=cfg.sim) if moving_models else None
   cli.write_config(cfg, workdir)
   splits = ds.splits()
   stats = ds.stats(splits["train"])
