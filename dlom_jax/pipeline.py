@@ -138,13 +138,12 @@ def reproduce(cfg: config_lib.Config, workdir: str | Path, stages=STAGES,
   workdir = Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   record_path = workdir / "stages.json"
-  resolved = json.loads(config_lib.to_json(cfg))
+  resolved = config_lib.as_saved(cfg)
   record = {"config": resolved, "done": {}}
   if record_path.exists():
     record = json.loads(record_path.read_text())
     try:  # a record from before a field was added holds its default: the same run
-      recorded = json.loads(config_lib.to_json(config_lib.from_dict(config_lib.Config,
-                                                                    record["config"])))
+      recorded = config_lib.as_saved(config_lib.from_dict(config_lib.Config, record["config"]))
     except config_lib.ConfigError as e:
       raise StageError(f"{workdir} holds a run of a config this version cannot read ({e}); "
                        "use another --workdir or delete it") from None

@@ -15,7 +15,6 @@ from other batch shapes) on the chunk size or the number of devices.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -266,6 +265,6 @@ def _first_difference(stored: dict, cfg: config_lib.Config) -> str:
   def key(c: dict) -> dict:
     data = {k: v for k, v in c.get("data", {}).items() if k not in ("split", "split_seed")}
     return {"seed": c.get("seed"), "sim": c.get("sim"), "data": data}
-  ours = json.loads(config_lib.to_json(cfg))  # tuples -> lists, as stored
+  ours = config_lib.as_saved(cfg)
   diffs = differences(key(stored), key(ours))
   return diffs[0] if diffs else "the schema version"

@@ -44,9 +44,9 @@ def ablate(cfg: config_lib.Config, workdir: str | Path, scale: tuple[float, floa
       f"--data.damping_scale={ranges[name][0]},{ranges[name][1]}",
       f"--dynamics.models={','.join(models)}"]).validate() for name in datasets}
   path = workdir / "property_ablation.json"
-  as_saved = json.loads(config_lib.to_json(cfg))  # lists, as the file holds them
+  resolved = config_lib.as_saved(cfg)
   results = {"provenance": provenance(), "preset": cfg.name, "scale": list(scale),
-             "models": list(models), "config": as_saved, "datasets": {}}
+             "models": list(models), "config": resolved, "datasets": {}}
   if path.exists():  # a cut-off run of the same ablation keeps all its finished rods
     prev = json.loads(path.read_text())
     # The whole config too: another training budget or model size is another ablation,

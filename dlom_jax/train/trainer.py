@@ -122,7 +122,7 @@ def _check_train_config(workdir: Path, tc: TrainConfig, resuming: bool) -> None:
   (the same steps, spread out). A directory from before the record gets it now."""
   from dlom_jax import config as config_lib
 
-  record = json.loads(config_lib.to_json(tc))
+  record = config_lib.as_saved(tc)
   record.pop("data_parallel", None)
   try:
     diffs = run_record_differences(workdir / TRAIN, record, resuming)
