@@ -152,6 +152,17 @@ def test_a_named_dataset_path_that_holds_none_is_refused(tmp_path, dataset_dir, 
   with pytest.raises(DatasetError, match=r"another sim/data config or seed than this run's "
                                          r"\(sim.joint_damping: 0.05 vs 0.07\)"):
     open_dataset(other, dataset_dir)
+  # Nor does a training run refused for it rewrite the config.json of the models already
+  # in its directory, from which their rod is read back (benchmark.check_model_rod).
+  from dlom_jax.train import dynamics as train_dynamics, representation as train_representation
+  for train, name in ((train_representation.train_and_evaluate, "transformers"),
+                      (train_dynamics.train_all, "dynamics")):
+    kept = tmp_path / name
+    kept.mkdir()
+    (kept / "config.json").write_text("{}")
+    with pytest.raises(DatasetError, match="another sim/data config"):
+      train(other, kept, dataset_dir, progress=False)
+    assert (kept / "config.json").read_text() == "{}"
 
 
 def test_existing_dataset_of_another_config_is_not_overwritten(dataset_dir, data_cfg):

@@ -50,9 +50,11 @@ def train_all(cfg: config_lib.Config, workdir: str | Path, dataset_path: str | P
     raise ValueError("models=(): name at least one model to train, or leave it out for "
                      f"cfg.dynamics.models {cfg.dynamics.models}")
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   ds = open_dataset(cfg, Path(dataset_path) if dataset_path else workdir / "dataset",
                     collect_missing=dataset_path is None, progress=progress)
+  # Once the dataset is read: the models' rod is read back from this file
+  # (benchmark.check_model_rod), which a refused run must leave as it was.
+  cli.write_config(cfg, workdir)
   splits = ds.splits(cfg.data.split, cfg.data.split_seed)
   h = cfg.dynamics.history
   train = one_step_windows(ds, splits["train"], h)

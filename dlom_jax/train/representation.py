@@ -135,10 +135,12 @@ def train_and_evaluate(cfg: config_lib.Config, workdir: str | Path,
                        dataset_path: str | Path | None = None, progress: bool = True) -> dict:
   """Trains every model in ``cfg.transformers.models`` and writes the results JSON."""
   workdir = Path(workdir)
-  cli.write_config(cfg, workdir)
   collect_missing = dataset_path is None
   dataset_path = Path(dataset_path) if dataset_path else workdir / "dataset"
   ds = open_dataset(cfg, dataset_path, collect_missing=collect_missing, progress=progress)
+  # Once the dataset is read: the models' rod is read back from this file
+  # (benchmark.check_model_rod), which a refused run must leave as it was.
+  cli.write_config(cfg, workdir)
   splits = ds.splits(cfg.data.split, cfg.data.split_seed)
   stats = ds.stats(splits["train"])
   train = state_pairs(ds, splits["train"])
