@@ -81,6 +81,11 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
     m.setattr(ppo_train, "train", lambda **k: (_ for _ in ()).throw(KeyboardInterrupt()))
     with pytest.raises(KeyboardInterrupt):
       ppo.train(more, tmp_path, rl_env)
+    # A new run's record is there before brax saves its first checkpoint.
+    with pytest.raises(KeyboardInterrupt):
+      ppo.train(test_cfg, tmp_path / "fresh", rl_env)
+    assert json.loads((tmp_path / "fresh" / "checkpoints" / ppo.CHECKPOINT_DIGESTS
+                       ).read_text()) == {}
   cut = ppo.training_summary(tmp_path)
   assert cut["finished"] is False and cut["env_steps"] == steps
   # brax itself is handed the first leg's checkpoint, not only the summary naming it.
@@ -111,6 +116,9 @@ def test_ppo_trains_checkpoints_and_plays(tmp_path, env, test_cfg, monkeypatch):
   record.write_text(json.dumps({k: v for k, v in recorded.items() if k != latest.name}))
   older = max(p for p in (tmp_path / "checkpoints").glob("0*") if p != latest)
   assert ppo.latest_checkpoint(tmp_path) == older
+  assert ppo.load_policy(tmp_path, test_cfg) is not None  # not refused as unrecorded
+  record.write_text("{}")  # stopped before recording the first: nothing to resume
+  assert ppo.latest_checkpoint(tmp_path) is None
   record.write_text(json.dumps({"000000000001": "0" * 64}))
   with pytest.raises(ValueError, match="none of the checkpoints .* is in .*the files were mixed"):
     ppo.latest_checkpoint(tmp_path)

@@ -53,9 +53,9 @@ CHECKPOINT_DIGESTS = "sha256.json"
 def latest_checkpoint(workdir: str | Path) -> Path | None:
   """The newest checkpoint under ``WORKDIR/checkpoints/``, named by its environment steps.
 
-  Where the digest record exists, the newest one it records: a newer one was saved by a
-  run that stopped before recording it, and resuming trains over it again (as
-  dlom_jax.train.trainer resumes from its newest recorded step).
+  Where the digest record exists, the newest one it records (as dlom_jax.train.trainer
+  resumes from its newest recorded step): a newer one was saved by a run that stopped
+  before recording it, and is ignored (overwritten if a later leg saves the same step).
   """
   root = Path(workdir) / "checkpoints"
   ckpts = sorted(root.glob("[0-9]" * 12))
@@ -64,7 +64,7 @@ def latest_checkpoint(workdir: str | Path) -> Path | None:
     from dlom_jax.utils import read_json
     steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
     kept = [p for p in ckpts if p.name in steps]
-    if not kept:
+    if not kept and steps:
       raise ValueError(f"{root}: none of the checkpoints {[p.name for p in ckpts]} is in "
                        f"{record} (which records {sorted(steps)}); the files were mixed")
     ckpts = kept
@@ -84,7 +84,7 @@ def record_checkpoint(path: Path) -> None:
 
 def check_checkpoint_files(path: Path) -> None:
   """Refuses the checkpoint at ``path`` if its files differ from those recorded when it was
-  saved, or if the record exists and lacks it (a run stopped while saving it)."""
+  saved, or if the record exists and lacks it (a run stopped before recording it)."""
   from dlom_jax.train.trainer import checkpoint_digest
   from dlom_jax.utils import read_json
 
@@ -94,7 +94,7 @@ def check_checkpoint_files(path: Path) -> None:
   steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
   if path.name not in steps:
     raise ValueError(f"{path}: not in {record} (which records {sorted(steps)}); the run "
-                     "stopped before recording it: resuming the training trains over it")
+                     "stopped before recording it, and resuming ignores it")
   got = checkpoint_digest(path)
   if got != steps[path.name]:
     raise ValueError(f"{path}: its files have changed since training saved them (SHA-256 "
@@ -128,6 +128,11 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   _check_training_record(cfg, workdir, resuming=restore is not None)
   if restore is not None:
     check_checkpoint_files(restore)  # brax would resume from damaged weights unwarned
+  elif not (workdir / "checkpoints" / CHECKPOINT_DIGESTS).exists():
+    # A new run's record exists before its first checkpoint: one stopped before recording
+    # that is then ignored, not read unchecked as from before the record.
+    (workdir / "checkpoints").mkdir(exist_ok=True)
+    atomic_write_text(workdir / "checkpoints" / CHECKPOINT_DIGESTS, "{}\n")
   done = int(restore.name) if restore else 0
   # Evaluations after the newest checkpoint belong to no saved policy.
   curve = [r for r in _read_curve(workdir) if r["env_steps"] <= done]
@@ -312,7 +317,7 @@ def _check_policy_rod(workdir: Path, cfg: Config) -> None:
 
 
 def load_policy(workdir: str | Path, cfg: Config) -> Callable[[jax.Array], jax.Array]:
-  """The newest checkpoint's deterministic policy, ``observation -> u`` in physical units.
+  """The newest recorded checkpoint's deterministic policy, ``observation -> u`` in physical units.
 
   (brax's own ``checkpoint.load_policy`` cannot read back the initialiser names it
   writes in this release, so the networks are rebuilt from the config instead.)
