@@ -122,6 +122,12 @@ def test_the_committed_models_refuse_another_rod_by_name(tmp_path):
   with pytest.raises(CheckpointError, match="dynamics: models trained on another rod .*"
                      "sim.density: 2000.0 vs 1000.0"):
     load_models(ROOT, other, sim=sim)
+  # The studies' loader passes the run's rod (refused before the tasks are read).
+  from dlom_jax.config import apply_overrides
+  from dlom_jax.control.benchmark import load_study_inputs
+  stiffer = apply_overrides(get_preset("paper"), ["--sim.young_modulus=2e7"]).validate()
+  with pytest.raises(CheckpointError, match="transformers: models trained on another rod"):
+    load_study_inputs(stiffer, tmp_path / "none.npz", ("paper",), False, False)
 
 
 def test_every_committed_checkpoint_carries_the_digest_of_its_files():
