@@ -129,8 +129,8 @@ def train(cfg: Config, workdir: str | Path, env: ShapeControlEnv | None = None,
   if restore is not None:
     check_checkpoint_files(restore)  # brax would resume from damaged weights unwarned
   elif not (workdir / "checkpoints" / CHECKPOINT_DIGESTS).exists():
-    # A new run's record exists before its first checkpoint: one stopped before recording
-    # that is then ignored, not read unchecked as from before the record.
+    # A new run writes its record before its first checkpoint, so a first checkpoint that a
+    # stop leaves unrecorded is ignored, not read unchecked like one from before the record.
     (workdir / "checkpoints").mkdir(exist_ok=True)
     atomic_write_text(workdir / "checkpoints" / CHECKPOINT_DIGESTS, "{}\n")
   done = int(restore.name) if restore else 0
