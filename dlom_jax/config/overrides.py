@@ -92,14 +92,18 @@ def as_saved(cfg: Any) -> dict:
   return json.loads(to_json(cfg))
 
 
-def section_differences(saved: Any, current: Any, where: str) -> list[str]:
+def section_differences(saved: Any, current: Any, where: str,
+                        fields: tuple[str, ...] | None = None) -> list[str]:
   """Where a config section as a file stored it (a dict) differs from ``current`` (a section
-  dataclass): ``where.field: stored vs ours``, first field first. The stored one is read as
-  today's section, so fields added since it was written hold their defaults; ConfigError
-  if it does not read (a field unknown here)."""
+  dataclass) in ``fields`` (default: all): ``where.field: stored vs ours``, first field
+  first. The stored one is read as today's section, so fields added since it was written
+  hold their defaults; ConfigError if it does not read (a field unknown here)."""
   from dlom_jax.utils import differences
 
-  return differences(as_saved(from_dict(type(current), saved)), as_saved(current), where)
+  stored, ours = as_saved(from_dict(type(current), saved)), as_saved(current)
+  if fields is not None:
+    stored, ours = ({k: d[k] for k in fields} for d in (stored, ours))
+  return differences(stored, ours, where)
 
 
 def from_dict(cls: type, data: dict) -> Any:

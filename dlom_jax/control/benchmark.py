@@ -133,11 +133,10 @@ def check_model_rod(directory: str | Path, sim: config_lib.SimConfig) -> None:
   saved = read_json(file, lambda r: isinstance(r, dict) and isinstance(r.get("sim"), dict),
                     "a training run's config (with a sim section)")
   try:  # one from before a sim field was added holds its default
-    diffs = config_lib.section_differences(saved["sim"], sim, "sim")
+    diffs = config_lib.section_differences(saved["sim"], sim, "sim", MODEL_ROD_FIELDS)
   except config_lib.ConfigError as e:
     raise CheckpointError(f"{file}: its sim section is not a rod of this version ({e})"
                           ) from None
-  diffs = [d for d in diffs if d.split(":")[0].removeprefix("sim.") in MODEL_ROD_FIELDS]
   if diffs:
     raise CheckpointError(f"{directory}: models trained on another rod than this run's "
                           f"(first difference, {file.name} vs ours: {diffs[0]}); pass the "

@@ -396,11 +396,11 @@ def occlusion_fill_study(dataset_path: Any, n_occluded: int = 3, transformers_di
   if len(frames) > max_frames:
     frames = frames[np.sort(rng.choice(len(frames), max_frames, replace=False))]
   i, t = frames[:, 0], frames[:, 1]
+  f2pt = None
   if transformers_dir:
     from dlom_jax.control.benchmark import check_model_rod
     check_model_rod(transformers_dir, cfg.sim)
-  f2pt = (representation.load_model(Path(transformers_dir) / "f2pt") if transformers_dir
-          else None)
+    f2pt = representation.load_model(Path(transformers_dir) / "f2pt")
   if f2pt is not None and f2pt[0].name != "f2pt":
     raise ValueError(f"{transformers_dir}/f2pt holds a {f2pt[0].name!r} model, not an F2PT")
   if f2pt is not None and int(f2pt[0].y_stats.mean.size) != 2 * k:
