@@ -50,6 +50,16 @@ def make_env(cfg: Config, sim: DLOEnv | None = None) -> ShapeControlEnv:
 CHECKPOINT_DIGESTS = "sha256.json"
 
 
+def _digest_record(root: Path) -> dict | None:
+  """{checkpoint name: SHA-256} of ``root`` (``WORKDIR/checkpoints``); None without one."""
+  from dlom_jax.utils import read_json
+
+  record = root / CHECKPOINT_DIGESTS
+  if not record.exists():
+    return None
+  return read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
+
+
 def latest_checkpoint(workdir: str | Path) -> Path | None:
   """The newest checkpoint under ``WORKDIR/checkpoints/``, named by its environment steps.
 
@@ -59,14 +69,13 @@ def latest_checkpoint(workdir: str | Path) -> Path | None:
   """
   root = Path(workdir) / "checkpoints"
   ckpts = sorted(root.glob("[0-9]" * 12))
-  record = root / CHECKPOINT_DIGESTS
-  if ckpts and record.exists():
-    from dlom_jax.utils import read_json
-    steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
+  steps = _digest_record(root) if ckpts else None
+  if steps is not None:
     kept = [p for p in ckpts if p.name in steps]
     if not kept and steps:
       raise ValueError(f"{root}: none of the checkpoints {[p.name for p in ckpts]} is in "
-                       f"{record} (which records {sorted(steps)}); the files were mixed")
+                       f"{root / CHECKPOINT_DIGESTS} (which records {sorted(steps)}); the "
+                       "files were mixed")
     ckpts = kept
   return ckpts[-1] if ckpts else None
 
@@ -74,27 +83,25 @@ def latest_checkpoint(workdir: str | Path) -> Path | None:
 def record_checkpoint(path: Path) -> None:
   """Adds the digest of the checkpoint at ``path`` (``checkpoints/<steps>``) to the record."""
   from dlom_jax.train.trainer import checkpoint_digest
-  from dlom_jax.utils import read_json
 
-  record = path.parent / CHECKPOINT_DIGESTS
-  steps = read_json(record) if record.exists() else {}
+  steps = _digest_record(path.parent) or {}
   steps[path.name] = checkpoint_digest(path)
-  atomic_write_text(record, json.dumps(dict(sorted(steps.items())), indent=1) + "\n")
+  atomic_write_text(path.parent / CHECKPOINT_DIGESTS,
+                    json.dumps(dict(sorted(steps.items())), indent=1) + "\n")
 
 
 def check_checkpoint_files(path: Path) -> None:
   """Refuses the checkpoint at ``path`` if its files differ from those recorded when it was
   saved, or if the record exists and lacks it (a run stopped before recording it)."""
   from dlom_jax.train.trainer import checkpoint_digest
-  from dlom_jax.utils import read_json
 
-  record = path.parent / CHECKPOINT_DIGESTS
-  if not record.exists():
+  steps = _digest_record(path.parent)
+  if steps is None:
     return
-  steps = read_json(record, lambda r: isinstance(r, dict), "a checkpoint digest record")
   if path.name not in steps:
-    raise ValueError(f"{path}: not in {record} (which records {sorted(steps)}); the run "
-                     "stopped before recording it, and resuming ignores it")
+    raise ValueError(f"{path}: not in {path.parent / CHECKPOINT_DIGESTS} (which records "
+                     f"{sorted(steps)}); the run stopped before recording it, and resuming "
+                     "ignores it")
   got = checkpoint_digest(path)
   if got != steps[path.name]:
     raise ValueError(f"{path}: its files have changed since training saved them (SHA-256 "
